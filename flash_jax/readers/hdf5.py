@@ -1,0 +1,296 @@
+"""HDF5 event files: the project's own format (read + write) and DSEC-style files.
+
+**flash_jax HDF5 event file** (written by :func:`save_events`)::
+
+    /events/t   int64   (n,)  timestamps, microseconds, sorted non-decreasing
+    /events/x   uint16  (n,)  pixel column, 0 <= x < width
+    /events/y   uint16  (n,)  pixel row,    0 <= y < height
+    /events/p   int8    (n,)  polarity, 1 = ON, 0 = OFF
+    attrs (root): format = "flash_jax.events", format_version = 1,
+                  sensor_width, sensor_height, plus any user attrs.
+
+**DSEC-style**::
+
+    /events/{x, y, t, p}   t in µs relative to t_offset
+    /t_offset              scalar int64 µs (optional, default 0)
+    /ms_to_idx             (k,) index of the first event with t >= i * 1000 µs
+
+DSEC files do not store the sensor size (DSEC's cameras are 640x480), so
+``sensor_size`` must be passed. Returned timestamps are ``t + t_offset``
+(absolute µs) unless ``apply_t_offset=False``.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..events import _check_sensor_size, validate_events
+from ._common import EventFile, check_path, check_t_range, finish, resolve_sensor_size
+
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "read_dsec_hdf5", "read_hdf5", "save_events"]
+
+#: Value of the ``format`` attribute of a flash_jax HDF5 event file.
+FORMAT_NAME = "flash_jax.events"
+#: Newest ``format_version`` this code writes and reads.
+FORMAT_VERSION = 1
+
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+_RESERVED_ATTRS = ("format", "format_version", "sensor_width", "sensor_height")
+
+
+def save_events(path, events, *, sensor_size, attrs=None, compression=None) -> Path:
+    """Write ``events`` as a flash_jax HDF5 event file, atomically.
+
+    The file is written to a temporary file in the destination folder and
+    moved into place with :func:`os.replace`, so a reader never sees a
+    half-written file and an interrupted write leaves the old file intact.
+
+    Args:
+      path: destination file (conventionally ``*.h5``).
+      events: event stream, shape ``(n,)`` (validated against ``sensor_size``).
+      sensor_size: ``(width, height)`` of the sensor.
+      attrs: extra scalar/str attributes stored on the root group (e.g. the
+        simulator seed). The names ``format``, ``format_version``,
+        ``sensor_width`` and ``sensor_height`` are reserved.
+      compression: h5py compression filter for the datasets (``None``,
+        ``"lzf"`` or ``"gzip"``).
+
+    Returns:
+      The destination path.
+
+    Raises:
+      ValueError / TypeError: invalid events, sensor size or attrs.
+    """
+    import h5py
+
+    width, height = _check_sensor_size(sensor_size)
+    events = validate_events(events, sensor_size=(width, height))
+    attrs = dict(attrs or {})
+    clash = [k for k in attrs if k in _RESERVED_ATTRS]
+    if clash:
+        raise ValueError(f"attrs may not use the reserved names {clash}")
+    path = Path(os.fspath(path))
+    folder = path.parent if str(path.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = FORMAT_NAME
+            f.attrs["format_version"] = FORMAT_VERSION
+            f.attrs["sensor_width"] = width
+            f.attrs["sensor_height"] = height
+            for key, value in attrs.items():
+                f.attrs[key] = value
+            group = f.create_group("events")
+            chunks = (min(max(len(events), 1), 1 << 20),)
+            for name in ("t", "x", "y", "p"):
+                group.create_dataset(
+                    name,
+                    data=np.ascontiguousarray(events[name]),
+                    chunks=chunks if len(events) else None,
+                    compression=compression if len(events) else None,
+                )
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
+
+
+def _open(path):
+    import h5py
+
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+    if head != HDF5_SIGNATURE:
+        raise ValueError(f"{path} is not an HDF5 file (its first bytes are {head!r})")
+    try:
+        return h5py.File(path, "r")
+    except OSError as err:
+        raise ValueError(f"{path}: HDF5 file is truncated or corrupt ({err})") from None
+
+
+def _read_dataset(f, name, path, sl=slice(None)):
+    try:
+        return f[name][sl]
+    except KeyError:
+        raise ValueError(f"{path}: missing dataset /{name}; found {_listing(f)}") from None
+    except OSError as err:
+        raise ValueError(f"{path}: cannot read /{name}, truncated or corrupt ({err})") from None
+
+
+def _listing(f) -> list[str]:
+    names: list[str] = []
+    f.visit(names.append)
+    return names
+
+
+def _check_lengths(f, names, path) -> int:
+    lengths = {}
+    for name in names:
+        if name not in f:
+            raise ValueError(f"{path}: missing dataset /{name}; found {_listing(f)}")
+        dset = f[name]
+        if dset.ndim != 1:
+            raise ValueError(f"{path}: /{name} must be 1-D, has shape {dset.shape}")
+        lengths[name] = dset.shape[0]
+    if len(set(lengths.values())) != 1:
+        raise ValueError(f"{path}: event datasets have unequal lengths {lengths}")
+    return next(iter(lengths.values()))
+
+
+def read_hdf5(path, *, sensor_size=None, sort=False, t_range_us=None, **options) -> EventFile:
+    """Read a flash_jax HDF5 event file, or a DSEC-style file (detected).
+
+    Args:
+      path: the ``.h5``/``.hdf5`` file.
+      sensor_size: ``(width, height)``; for a flash_jax file it must equal the
+        stored one (or be None), for DSEC it is required.
+      sort: sort unsorted timestamps instead of raising.
+      t_range_us: optional ``(t0, t1)`` µs, keeps ``t0 <= t < t1``.
+      **options: passed to :func:`read_dsec_hdf5` for DSEC files.
+
+    Returns:
+      An :class:`EventFile`.
+
+    Raises:
+      FileNotFoundError, ValueError (not HDF5, truncated, missing datasets,
+      newer format version, invalid events).
+    """
+    path = check_path(path)
+    with _open(path) as f:
+        fmt = f.attrs.get("format")
+        if isinstance(fmt, bytes):
+            fmt = fmt.decode()
+        if fmt is None and "events" in f and "sensor_width" not in f.attrs:
+            return read_dsec_hdf5(
+                path, sensor_size=sensor_size, sort=sort, t_range_us=t_range_us, **options
+            )
+        if options:
+            raise TypeError(f"unexpected options for a flash_jax HDF5 file: {sorted(options)}")
+        if fmt != FORMAT_NAME:
+            raise ValueError(
+                f"{path}: not a flash_jax event file (format attribute {fmt!r}, "
+                f"expected {FORMAT_NAME!r}) and not DSEC-style (no /events group)"
+            )
+        version = int(f.attrs.get("format_version", -1))
+        if not 1 <= version <= FORMAT_VERSION:
+            raise ValueError(
+                f"{path}: format_version {version} is not supported (this flash_jax "
+                f"reads versions 1..{FORMAT_VERSION})"
+            )
+        declared = (int(f.attrs["sensor_width"]), int(f.attrs["sensor_height"]))
+        size = resolve_sensor_size(sensor_size, declared, fmt="flash_jax HDF5", path=path)
+        names = [f"events/{c}" for c in "txyp"]
+        n = _check_lengths(f, names, path)
+        t0, t1 = check_t_range(t_range_us)
+        t = _read_dataset(f, "events/t", path)
+        sl = slice(None)
+        if (t0 is not None or t1 is not None) and not sort and n:
+            # Sorted on disk (checked below): slice the other columns.
+            lo = 0 if t0 is None else int(np.searchsorted(t, t0, side="left"))
+            hi = n if t1 is None else int(np.searchsorted(t, t1, side="left"))
+            if np.all(t[1:] >= t[:-1]):
+                sl = slice(lo, max(lo, hi))
+                t = t[sl]
+        x, y, p = (_read_dataset(f, f"events/{c}", path, sl) for c in "xyp")
+        attrs = {k: _plain(v) for k, v in f.attrs.items() if k not in _RESERVED_ATTRS}
+    events = finish(t, x, y, p, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+    meta = {"format": "flash-hdf5", "path": str(path), "format_version": version, "attrs": attrs}
+    return EventFile(events, size, meta)
+
+
+def _plain(value):
+    if isinstance(value, bytes):
+        return value.decode()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def read_dsec_hdf5(
+    path, *, sensor_size=None, sort=False, t_range_us=None, apply_t_offset=True
+) -> EventFile:
+    """Read a DSEC-style HDF5 event file (layout in the module docstring).
+
+    A time range is pushed down with ``ms_to_idx``: only the slice between
+    the millisecond indices around ``t_range_us`` is read, and the index
+    entries used are checked against the timestamps.
+
+    Args:
+      path: the file.
+      sensor_size: ``(width, height)``, required (DSEC cameras: ``(640, 480)``).
+      sort: sort unsorted timestamps instead of raising.
+      t_range_us: optional ``(t0, t1)`` µs on the returned clock (absolute
+        when ``apply_t_offset``), keeps ``t0 <= t < t1``.
+      apply_t_offset: add ``/t_offset`` to the timestamps.
+
+    Returns:
+      An :class:`EventFile`; ``metadata["t_offset_us"]`` holds the offset.
+    """
+    path = check_path(path)
+    size = resolve_sensor_size(sensor_size, None, fmt="DSEC HDF5", path=path)
+    t0, t1 = check_t_range(t_range_us)
+    with _open(path) as f:
+        names = [f"events/{c}" for c in "xytp"]
+        n = _check_lengths(f, names, path)
+        offset = int(np.asarray(f["t_offset"][()]).item()) if "t_offset" in f else 0
+        shift = offset if apply_t_offset else 0
+        lo, hi = 0, n
+        pushed = False
+        if "ms_to_idx" in f and not sort and (t0 is not None or t1 is not None) and n:
+            ms_to_idx = np.asarray(f["ms_to_idx"][()], dtype=np.int64)
+            tds = f["events/t"]
+            if t0 is not None:
+                k = int(np.clip((t0 - shift) // 1000, 0, len(ms_to_idx) - 1))
+                lo = _checked_index(ms_to_idx, k, tds, n, path)
+            if t1 is not None:
+                k = -(-(t1 - shift) // 1000)
+                if k < 0:
+                    hi = 0
+                elif k < len(ms_to_idx):
+                    hi = _checked_index(ms_to_idx, k, tds, n, path)
+            hi = max(lo, hi)
+            pushed = True
+        sl = slice(lo, hi)
+        t, x, y, p = (_read_dataset(f, f"events/{c}", path, sl) for c in "txyp")
+    t = np.asarray(t)
+    if t.size and not np.issubdtype(t.dtype, np.integer):
+        t = t.astype(np.float64)
+    if shift:
+        if not np.issubdtype(t.dtype, np.integer):
+            raise TypeError(f"{path}: /events/t must hold integers, has dtype {t.dtype}")
+        t = t.astype(np.int64) + shift
+    events = finish(t, x, y, p, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+    meta = {
+        "format": "dsec-hdf5",
+        "path": str(path),
+        "t_offset_us": offset,
+        "t_offset_applied": bool(apply_t_offset),
+        "read_slice": (lo, hi) if pushed else None,
+    }
+    return EventFile(events, size, meta)
+
+
+def _checked_index(ms_to_idx, k, tds, n, path) -> int:
+    """ms_to_idx[k], verified: t[i-1] < k*1000 <= t[i]."""
+    i = int(ms_to_idx[k])
+    bound = k * 1000
+    ok = 0 <= i <= n
+    if ok and i < n:
+        ok = int(tds[i]) >= bound
+    if ok and i > 0:
+        ok = int(tds[i - 1]) < bound
+    if not ok:
+        raise ValueError(
+            f"{path}: ms_to_idx[{k}] = {i} is inconsistent with /events/t "
+            f"(need t[i-1] < {bound} <= t[i])"
+        )
+    return i
