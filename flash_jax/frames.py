@@ -1,0 +1,238 @@
+"""Windows of events -> binary and count frames.
+
+Conventions:
+
+* windows are disjoint and half-open, ``[t_start + i*delta, t_start + (i+1)*delta)``
+  with exact (possibly fractional) durations (see :mod:`flash_jax.windows`);
+  the incomplete last window is dropped; empty windows are kept as all-zero
+  frames (a silent camera still produces queries);
+* frames are stamped with their window **start** (float64 µs);
+* downsampling maps sensor pixel ``(x, y)`` of a ``W x H`` sensor to
+  ``(x * W' // W, y * H' // H)`` of a ``W' x H'`` frame, so every sensor pixel
+  lands in exactly one frame pixel; the default 86x65 is the 0.25 resize of
+  the DAVIS346 (346x260) that the paper's percentages imply (its text says
+  86x45; see method.md section 2). ``frame_size == sensor_size`` means no
+  downsampling;
+* frame stacks are ``(n_windows, H, W)`` row-major; polarity is ignored
+  (binary frames mark "any event", counts add ON and OFF).
+
+Measured with ``experiments/frame_building.py`` on the 2-core development
+machine: 10^7 events -> 86x65 frames at 1 ms windows in about 0.5 s (binary)
+and 0.6 s (count); see that script's JSON for the exact figures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from fractions import Fraction
+
+import numpy as np
+
+from .bits import n_words, pack_frames
+from .events import DAVIS346, validate_events
+from .windows import WindowGrid, as_window_us, window_grid
+
+__all__ = [
+    "DEFAULT_FRAME_SIZE",
+    "FrameConfig",
+    "binary_frames",
+    "count_frames",
+    "frame_pixel_index",
+    "packed_frames",
+]
+
+#: Default downsampled frame size (width, height): 0.25 x the DAVIS346.
+DEFAULT_FRAME_SIZE: tuple[int, int] = (86, 65)
+
+_BLOCK_PIXELS = 1 << 26  # dense scratch per block: 64 MB of bools
+
+
+@dataclass(frozen=True)
+class FrameConfig:
+    """How frames were made: everything a query must share with its database.
+
+    Attributes:
+      sensor_size: ``(width, height)`` of the camera.
+      frame_size: ``(width, height)`` of the (downsampled) frames.
+      window_us: window duration, exact Fraction of microseconds.
+    """
+
+    sensor_size: tuple[int, int] = DAVIS346
+    frame_size: tuple[int, int] = DEFAULT_FRAME_SIZE
+    window_us: Fraction = Fraction(125, 1)
+
+    def __post_init__(self):
+        sensor = _pair("sensor_size", self.sensor_size)
+        frame = _pair("frame_size", self.frame_size)
+        if frame[0] > sensor[0] or frame[1] > sensor[1]:
+            raise ValueError(
+                f"frame_size {frame[0]}x{frame[1]} is larger than the sensor "
+                f"{sensor[0]}x{sensor[1]}; frames can only downsample"
+            )
+        object.__setattr__(self, "sensor_size", sensor)
+        object.__setattr__(self, "frame_size", frame)
+        object.__setattr__(self, "window_us", as_window_us(self.window_us))
+
+    @property
+    def n_pixels(self) -> int:
+        """Pixels per frame, ``W' * H'``."""
+        return self.frame_size[0] * self.frame_size[1]
+
+    @property
+    def n_words(self) -> int:
+        """uint32 words per packed frame."""
+        return n_words(self.frame_size)
+
+    def describe(self) -> str:
+        """E.g. ``'86x65 frames from a 346x260 sensor, 125 us windows'``."""
+        return (
+            f"{self.frame_size[0]}x{self.frame_size[1]} frames from a "
+            f"{self.sensor_size[0]}x{self.sensor_size[1]} sensor, {self.window_us} us windows"
+        )
+
+
+def _pair(name, value) -> tuple[int, int]:
+    try:
+        a, b = value
+        if isinstance(a, bool) or isinstance(b, bool) or int(a) != a or int(b) != b:
+            raise TypeError
+        a, b = int(a), int(b)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a pair (width, height) of integers, got {value!r}") from None
+    if a <= 0 or b <= 0:
+        raise ValueError(f"{name} must be positive, got {(a, b)}")
+    return a, b
+
+
+def frame_pixel_index(x, y, *, sensor_size=DAVIS346, frame_size=DEFAULT_FRAME_SIZE) -> np.ndarray:
+    """Flat frame pixel ``y' * W' + x'`` of sensor pixels ``(x, y)`` (int64)."""
+    (w, h), (fw, fh) = sensor_size, frame_size
+    xs = np.asarray(x, dtype=np.int64) * fw // w
+    ys = np.asarray(y, dtype=np.int64) * fh // h
+    return ys * fw + xs
+
+
+def _windowed(events, window_us, sensor_size, frame_size, t_start, t_end):
+    """Validated config, grid, and (window index, flat pixel) of every event in a window."""
+    config = FrameConfig(sensor_size=sensor_size, frame_size=frame_size, window_us=window_us)
+    events = validate_events(events, sensor_size=config.sensor_size)
+    t = events["t"]
+    grid = window_grid(t, config.window_us, t_start=t_start, t_end=t_end)
+    lo, hi = _event_range(t, grid)
+    inside = events[lo:hi]
+    win = grid.index_of(inside["t"])
+    pix = frame_pixel_index(
+        inside["x"], inside["y"], sensor_size=config.sensor_size, frame_size=config.frame_size
+    )
+    return config, grid, win, pix
+
+
+def _event_range(t: np.ndarray, grid: WindowGrid) -> tuple[int, int]:
+    start, end = grid.time_range_us()
+    end_int = -(-end.numerator // end.denominator)  # t < end  <=>  t < ceil(end) for integer t
+    lo = int(np.searchsorted(t, start, side="left"))
+    hi = int(np.searchsorted(t, end_int, side="left"))
+    return lo, max(lo, hi)
+
+
+def binary_frames(
+    events,
+    window_us,
+    *,
+    sensor_size=DAVIS346,
+    frame_size=DEFAULT_FRAME_SIZE,
+    t_start=None,
+    t_end=None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Binary frames: pixel = 1 if at least one event of the window fell in it.
+
+    Args:
+      events: event stream (:data:`flash_jax.EVENT_DTYPE`), sorted.
+      window_us: window duration, µs or a string with a unit (``"0.125ms"``).
+      sensor_size: ``(width, height)`` of the sensor.
+      frame_size: ``(width, height)`` of the output frames.
+      t_start: start of window 0 in µs (default: first event).
+      t_end: exclusive end of the covered span in µs (default: last event + 1).
+
+    Returns:
+      ``(frames, starts_us)``: bool ``(n_windows, H, W)`` and float64
+      ``(n_windows,)`` window start times in µs. An empty stream needs
+      ``t_start``/``t_end`` and gives all-zero frames (or ``(0, H, W)``).
+    """
+    config, grid, win, pix = _windowed(events, window_us, sensor_size, frame_size, t_start, t_end)
+    fw, fh = config.frame_size
+    frames = np.zeros(grid.n_windows * fw * fh, dtype=bool)
+    frames[win * (fw * fh) + pix] = True
+    return frames.reshape(grid.n_windows, fh, fw), grid.starts_us()
+
+
+def count_frames(
+    events,
+    window_us,
+    *,
+    sensor_size=DAVIS346,
+    frame_size=DEFAULT_FRAME_SIZE,
+    t_start=None,
+    t_end=None,
+    dtype=np.uint16,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Count frames: pixel = number of events (ON + OFF) of the window in it.
+
+    Same windows and arguments as :func:`binary_frames`, plus:
+
+    Args:
+      dtype: unsigned output type, ``uint8``, ``uint16`` (default) or
+        ``uint32``. Counts above the type's maximum **saturate** (a uint8
+        database of 1.3 M 86x65 frames takes 0.73 GB; at sub-ms windows counts
+        rarely exceed a few events per pixel).
+
+    Returns:
+      ``(frames, starts_us)``: ``dtype (n_windows, H, W)`` and float64 starts.
+    """
+    dtype = np.dtype(dtype)
+    if dtype not in (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.uint32)):
+        raise TypeError(f"count frames must be uint8, uint16 or uint32, got {dtype}")
+    config, grid, win, pix = _windowed(events, window_us, sensor_size, frame_size, t_start, t_end)
+    fw, fh = config.frame_size
+    hw = fw * fh
+    out = np.zeros(grid.n_windows * hw, dtype=dtype)
+    cap = np.iinfo(dtype).max
+    # One sort of the event keys: O(events log events), independent of the number of
+    # windows (a bincount over n_windows * H * W would not be, at sub-ms windows).
+    keys, counts = np.unique(win * hw + pix, return_counts=True)
+    out[keys] = np.minimum(counts, cap).astype(dtype)
+    return out.reshape(grid.n_windows, fh, fw), grid.starts_us()
+
+
+def packed_frames(
+    events,
+    window_us,
+    *,
+    sensor_size=DAVIS346,
+    frame_size=DEFAULT_FRAME_SIZE,
+    t_start=None,
+    t_end=None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Binary frames built directly in packed form (no dense bool stack).
+
+    Equal to ``pack_frames(binary_frames(...)[0])`` (bit order of
+    :mod:`flash_jax.bits`), but the memory is O(events + n_windows * words):
+    5.8 M windows of 86x65 take 4 GB packed instead of 32 GB as bools.
+
+    Returns:
+      ``(packed, starts_us)``: uint32 ``(n_windows, words)`` and float64 starts.
+    """
+    config, grid, win, pix = _windowed(events, window_us, sensor_size, frame_size, t_start, t_end)
+    words = config.n_words
+    out = np.zeros(grid.n_windows * words, dtype=np.uint32)
+    hw = config.n_pixels
+    windows_per_block = max(1, _BLOCK_PIXELS // hw)
+    for w0 in range(0, grid.n_windows, windows_per_block):
+        w1 = min(grid.n_windows, w0 + windows_per_block)
+        a, b = np.searchsorted(win, [w0, w1], side="left")
+        dense = np.zeros((w1 - w0) * hw, dtype=bool)
+        dense[(win[a:b] - w0) * hw + pix[a:b]] = True
+        out[w0 * words : w1 * words] = pack_frames(
+            dense.reshape(w1 - w0, config.frame_size[1], config.frame_size[0])
+        ).reshape(-1)
+    return out.reshape(grid.n_windows, words), grid.starts_us()

@@ -1,0 +1,171 @@
+"""Exact time windows.
+
+A stream is cut into disjoint, half-open windows of duration ``delta``:
+window ``i`` holds the events with ``t_start + i*delta <= t < t_start + (i+1)*delta``
+(the paper writes ``(t_i, t_i + delta]``; flash_jax uses the half-open
+``[start, end)`` convention everywhere). Frames are stamped with their window
+**start**.
+
+Durations are kept as :class:`fractions.Fraction` microseconds, so 15.625 µs
+(= 125/8 µs) is exact: window membership is computed with integer arithmetic
+``i = floor((t - t_start) * den / num)`` and never drifts, however many
+windows there are. Durations can be given as numbers of microseconds (int,
+float, Fraction, Decimal) or as strings with a unit: ``"15.625us"``,
+``"0.125ms"``, ``"1s"``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from decimal import Decimal
+from fractions import Fraction
+from numbers import Rational
+
+import numpy as np
+
+__all__ = ["WindowGrid", "as_window_us", "format_window", "window_grid"]
+
+_UNITS = {"ns": Fraction(1, 1000), "us": Fraction(1), "µs": Fraction(1), "ms": Fraction(1000),
+          "s": Fraction(1_000_000)}
+_DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(ns|us|µs|ms|s)?\s*$")
+_INT64_SAFE = 2**62
+
+
+def as_window_us(value) -> Fraction:
+    """A window duration as an exact number of microseconds.
+
+    Args:
+      value: microseconds as int, float, Fraction or Decimal (a float is
+        read by its shortest decimal representation, so ``15.625`` and
+        ``0.1`` mean exactly what they say), or a string with a unit
+        ``"15.625us"``, ``"0.125ms"``, ``"1s"``, ``"500ns"`` (no unit = µs).
+
+    Returns:
+      The duration as a positive :class:`fractions.Fraction` of microseconds.
+
+    Raises:
+      ValueError: non-positive, non-finite or unparsable durations.
+      TypeError: an unsupported type.
+    """
+    if isinstance(value, bool):
+        raise TypeError("a window duration cannot be a bool")
+    if isinstance(value, str):
+        match = _DURATION.match(value)
+        if match is None:
+            raise ValueError(
+                f"cannot parse window duration {value!r}; use e.g. '15.625us', '0.125ms', '1s'"
+            )
+        number, unit = match.groups()
+        result = Fraction(number) * _UNITS[unit or "us"]
+    elif isinstance(value, Rational):
+        result = Fraction(value)
+    elif isinstance(value, Decimal | float | np.floating):
+        if not np.isfinite(float(value)):
+            raise ValueError(f"window duration must be finite, got {value}")
+        result = Fraction(repr(float(value))) if not isinstance(value, Decimal) else Fraction(value)
+    elif isinstance(value, np.integer):
+        result = Fraction(int(value))
+    else:
+        raise TypeError(f"window duration must be a number or a string, got {type(value).__name__}")
+    if result <= 0:
+        raise ValueError(f"window duration must be positive, got {value!r}")
+    return result
+
+
+def format_window(window_us) -> str:
+    """A human label for a duration: ``0.125 ms``, ``15.625 us``, ``1 s``."""
+    w = as_window_us(window_us)
+    for unit, scale in (("s", 1_000_000), ("ms", 1000), ("us", 1)):
+        if w >= scale:
+            value = w / scale
+            text = f"{float(value):.6g}"
+            return f"{text} {unit}"
+    return f"{float(w) * 1000:.6g} ns"
+
+
+@dataclass(frozen=True)
+class WindowGrid:
+    """Disjoint half-open windows ``[t_start + i*window_us, t_start + (i+1)*window_us)``.
+
+    Attributes:
+      t_start: start of window 0, integer microseconds.
+      window_us: duration, exact Fraction of microseconds.
+      n_windows: number of complete windows.
+    """
+
+    t_start: int
+    window_us: Fraction
+    n_windows: int
+
+    def starts_us(self) -> np.ndarray:
+        """Window start times, float64 µs, shape ``(n_windows,)``.
+
+        Each start is computed from its integer index (``t_start + i*num/den``),
+        so there is no accumulated drift; the only error is float64 rounding of
+        the final value (exact for whole-µs starts up to 2**53 µs).
+        """
+        i = np.arange(self.n_windows, dtype=np.int64)
+        num, den = self.window_us.numerator, self.window_us.denominator
+        whole, rest = np.divmod(i * num, den)
+        return (self.t_start + whole).astype(np.float64) + rest.astype(np.float64) / den
+
+    def index_of(self, t: np.ndarray) -> np.ndarray:
+        """Window index ``floor((t - t_start) / window_us)`` of integer µs times (int64).
+
+        Times before ``t_start`` give negative indices; callers filter
+        ``0 <= i < n_windows``.
+        """
+        t = np.asarray(t, dtype=np.int64)
+        num, den = self.window_us.numerator, self.window_us.denominator
+        rel = t - self.t_start
+        if rel.size and int(np.abs(rel).max()) * den > _INT64_SAFE:
+            raise ValueError(
+                f"time span {int(np.abs(rel).max())} us with window {self.window_us} us overflows "
+                "exact int64 window arithmetic; use a window with a smaller denominator"
+            )
+        return (rel * den) // num
+
+    def time_range_us(self) -> tuple[int, Fraction]:
+        """``(t_start, t_end)`` covered by the complete windows (end exclusive, exact)."""
+        return self.t_start, self.t_start + self.n_windows * self.window_us
+
+
+def window_grid(events_t: np.ndarray, window_us, *, t_start=None, t_end=None) -> WindowGrid:
+    """The complete windows of a stream.
+
+    Args:
+      events_t: sorted int64 timestamps (µs), shape ``(n,)``.
+      window_us: window duration (see :func:`as_window_us`).
+      t_start: start of window 0 (µs, int); default: the first event.
+      t_end: end of the covered span (µs, exclusive); default: the last
+        event + 1 µs. Only windows ending at or before ``t_end`` are kept
+        (the incomplete last window is dropped).
+
+    Returns:
+      A :class:`WindowGrid` (``n_windows`` may be 0).
+    """
+    window = as_window_us(window_us)
+    t = np.asarray(events_t)
+    if t_start is None:
+        if t.size == 0:
+            raise ValueError("t_start must be given for an empty event stream")
+        t_start = int(t[0])
+    if t_end is None:
+        if t.size == 0:
+            raise ValueError("t_end must be given for an empty event stream")
+        t_end = int(t[-1]) + 1
+    t_start = _as_int_time("t_start", t_start)
+    t_end = _as_int_time("t_end", t_end)
+    if t_end < t_start:
+        raise ValueError(f"t_end ({t_end}) is before t_start ({t_start})")
+    n = int((t_end - t_start) // window)
+    return WindowGrid(t_start=t_start, window_us=window, n_windows=n)
+
+
+def _as_int_time(name, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer | float | np.floating):
+        raise TypeError(f"{name} must be an integer number of microseconds, got {value!r}")
+    if float(value) != int(value):
+        raise ValueError(f"{name} must be a whole number of microseconds, got {value}")
+    return int(value)
