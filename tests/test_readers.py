@@ -113,3 +113,398 @@ def test_flash_hdf5_truncated(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.h5"):
         load_events(tmp_path / "nope.h5")
+
+
+# --------------------------------------------------------------------------
+# dispatch
+
+
+def test_dispatch_sniffs_content_when_the_extension_lies(tmp_path):
+    ev = random_events(30)
+    real = save_events(tmp_path / "ev.h5", ev, sensor_size=SENSOR)
+    liar = tmp_path / "events.txt"
+    liar.write_bytes(real.read_bytes())
+    out = load_events(liar)
+    assert out.metadata["format"] == "flash-hdf5"
+    np.testing.assert_array_equal(out.events, ev)
+
+
+def test_dispatch_rejects_wrong_and_unknown_formats(tmp_path):
+    fake = tmp_path / "x.parquet"
+    fake.write_text("0.1 1 2 1\n")
+    with pytest.raises(ValueError, match="does not start with the parquet signature"):
+        load_events(fake)
+    odd = tmp_path / "x.weird"
+    odd.write_bytes(b"\x00\x01\x02")
+    with pytest.raises(ValueError, match="cannot tell the format"):
+        load_events(odd)
+    with pytest.raises(ValueError, match="unknown event format"):
+        load_events(odd, format="mp4")
+    h5 = save_events(tmp_path / "ev.h5", random_events(5), sensor_size=SENSOR)
+    with pytest.raises(ValueError, match="not a parquet|not a readable parquet"):
+        load_events(h5, format="parquet", sensor_size=SENSOR)
+
+
+# --------------------------------------------------------------------------
+# AEDAT4 (real DAVIS346 clip), checked against the aedat package itself
+
+
+def test_aedat4_matches_the_aedat_package(aedat_clip):
+    import aedat
+
+    decoder = aedat.Decoder(str(aedat_clip))
+    streams = decoder.id_to_stream()
+    (sid,) = [k for k, v in streams.items() if v["type"] == "events"]
+    raw = np.concatenate([p["events"] for p in decoder if "events" in p])
+    out = load_events(aedat_clip)
+    assert out.metadata["format"] == "aedat4"
+    assert out.sensor_size == (streams[sid]["width"], streams[sid]["height"]) == (346, 260)
+    assert len(out.events) == len(raw) == 78_830
+    assert out.events["t"][0] == raw["t"].min() and out.events["t"][-1] == raw["t"].max()
+    span_s = (out.events["t"][-1] - out.events["t"][0]) / 1e6
+    assert 2.3 < span_s < 2.4
+    np.testing.assert_array_equal(out.events["x"], raw["x"])
+    np.testing.assert_array_equal(out.events["p"], raw["on"].astype(np.int8))
+
+
+def test_aedat4_errors(aedat_clip, tmp_path):
+    with pytest.raises(ValueError, match="declares a 346x260 sensor"):
+        load_events(aedat_clip, sensor_size=(240, 180))
+    data = aedat_clip.read_bytes()
+    cut = tmp_path / "cut.aedat4"
+    cut.write_bytes(data[: len(data) // 3])
+    with pytest.raises(ValueError, match="truncated or corrupt"):
+        load_events(cut)
+    wrong = tmp_path / "wrong.aedat4"
+    wrong.write_bytes(b"#!AER-DAT2.0\r\n" + b"\x00" * 64)
+    with pytest.raises(ValueError, match="aedat4 signature"):
+        load_events(wrong)
+    with pytest.raises(ValueError, match="is not an AEDAT4 file"):
+        load_events(wrong, format="aedat4")
+
+
+def test_aedat4_time_range(aedat_clip):
+    full = load_events(aedat_clip).events
+    t0 = int(full["t"][0]) + 500_000
+    t1 = t0 + 250_000
+    part = load_events(aedat_clip, t_range_us=(t0, t1)).events
+    np.testing.assert_array_equal(part, full[(full["t"] >= t0) & (full["t"] < t1)])
+
+
+# --------------------------------------------------------------------------
+# parquet
+
+
+def write_parquet(path, ev, *, row_group_size=100, **columns):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    data = {"t": ev["t"], "x": ev["x"], "y": ev["y"], "p": ev["p"]}
+    data.update(columns)
+    pq.write_table(pa.table(data), path, row_group_size=row_group_size)
+    return path
+
+
+def test_parquet_roundtrip_and_row_group_pushdown(tmp_path):
+    ev = random_events(1000)
+    path = write_parquet(tmp_path / "ev.parquet", ev, row_group_size=100)
+    full = load_events(path, sensor_size=SENSOR)
+    np.testing.assert_array_equal(full.events, ev)
+    assert full.metadata["row_groups"] == 10 and full.metadata["row_groups_read"] == 10
+    t0, t1 = int(ev["t"][250]), int(ev["t"][420])
+    part = load_events(path, sensor_size=SENSOR, t_range_us=(t0, t1))
+    np.testing.assert_array_equal(part.events, ev[(ev["t"] >= t0) & (ev["t"] < t1)])
+    # rows 250..419 live in row groups 2, 3, 4 (plus a neighbour on a tie)
+    assert 3 <= part.metadata["row_groups_read"] <= 4
+
+
+def test_parquet_bool_polarity_and_extra_columns(tmp_path):
+    ev = random_events(50)
+    path = write_parquet(tmp_path / "ev.parquet", ev, p=ev["p"].astype(bool), extra=np.arange(50))
+    np.testing.assert_array_equal(load_events(path, sensor_size=SENSOR).events, ev)
+
+
+def test_parquet_errors(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    ev = random_events(300)
+    path = write_parquet(tmp_path / "ev.parquet", ev)
+    with pytest.raises(ValueError, match="do not record the sensor size"):
+        load_events(path)
+    with pytest.raises(ValueError, match="outside the sensor"):
+        load_events(path, sensor_size=(100, 100))
+    nop = tmp_path / "nop.parquet"
+    pq.write_table(pa.table({"t": ev["t"], "x": ev["x"], "y": ev["y"]}), nop)
+    with pytest.raises(ValueError, match=r"missing column\(s\) \[\"p->'p'\"\]"):
+        load_events(nop, sensor_size=SENSOR)
+    shuffled = ev.copy()
+    shuffled[[10, 250]] = shuffled[[250, 10]]
+    unsorted = write_parquet(tmp_path / "unsorted.parquet", shuffled)
+    with pytest.raises(ValueError, match="not sorted"):
+        load_events(unsorted, sensor_size=SENSOR)
+    fixed = load_events(unsorted, sensor_size=SENSOR, sort=True).events
+    np.testing.assert_array_equal(fixed["t"], np.sort(shuffled["t"]))
+    data = path.read_bytes()
+    cut = tmp_path / "cut.parquet"
+    cut.write_bytes(data[: len(data) - 40])
+    with pytest.raises(ValueError, match="parquet"):
+        load_events(cut, sensor_size=SENSOR)
+    floats = write_parquet(tmp_path / "f.parquet", ev, t=ev["t"] + 0.5)
+    with pytest.raises(ValueError, match="whole numbers"):
+        load_events(floats, sensor_size=SENSOR)
+
+
+# --------------------------------------------------------------------------
+# ROS1 bag, written with rosbags' own Writer and serializer
+
+
+def write_bag(path, messages, *, topic="/dvs/events", width=346, height=260):
+    from rosbags.rosbag1 import Writer
+
+    from flash_jax.readers.rosbag import dvs_typestore
+
+    store = dvs_typestore()
+    Event = store.types["dvs_msgs/msg/Event"]
+    EventArray = store.types["dvs_msgs/msg/EventArray"]
+    Header = store.types["std_msgs/msg/Header"]
+    Time = store.types["builtin_interfaces/msg/Time"]
+    with Writer(path) as writer:
+        conn = writer.add_connection(topic, "dvs_msgs/msg/EventArray", typestore=store)
+        for seq, evs in enumerate(messages):
+            stamp = Time(sec=int(evs["t"][0] // 10**6), nanosec=0) if len(evs) else Time(0, 0)
+            items = [
+                Event(
+                    x=int(e["x"]),
+                    y=int(e["y"]),
+                    ts=Time(sec=int(e["t"] // 10**6), nanosec=int(e["t"] % 10**6) * 1000),
+                    polarity=bool(e["p"]),
+                )
+                for e in evs
+            ]
+            msg = EventArray(
+                header=Header(seq=seq, stamp=stamp, frame_id="cam"),
+                height=height,
+                width=width,
+                events=items,
+            )
+            raw = store.serialize_ros1(msg, "dvs_msgs/msg/EventArray")
+            writer.write(conn, 10**9 * (seq + 1), raw)
+    return path
+
+
+def test_rosbag_matches_rosbags_deserializer(tmp_path):
+    from rosbags.rosbag1 import Reader
+
+    from flash_jax.readers.rosbag import dvs_typestore
+
+    ev = random_events(120)
+    path = write_bag(tmp_path / "ev.bag", [ev[:50], ev[50:51], ev[51:0], ev[51:]])
+    out = load_events(path)
+    assert out.sensor_size == SENSOR and out.metadata["messages"] == 4
+    # independent decode: rosbags' generic deserializer
+    store = dvs_typestore()
+    ref = []
+    with Reader(path) as reader:
+        for conn, _, raw in reader.messages():
+            msg = store.deserialize_ros1(raw, conn.msgtype)
+            ref += [
+                (e.ts.sec * 10**6 + e.ts.nanosec // 1000, e.x, e.y, int(e.polarity))
+                for e in msg.events
+            ]
+    ref = np.array(ref)
+    np.testing.assert_array_equal(out.events["t"], ref[:, 0])
+    np.testing.assert_array_equal(out.events["x"], ref[:, 1])
+    np.testing.assert_array_equal(out.events["y"], ref[:, 2])
+    np.testing.assert_array_equal(out.events["p"], ref[:, 3])
+    np.testing.assert_array_equal(out.events, ev)
+
+
+def test_rosbag_errors(tmp_path):
+    ev = random_events(40)
+    path = write_bag(tmp_path / "ev.bag", [ev[:20], ev[20:]])
+    with pytest.raises(ValueError, match="no topic '/davis/events'"):
+        load_events(path, topic="/davis/events")
+    with pytest.raises(ValueError, match="declares a 346x260"):
+        load_events(path, sensor_size=(240, 180))
+    backwards = write_bag(tmp_path / "back.bag", [ev[20:], ev[:20]])
+    with pytest.raises(ValueError, match="not sorted"):
+        load_events(backwards)
+    np.testing.assert_array_equal(load_events(backwards, sort=True).events, ev)
+    small = write_bag(tmp_path / "small.bag", [ev], width=100, height=100)
+    with pytest.raises(ValueError, match="outside the sensor 100x100"):
+        load_events(small)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated or corrupt"):
+        load_events(cut)
+
+
+# --------------------------------------------------------------------------
+# DSEC-style HDF5
+
+
+def write_dsec(path, t_rel, ev, t_offset):
+    with h5py.File(path, "w") as f:
+        g = f.create_group("events")
+        g["t"] = t_rel.astype(np.uint32)
+        g["x"], g["y"], g["p"] = ev["x"], ev["y"], ev["p"].astype(np.uint8)
+        f["t_offset"] = np.int64(t_offset)
+        # reference ms_to_idx from its definition: first index with t >= k ms
+        n_ms = int(t_rel[-1] // 1000) + 1
+        f["ms_to_idx"] = np.array(
+            [next(i for i, v in enumerate(t_rel) if v >= k * 1000) for k in range(n_ms)],
+            dtype=np.uint64,
+        )
+    return path
+
+
+def test_dsec_offsets_and_ms_to_idx_pushdown(tmp_path):
+    ev = random_events(400, sensor=(640, 480), t0=0)
+    ev["t"] = np.sort(np.random.default_rng(1).integers(0, 50_000, 400))
+    offset = 1_600_000_000_000_000
+    path = write_dsec(tmp_path / "events.h5", ev["t"], ev, offset)
+    out = load_events(path, sensor_size=(640, 480))
+    assert out.metadata["format"] == "dsec-hdf5" and out.metadata["t_offset_us"] == offset
+    np.testing.assert_array_equal(out.events["t"], ev["t"] + offset)
+    np.testing.assert_array_equal(out.events["x"], ev["x"])
+    rel = load_events(path, sensor_size=(640, 480), apply_t_offset=False).events
+    np.testing.assert_array_equal(rel["t"], ev["t"])
+    t0, t1 = offset + 12_345, offset + 30_001
+    part = load_events(path, sensor_size=(640, 480), t_range_us=(t0, t1))
+    keep = (ev["t"] + offset >= t0) & (ev["t"] + offset < t1)
+    np.testing.assert_array_equal(part.events["t"], ev["t"][keep] + offset)
+    lo, hi = part.metadata["read_slice"]
+    assert hi - lo < len(ev)  # only a slice was read
+    with pytest.raises(ValueError, match="do not record the sensor size"):
+        load_events(path)
+
+
+def test_dsec_corrupt_index_and_missing_field(tmp_path):
+    ev = random_events(100, sensor=(640, 480), t0=0)
+    ev["t"] = np.arange(100) * 100
+    path = write_dsec(tmp_path / "a.h5", ev["t"], ev, 0)
+    with h5py.File(path, "a") as f:
+        f["ms_to_idx"][3] = 5
+    with pytest.raises(ValueError, match=r"ms_to_idx\[3\] = 5 is inconsistent"):
+        load_events(path, sensor_size=(640, 480), t_range_us=(3000, 6000))
+    with h5py.File(path, "a") as f:
+        del f["events/y"]
+    with pytest.raises(ValueError, match="missing dataset /events/y"):
+        load_events(path, sensor_size=(640, 480))
+
+
+# --------------------------------------------------------------------------
+# text
+
+
+def test_text_seconds_to_microseconds_exactly(tmp_path):
+    path = tmp_path / "events.txt"
+    path.write_text(
+        "# t x y p\n"
+        "1587452593.000001 1 2 1\n"
+        "1587452593.000002 3 4 0\n"
+        "\n"
+        "1587452593.1 5 6 1\n"
+        "1587452594 7 8 0\n"
+        "1587452594.0000015 0 0 1\n"
+    )
+    out = load_events(path, sensor_size=(10, 10))
+    # float parsing would give ...593000000.95 etc.; the decimal reading is exact
+    assert out.events["t"].tolist() == [
+        1587452593000001,
+        1587452593000002,
+        1587452593100000,
+        1587452594000000,
+        1587452594000002,  # 1.5 µs rounds half up
+    ]
+    assert out.events["x"].tolist() == [1, 3, 5, 7, 0]
+    assert out.events["p"].tolist() == [1, 0, 1, 0, 1]
+
+
+def test_text_header_polarity_and_chunks(tmp_path):
+    rng = np.random.default_rng(3)
+    n = 257
+    t_us = np.sort(rng.integers(0, 5 * 10**6, n))
+    lines = ["240 180"] + [
+        f"{ti // 10**6}.{ti % 10**6:06d} {xi} {yi} {pi}"
+        for ti, xi, yi, pi in zip(
+            t_us, rng.integers(0, 240, n), rng.integers(0, 180, n), rng.choice([-1, 1], n)
+        )
+    ]
+    path = tmp_path / "e.txt"
+    path.write_text("\n".join(lines) + "\n")
+    out = load_events(path, chunk_lines=50)
+    assert out.sensor_size == (240, 180)
+    np.testing.assert_array_equal(out.events["t"], t_us)
+    expected_p = [1 if line.split()[3] == "1" else 0 for line in lines[1:]]
+    assert out.events["p"].tolist() == expected_p
+
+
+@pytest.mark.parametrize(
+    "body, match",
+    [
+        ("0.1 1 2\n", "expected 4 columns"),
+        ("1e-3 1 2 1\n", "not a plain non-negative decimal"),
+        ("-0.5 1 2 1\n", "not a plain non-negative decimal"),
+        ("0.1 1.5 2 1\n", "not an integer"),
+        ("0.2 1 2 1\n0.1 1 2 1\n", "not sorted"),
+        ("0.1 20 2 1\n", "outside the sensor"),
+        ("0.1 1 2 3\n", "p must be"),
+    ],
+    ids=["three-columns", "scientific", "negative", "float-x", "unsorted", "outside", "polarity"],
+)
+def test_text_errors(tmp_path, body, match):
+    path = tmp_path / "e.txt"
+    path.write_text(body)
+    with pytest.raises(ValueError, match=match):
+        load_events(path, sensor_size=(10, 10))
+
+
+def test_text_binary_garbage(tmp_path):
+    path = tmp_path / "e.txt"
+    path.write_bytes(b"0.1 1 2 1\n\xff\xfe\x00")
+    with pytest.raises(ValueError, match="not a text event file"):
+        load_events(path, sensor_size=(10, 10))
+
+
+# --------------------------------------------------------------------------
+# numpy
+
+
+def test_npy_and_npz(tmp_path):
+    ev = random_events(60)
+    other = np.zeros(60, dtype=[("x", "i4"), ("y", "i4"), ("t", "f8"), ("p", "i2")])
+    for name in ("x", "y", "t", "p"):
+        other[name] = ev[name]
+    np.save(tmp_path / "a.npy", other)
+    np.testing.assert_array_equal(load_events(tmp_path / "a.npy", sensor_size=SENSOR).events, ev)
+    np.savez(tmp_path / "b.npz", t=ev["t"], x=ev["x"], y=ev["y"], p=ev["p"], sensor_size=SENSOR)
+    out = load_events(tmp_path / "b.npz")
+    assert out.sensor_size == SENSOR
+    np.testing.assert_array_equal(out.events, ev)
+    np.savez(tmp_path / "c.npz", events=ev)
+    np.testing.assert_array_equal(load_events(tmp_path / "c.npz", sensor_size=SENSOR).events, ev)
+
+
+def test_numpy_errors(tmp_path):
+    ev = random_events(60)
+    np.save(tmp_path / "plain.npy", np.arange(10))
+    with pytest.raises(TypeError, match="structured array"):
+        load_events(tmp_path / "plain.npy", sensor_size=SENSOR)
+    np.savez(tmp_path / "nop.npz", t=ev["t"], x=ev["x"], y=ev["y"])
+    with pytest.raises(ValueError, match=r"missing \['p'\]"):
+        load_events(tmp_path / "nop.npz", sensor_size=SENSOR)
+    np.save(tmp_path / "full.npy", ev)
+    data = (tmp_path / "full.npy").read_bytes()
+    (tmp_path / "cut.npy").write_bytes(data[: len(data) - 100])
+    with pytest.raises(ValueError, match="truncated or corrupt"):
+        load_events(tmp_path / "cut.npy", sensor_size=SENSOR)
+    rev = ev[::-1].copy()
+    np.save(tmp_path / "rev.npy", rev)
+    with pytest.raises(ValueError, match="not sorted"):
+        load_events(tmp_path / "rev.npy", sensor_size=SENSOR)
+    np.testing.assert_array_equal(
+        load_events(tmp_path / "rev.npy", sensor_size=SENSOR, sort=True).events["t"], ev["t"]
+    )

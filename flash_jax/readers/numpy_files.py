@@ -1,0 +1,88 @@
+"""numpy event files: ``.npy`` structured arrays and ``.npz`` archives.
+
+* ``.npy``: a 1-D structured array with fields ``t, x, y, p`` (any numeric
+  dtypes; ``t`` in microseconds; extra fields are ignored).
+* ``.npz``: either one structured array under the key ``events``, or four
+  1-D arrays ``t, x, y, p``; an optional ``sensor_size`` array
+  ``[width, height]`` declares the sensor.
+
+Files are loaded with ``allow_pickle=False``: object arrays are rejected.
+"""
+
+from __future__ import annotations
+
+import zipfile
+
+import numpy as np
+
+from ._common import EventFile, check_path, finish, resolve_sensor_size
+
+__all__ = ["read_numpy"]
+
+_FIELDS = ("t", "x", "y", "p")
+
+
+def _fields_of(arr, path, what):
+    names = getattr(arr.dtype, "names", None)
+    if names is None:
+        raise TypeError(
+            f"{path}: {what} must be a structured array with fields {_FIELDS}, "
+            f"got dtype {arr.dtype}"
+        )
+    missing = [f for f in _FIELDS if f not in names]
+    if missing:
+        raise ValueError(f"{path}: {what} lacks field(s) {missing}; it has {list(names)}")
+    if arr.ndim != 1:
+        raise ValueError(f"{path}: {what} must be 1-D, has shape {arr.shape}")
+    return [arr[f] for f in _FIELDS]
+
+
+def read_numpy(path, *, sensor_size=None, sort=False, t_range_us=None) -> EventFile:
+    """Read a ``.npy`` or ``.npz`` event file (layouts in the module docstring).
+
+    Args:
+      path: the file.
+      sensor_size: ``(width, height)``; required unless an ``.npz`` stores one.
+      sort: sort unsorted timestamps instead of raising.
+      t_range_us: optional ``(t0, t1)`` µs, keeps ``t0 <= t < t1``.
+
+    Returns:
+      An :class:`EventFile`.
+
+    Raises:
+      FileNotFoundError, ValueError (truncated/corrupt, missing fields,
+      unsorted, outside the sensor), TypeError (not a structured array).
+    """
+    path = check_path(path)
+    declared = None
+    try:
+        loaded = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+        raise ValueError(
+            f"{path}: not a readable .npy/.npz file, truncated or corrupt ({err})"
+        ) from None
+    if isinstance(loaded, np.lib.npyio.NpzFile):
+        with loaded:
+            keys = list(loaded.files)
+            try:
+                if "sensor_size" in keys:
+                    declared = tuple(int(v) for v in loaded["sensor_size"])
+                if "events" in keys:
+                    arrays = _fields_of(loaded["events"], path, "'events'")
+                else:
+                    missing = [f for f in _FIELDS if f not in keys]
+                    if missing:
+                        raise ValueError(
+                            f"{path}: .npz needs 'events' or arrays {_FIELDS}; missing {missing}, "
+                            f"has {keys}"
+                        )
+                    arrays = [loaded[f] for f in _FIELDS]
+            except (zipfile.BadZipFile, OSError, EOFError) as err:
+                raise ValueError(f"{path}: .npz is truncated or corrupt ({err})") from None
+        fmt = "npz"
+    else:
+        arrays = _fields_of(loaded, path, "the array")
+        fmt = "npy"
+    size = resolve_sensor_size(sensor_size, declared, fmt=fmt, path=path)
+    events = finish(*arrays, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+    return EventFile(events, size, {"format": fmt, "path": str(path)})
