@@ -1,0 +1,51 @@
+"""Real datasets: traverse names -> files on disk -> :class:`flash_jax.Traverse`.
+
+``load_traverse("brisbane", "sunset1", root=...)`` or
+``load_traverse("qcr", "bags_2022-03-28-11-51-26", root=...)``: events from
+the dataset's files (:mod:`flash_jax.readers`) plus ground-truth positions
+(Brisbane: GPS lat/lon from NMEA, :mod:`.brisbane`; QCR: route percent from
+annotated place times, :mod:`.qcr`). Facts about the datasets:
+``docs/method.md`` section 7.
+"""
+
+from __future__ import annotations
+
+from ..traverse import Traverse
+from .brisbane import load_brisbane
+from .nmea import GpsTrack, parse_nmea, read_nmea
+from .qcr import load_qcr, read_annotations
+
+__all__ = [
+    "DATASETS",
+    "GpsTrack",
+    "load_brisbane",
+    "load_qcr",
+    "load_traverse",
+    "parse_nmea",
+    "read_annotations",
+    "read_nmea",
+]
+
+DATASETS = ("brisbane", "qcr")
+
+
+def load_traverse(dataset: str, traverse: str, *, root, **options) -> Traverse:
+    """Load one traverse of a real dataset.
+
+    Args:
+      dataset: ``"brisbane"`` or ``"qcr"``.
+      traverse: a traverse name of that dataset.
+      root: the folder holding its files.
+      **options: keyword options of :func:`load_brisbane` / :func:`load_qcr`.
+
+    Returns:
+      A :class:`flash_jax.Traverse`.
+
+    Raises:
+      ValueError: unknown dataset (and as the dataset loader).
+    """
+    if dataset == "brisbane":
+        return load_brisbane(traverse, root=root, **options)
+    if dataset == "qcr":
+        return load_qcr(traverse, root=root, **options)
+    raise ValueError(f"unknown dataset {dataset!r}; one of {DATASETS}")
