@@ -7,6 +7,8 @@ import os
 import h5py
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from flash_jax.events import EVENT_DTYPE, make_events
 from flash_jax.readers import EventFile, load_events, save_events
@@ -508,3 +510,19 @@ def test_numpy_errors(tmp_path):
     np.testing.assert_array_equal(
         load_events(tmp_path / "rev.npy", sensor_size=SENSOR, sort=True).events["t"], ev["t"]
     )
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    whole=st.integers(0, 4_000_000_000),
+    frac=st.text(alphabet="0123456789", min_size=0, max_size=9),
+)
+def test_parse_decimal_us_matches_fraction_reference(whole, frac):
+    from fractions import Fraction
+
+    from flash_jax.readers.text import parse_decimal_us
+
+    text = f"{whole}.{frac}" if frac else str(whole)
+    exact = Fraction(text) * 1_000_000
+    expected = int(exact + Fraction(1, 2)) if exact >= 0 else None  # round half up
+    assert parse_decimal_us([text])[0] == expected
