@@ -1,0 +1,463 @@
+"""Metrics: Recall@N, Time-between-Correct-Matches (TCM), database subsampling, event statistics.
+
+Conventions (method.md section 5):
+
+* A **correctness array** is bool, ``correct[q]`` (top-1) or ``correct[q, j]``
+  (the ``j``-th ranked answer of query ``q``, best first), as returned by
+  :func:`flash_jax.ground_truth.match_is_correct`. Queries are in traverse
+  (time) order.
+* **Recall@N** divides by **all queries**, empty ones included
+  (``denominator="all"``, the paper's). The alternative, "queries with at
+  least one true match in the database" (``denominator="matchable"``, needs
+  :func:`flash_jax.ground_truth.has_true_match`), is offered and labelled
+  ``"recall@N (matchable)"`` wherever both appear.
+* **TCM**: with ``delta_n = 1`` when query ``n = 1..N`` is correct (top-1),
+  ``t_0 = 0`` and ``t_i`` the index of the ``i``-th correct query,
+  ``TCM_i = t_i - t_(i-1)`` in **windows** (times the window duration for
+  milliseconds). ``P(TCM = tau) = #{i : TCM_i = tau} / N`` with ``N`` = all
+  queries, so the distribution sums to ``(#correct) / N``, not 1; its CDF is
+  ``F(tau) = sum_{tau' <= tau} P(TCM = tau')``.
+* **Window durations** are microseconds and may be fractional (15.625 us).
+  They are turned into exact rationals by
+  :func:`flash_jax.windows.as_window_us` (floats by their shortest decimal,
+  ``15.625 -> 125/8``, ``0.1 -> 1/10``; strings may carry a unit,
+  ``"0.125ms"``), and windows are those of :func:`flash_jax.windows.window_grid`,
+  the same as the frames'. No window arithmetic here is done in floating point.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+
+import numpy as np
+
+from .events import validate_events
+from .ground_truth import match_is_correct
+from .windows import as_window_us, window_grid
+
+__all__ = [
+    "SUBSAMPLING_FACTORS",
+    "event_statistics",
+    "recall_at_n",
+    "recall_table",
+    "subsampling_study",
+    "tcm_cdf",
+    "tcm_cdf_at",
+    "tcm_distribution",
+    "tcm_horizon_windows",
+    "tcm_values",
+    "tcm_values_ms",
+]
+
+#: Database subsampling factors of the paper's study: 1, 2, 4, ..., 2048.
+SUBSAMPLING_FACTORS: tuple[int, ...] = tuple(2**k for k in range(12))
+
+_DENOMINATORS = ("all", "matchable")
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _check_correct(correct, *, name: str = "correct", ndim: tuple[int, ...] = (1, 2)):
+    arr = np.asarray(correct)
+    if arr.dtype != bool:
+        if not np.issubdtype(arr.dtype, np.integer) or (
+            arr.size and not np.isin(arr, [0, 1]).all()
+        ):
+            raise TypeError(f"{name} must be a bool (or 0/1) array, got dtype {arr.dtype}")
+        arr = arr.astype(bool)
+    if arr.ndim not in ndim:
+        shapes = " or ".join(("(n_query,)", "(n_query, k)")[d - 1] for d in ndim)
+        hint = " (pass correct[:, 0], the top-1 column)" if arr.ndim == 2 else ""
+        raise ValueError(f"{name} must have shape {shapes}, got {arr.shape}{hint}")
+    if arr.shape[0] == 0:
+        raise ValueError(f"{name} is empty: there are no queries to evaluate")
+    return arr
+
+
+# --------------------------------------------------------------------------- recall
+
+
+def recall_at_n(
+    correct,
+    n: int = 1,
+    *,
+    denominator: str = "all",
+    has_true_match=None,
+) -> float:
+    """Recall@N: the fraction of queries with a true match among their top ``n``.
+
+    Args:
+      correct: bool ``(n_query,)`` (top-1) or ``(n_query, k)`` ranked
+        correctness, best first.
+      n: how many top answers count (``1 <= n <= k``).
+      denominator: ``"all"`` -- every query, empty ones included (the
+        paper's); ``"matchable"`` -- only queries with at least one true match
+        in the database (needs ``has_true_match``).
+      has_true_match: bool ``(n_query,)``, from
+        :func:`flash_jax.ground_truth.has_true_match`; required for
+        ``"matchable"``.
+
+    Returns:
+      Recall in ``[0, 1]``.
+
+    Raises:
+      ValueError: empty input, ``n`` outside ``[1, k]``, unknown denominator,
+        ``has_true_match`` missing, of the wrong length, False for a query
+        marked correct, or without any True (denominator 0).
+    """
+    arr = _check_correct(correct)
+    if arr.ndim == 1:
+        arr = arr[:, None]
+    if isinstance(n, bool) or not isinstance(n, int | np.integer):
+        raise TypeError(f"n must be an int, got {n!r}")
+    if not 1 <= n <= arr.shape[1]:
+        raise ValueError(
+            f"n must be in [1, {arr.shape[1]}] for top-{arr.shape[1]} matches, got {n}"
+        )
+    if denominator not in _DENOMINATORS:
+        raise ValueError(f"denominator must be one of {_DENOMINATORS}, got {denominator!r}")
+    hit = arr[:, :n].any(axis=1)
+    if denominator == "all":
+        return float(np.count_nonzero(hit) / len(hit))
+    if has_true_match is None:
+        raise ValueError("denominator='matchable' needs has_true_match (bool, one per query)")
+    matchable = _check_correct(has_true_match, name="has_true_match", ndim=(1,))
+    if len(matchable) != len(hit):
+        raise ValueError(
+            f"has_true_match has {len(matchable)} entries but there are {len(hit)} queries"
+        )
+    if np.any(hit & ~matchable):
+        q = int(np.flatnonzero(hit & ~matchable)[0])
+        raise ValueError(
+            f"query {q} is marked correct but has_true_match[{q}] is False "
+            "(were they computed with the same tolerance and kind?)"
+        )
+    total = int(np.count_nonzero(matchable))
+    if total == 0:
+        raise ValueError("no query has a true match: the 'matchable' recall is undefined")
+    return float(np.count_nonzero(hit) / total)
+
+
+def recall_table(correct, ns: Sequence[int] = (1, 5), *, has_true_match=None) -> dict:
+    """Recall@N for several ``n``, labelled, in both denominators where possible.
+
+    Args:
+      correct: as :func:`recall_at_n`.
+      ns: the ``n`` values; each must be ``<= k``.
+      has_true_match: optional bool ``(n_query,)``; when given, the
+        ``"recall@N (matchable)"`` entries are added.
+
+    Returns:
+      dict with ``"recall@N"`` (all queries) for each ``n``, optionally
+      ``"recall@N (matchable)"``, plus ``"n_query"`` and, when given,
+      ``"n_matchable"``.
+    """
+    out: dict = {}
+    for n in ns:
+        out[f"recall@{n}"] = recall_at_n(correct, n)
+        if has_true_match is not None:
+            out[f"recall@{n} (matchable)"] = recall_at_n(
+                correct, n, denominator="matchable", has_true_match=has_true_match
+            )
+    out["n_query"] = int(np.asarray(correct).shape[0])
+    if has_true_match is not None:
+        out["n_matchable"] = int(np.count_nonzero(has_true_match))
+    return out
+
+
+# --------------------------------------------------------------------------- TCM
+
+
+def tcm_values(correct) -> np.ndarray:
+    """TCM values in windows from the per-query (top-1) correctness sequence.
+
+    Args:
+      correct: bool ``(N,)``, queries in traverse order.
+
+    Returns:
+      int64 ``(n_correct,)``: ``TCM_i = t_i - t_(i-1)`` with ``t_0 = 0`` and
+      ``t_i`` the 1-based index of the ``i``-th correct query. E.g.
+      ``0,1,1,0,0,1 -> 2,1,3``. Windows after the last correct query produce
+      no value (they only lower ``P`` through ``N``).
+
+    Raises:
+      ValueError: empty or not 1-D.
+    """
+    arr = _check_correct(correct, ndim=(1,))
+    t = np.flatnonzero(arr).astype(np.int64) + 1
+    return np.diff(t, prepend=np.int64(0))
+
+
+def tcm_values_ms(correct, window_us) -> np.ndarray:
+    """TCM values in milliseconds: :func:`tcm_values` times the window duration.
+
+    Args:
+      correct: bool ``(N,)``.
+      window_us: window duration in microseconds (may be fractional).
+
+    Returns:
+      float64 ``(n_correct,)`` milliseconds.
+    """
+    w = as_window_us(window_us)
+    return tcm_values(correct) * (w.numerator / (w.denominator * 1000.0))
+
+
+def tcm_distribution(correct) -> tuple[np.ndarray, np.ndarray]:
+    """The distribution ``P(TCM = tau)``, normalised by the number of queries.
+
+    Args:
+      correct: bool ``(N,)``.
+
+    Returns:
+      ``(taus, p)``: int64 ``(m,)`` the distinct TCM values in windows,
+      increasing, and float64 ``(m,)`` ``P(TCM = tau) = #{i: TCM_i = tau} / N``.
+      ``p.sum() == n_correct / N``. Both are empty when no query is correct.
+    """
+    arr = _check_correct(correct, ndim=(1,))
+    taus, counts = np.unique(tcm_values(arr), return_counts=True)
+    return taus.astype(np.int64), counts / len(arr)
+
+
+def tcm_cdf(correct, taus=None) -> tuple[np.ndarray, np.ndarray]:
+    """The CDF ``F(tau) = sum_{tau' <= tau} P(TCM = tau')``.
+
+    Args:
+      correct: bool ``(N,)``.
+      taus: where to evaluate, windows (any real values, ``(m,)``); default
+        the distinct TCM values (the CDF's steps).
+
+    Returns:
+      ``(taus, F)``: the evaluation points (as given, float64, or the int64
+      steps) and float64 ``F(tau)`` -- non-decreasing, 0 below the smallest
+      TCM, ``n_correct / N`` from the largest on.
+    """
+    arr = _check_correct(correct, ndim=(1,))
+    values = np.sort(tcm_values(arr))
+    if taus is None:
+        pts = np.unique(values)
+    else:
+        pts = np.asarray(taus, dtype=np.float64)
+        if pts.ndim != 1:
+            raise ValueError(f"taus must be 1-D, got shape {pts.shape}")
+        if np.isnan(pts).any():
+            raise ValueError("taus holds NaN")
+    cdf = np.searchsorted(values, pts, side="right") / len(arr)
+    return pts, cdf
+
+
+def tcm_horizon_windows(window_us, *, horizon_ms=1.0) -> int:
+    """The number of whole windows within a time horizon: ``floor(horizon / window)``.
+
+    This is exact, not a rounding choice: a TCM of ``tau`` windows lasts
+    ``tau * window``, which is ``<= horizon`` iff ``tau <= floor(horizon /
+    window)``. So ``F(tcm_horizon_windows(w))`` *is* the CDF of TCM in time
+    evaluated at the horizon. 0.125 ms -> 8 windows; 15.625 us -> 64;
+    0.75 ms -> 1 (one window of 0.75 ms is within 1 ms, two are not);
+    a window longer than the horizon -> 0 (the CDF there is 0).
+
+    Args:
+      window_us: window duration, microseconds (exact, see
+        :func:`flash_jax.windows.as_window_us`).
+      horizon_ms: the horizon in milliseconds (read exactly the same way, > 0).
+
+    Returns:
+      int ``tau >= 0``.
+    """
+    w = as_window_us(window_us)
+    try:
+        h = as_window_us(horizon_ms) * 1000
+    except (TypeError, ValueError) as err:
+        raise type(err)(f"horizon_ms: {err}") from None
+    return int(h // w)
+
+
+def tcm_cdf_at(correct, window_us, *, horizon_ms=1.0) -> float:
+    """The headline "TCM CDF at 1 ms": ``F(floor(horizon / window))``.
+
+    The fraction of queries (of all ``N``) that are correct and come at most
+    ``horizon_ms`` after the previous correct query (or the start of the
+    traverse).
+
+    Args:
+      correct: bool ``(N,)`` top-1 correctness in traverse order.
+      window_us: window duration in microseconds (may be fractional: 15.625).
+      horizon_ms: the horizon, milliseconds (default 1 ms, the paper's).
+
+    Returns:
+      ``F(tau)`` in ``[0, n_correct / N]`` with ``tau`` from
+      :func:`tcm_horizon_windows`.
+    """
+    tau = tcm_horizon_windows(window_us, horizon_ms=horizon_ms)
+    return float(tcm_cdf(correct, [tau])[1][0])
+
+
+# --------------------------------------------------------------------------- subsampling
+
+
+def subsampling_study(
+    match_fn: Callable[[np.ndarray], np.ndarray],
+    query_positions,
+    ref_positions,
+    *,
+    tolerance: float,
+    kind: str,
+    circular: bool = False,
+    factors: Iterable[int] = SUBSAMPLING_FACTORS,
+) -> list[dict]:
+    """Recall@1 when the database keeps only every ``factor``-th reference.
+
+    For each factor the database is ``refs[::factor]`` (indices
+    ``np.arange(0, n_ref, factor)``); the caller's method matches the queries
+    against that subset. The answers are mapped back to full-database indices
+    and judged with :func:`flash_jax.ground_truth.match_is_correct`
+    (denominator: all queries).
+
+    Args:
+      match_fn: ``match_fn(ref_indices) -> matched``: ``ref_indices`` is int64
+        ``(m,)``, increasing indices into the full database; it must return
+        the top-1 answer of every query as int ``(n_query,)`` indices **into
+        the subset** (``0 <= matched < m``). E.g. for Flash
+        ``lambda idx: flash_match(queries, refs[idx])``.
+      query_positions: ``(n_query,)`` / ``(n_query, d)``.
+      ref_positions: ``(n_ref,)`` / ``(n_ref, d)``, the full database.
+      tolerance: true-match tolerance (see ground_truth).
+      kind: position kind (see ground_truth).
+      circular: percent only, loop route.
+      factors: positive ints, default 1, 2, 4, ..., 2048.
+
+    Returns:
+      One dict per factor: ``factor``, ``n_ref`` (subset size), ``recall@1``,
+      ``relative_drop`` (vs the previous factor in the list,
+      ``(R_prev - R) / R_prev``; NaN for the first or when ``R_prev = 0``),
+      ``relative_drop_vs_full`` (vs the first factor, normally 1).
+
+    Raises:
+      ValueError: bad factors, or ``match_fn`` returns the wrong shape or
+        out-of-range indices.
+    """
+    ref_arr = np.asarray(ref_positions)
+    n_ref = len(ref_arr) if ref_arr.ndim else 0
+    n_query = len(np.asarray(query_positions))
+    fac = list(factors)
+    if not fac:
+        raise ValueError("factors is empty")
+    for f in fac:
+        if isinstance(f, bool) or not isinstance(f, int | np.integer) or f < 1:
+            raise ValueError(f"factors must be positive integers, got {fac}")
+    rows: list[dict] = []
+    for f in fac:
+        idx = np.arange(0, n_ref, int(f), dtype=np.int64)
+        local = np.asarray(match_fn(idx))
+        if local.shape != (n_query,):
+            raise ValueError(
+                f"match_fn returned shape {local.shape} at factor {f}; expected ({n_query},)"
+            )
+        if local.dtype == bool or not np.issubdtype(local.dtype, np.integer):
+            raise ValueError(f"match_fn must return integer indices, got dtype {local.dtype}")
+        if local.size and (local.min() < 0 or local.max() >= len(idx)):
+            raise ValueError(
+                f"match_fn returned indices outside [0, {len(idx)}) at factor {f}: they must "
+                "index the subset it was given, not the full database"
+            )
+        correct = match_is_correct(
+            query_positions,
+            ref_positions,
+            idx[local],
+            tolerance=tolerance,
+            kind=kind,
+            circular=circular,
+        )
+        rows.append({"factor": int(f), "n_ref": int(len(idx)), "recall@1": recall_at_n(correct)})
+    full = rows[0]["recall@1"]
+    for i, row in enumerate(rows):
+        prev = rows[i - 1]["recall@1"] if i else None
+        row["relative_drop"] = (prev - row["recall@1"]) / prev if prev else float("nan")
+        row["relative_drop_vs_full"] = (full - row["recall@1"]) / full if full else float("nan")
+    return rows
+
+
+# --------------------------------------------------------------------------- event statistics
+
+
+def event_statistics(
+    events,
+    window_sizes_us: Iterable,
+    *,
+    sensor_size: tuple[int, int],
+    frame_size: tuple[int, int] = (86, 65),
+    t_start=None,
+    t_end=None,
+) -> list[dict]:
+    """Mean events and active downsampled pixels per window (method.md section 6).
+
+    The windows are exactly those of the frame builders
+    (:func:`flash_jax.windows.window_grid`): half-open,
+    ``[t_start + i*w, t_start + (i+1)*w)``, ``i = 0 .. n_windows - 1`` with
+    ``n_windows = floor((t_end - t_start) / w)``; the incomplete last window is
+    dropped, empty windows count (as zeros), events outside the complete
+    windows are ignored. Window arithmetic is exact (``w`` a rational number of
+    microseconds). Polarity is ignored. An event at ``(x, y)`` lands in
+    downsampled pixel ``(x * W' // W, y * H' // H)`` (``frame_size = (W', H')``).
+
+    Args:
+      events: an event stream (:data:`flash_jax.EVENT_DTYPE`, sorted).
+      window_sizes_us: window durations, microseconds (int, float, Fraction
+        or string, see :func:`flash_jax.windows.as_window_us`; 15.625 is exact).
+      sensor_size: ``(width, height)`` of the sensor, e.g. ``(346, 260)``.
+      frame_size: ``(width, height)`` of the frames, default ``(86, 65)``.
+      t_start: start of window 0, integer us; default the first event's
+        timestamp.
+      t_end: end of the recording, us (exclusive); default the last event's
+        timestamp + 1, so a stream covering ``[t_start, t_start + 1000)``
+        holds one complete 1 ms window.
+
+    Returns:
+      One dict per window size, in the given order: ``window_us`` (float),
+      ``window_ms``, ``n_windows``, ``n_events`` (in complete windows),
+      ``mean_events``, ``mean_active_pixels``, ``active_fraction``
+      (``mean_active_pixels / (W' * H')``). Means are NaN when not one window
+      is complete.
+
+    Raises:
+      ValueError: no events and no explicit ``t_start``/``t_end``,
+        ``t_end < t_start``, bad sizes.
+      TypeError: not an event stream.
+    """
+    ev = validate_events(events, sensor_size=sensor_size)
+    width, height = (int(v) for v in sensor_size)
+    try:
+        fw, fh = (int(v) for v in frame_size)
+    except (TypeError, ValueError):
+        raise TypeError(f"frame_size must be (width, height), got {frame_size!r}") from None
+    if fw < 1 or fh < 1:
+        raise ValueError(f"frame_size must be positive, got {frame_size!r}")
+    sizes = [as_window_us(w) for w in window_sizes_us]
+    if not sizes:
+        raise ValueError("window_sizes_us is empty")
+    t = ev["t"]
+    n_pix = fw * fh
+    pix = (ev["y"].astype(np.int64) * fh // height) * fw + ev["x"].astype(np.int64) * fw // width
+    rows = []
+    for w in sizes:
+        grid = window_grid(t, w, t_start=t_start, t_end=t_end)
+        n_windows = grid.n_windows
+        idx = grid.index_of(t)
+        keep = (idx >= 0) & (idx < n_windows)
+        n_events = int(np.count_nonzero(keep))
+        keys = np.sort(idx[keep] * n_pix + pix[keep])  # nearly sorted already: fast
+        n_active = int(np.count_nonzero(np.diff(keys))) + 1 if keys.size else 0
+        mean_ev = n_events / n_windows if n_windows else float("nan")
+        mean_act = n_active / n_windows if n_windows else float("nan")
+        rows.append(
+            {
+                "window_us": float(w),
+                "window_ms": float(w / 1000),
+                "n_windows": n_windows,
+                "n_events": n_events,
+                "mean_events": mean_ev,
+                "mean_active_pixels": mean_act,
+                "active_fraction": mean_act / n_pix,
+            }
+        )
+    return rows

@@ -1,0 +1,377 @@
+"""Plots of the evaluation: Recall@1 vs window size, TCM CDF, subsampling, event statistics.
+
+Headless: figures are built as :class:`matplotlib.figure.Figure` objects with
+the Agg canvas, never through ``pyplot`` (no global figure state, no GUI,
+nothing to ``show``). Every function returns its Figure and, given ``path``,
+saves a PNG atomically (written to a temporary file in the same folder, then
+``os.replace``-d over ``path``), so a crash never leaves a half-written image.
+
+Inputs are plain Python data:
+
+* a **tidy table**: a list of dicts, one per (method, window) run, with keys
+  ``method``, ``window_ms``, ``recall@1``, ``recall@5``, ``tcm_cdf@1ms``,
+  ``n_ref``, ``n_query``, ``seconds`` (only the keys a plot needs must exist);
+* the rows of :func:`flash_jax.metrics.subsampling_study` and
+  :func:`flash_jax.metrics.event_statistics`, optionally tagged with a
+  ``method`` / ``dataset`` key.
+
+Recalls and CDFs (fractions in ``[0, 1]``) are drawn in percent.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+from .metrics import tcm_cdf, tcm_horizon_windows
+from .windows import as_window_us
+
+__all__ = [
+    "event_statistics_markdown",
+    "plot_event_statistics",
+    "plot_recall_vs_subsampling",
+    "plot_recall_vs_window",
+    "plot_tcm_cdf",
+    "save_figure",
+]
+
+_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*", "<", ">")
+
+
+def _new_figure(figsize=(6.4, 4.2)) -> Figure:
+    fig = Figure(figsize=figsize, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_figure(fig: Figure, path, *, dpi: int = 150) -> Path:
+    """Save ``fig`` as a PNG at ``path`` atomically (temp file + ``os.replace``).
+
+    Args:
+      fig: the figure.
+      path: destination file (its folder must exist).
+      dpi: resolution.
+
+    Returns:
+      The destination as a :class:`~pathlib.Path`.
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise ValueError(f"cannot save {path}: folder {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=dpi)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _finish(fig: Figure, path, dpi: int) -> Figure:
+    if path is not None:
+        save_figure(fig, path, dpi=dpi)
+    return fig
+
+
+def _check_rows(rows, needed: Sequence[str], what: str) -> list[dict]:
+    if isinstance(rows, Mapping) or not isinstance(rows, Sequence | np.ndarray):
+        raise TypeError(f"{what} must be a list of dicts (rows), got {type(rows).__name__}")
+    rows = list(rows)
+    if not rows:
+        raise ValueError(f"{what} is empty: nothing to plot")
+    for i, row in enumerate(rows):
+        if not isinstance(row, Mapping):
+            raise TypeError(f"{what}[{i}] must be a dict, got {type(row).__name__}")
+        missing = [k for k in needed if k not in row]
+        if missing:
+            raise ValueError(f"{what}[{i}] lacks the key(s) {missing}; it has {sorted(row)}")
+    return rows
+
+
+def _groups(rows: list[dict], key: str) -> dict[str, list[dict]]:
+    out: dict[str, list[dict]] = {}
+    for row in rows:
+        out.setdefault(str(row.get(key, "")), []).append(row)
+    return out
+
+
+def _ms_label(v: float, _pos=None) -> str:
+    return f"{v:g}"
+
+
+def _style_axes(ax, *, legend: bool) -> None:
+    ax.grid(True, which="major", alpha=0.4)
+    ax.grid(True, which="minor", alpha=0.15)
+    if legend:
+        ax.legend(frameon=False, fontsize="small")
+
+
+def plot_recall_vs_window(
+    rows,
+    *,
+    metric: str = "recall@1",
+    path=None,
+    title: str | None = None,
+    dpi: int = 150,
+) -> Figure:
+    """Recall vs window size, one line per method, log x axis (the paper's figure).
+
+    Args:
+      rows: tidy table (list of dicts with ``method``, ``window_ms`` and
+        ``metric``).
+      metric: which column to draw (``"recall@1"``, ``"recall@5"``,
+        ``"tcm_cdf@1ms"``, ...); fractions, drawn in percent.
+      path: optional PNG destination.
+      title: optional title.
+      dpi: PNG resolution.
+
+    Returns:
+      The Figure.
+    """
+    rows = _check_rows(rows, ("method", "window_ms", metric), "rows")
+    fig = _new_figure()
+    ax = fig.add_subplot()
+    for i, (method, group) in enumerate(_groups(rows, "method").items()):
+        group = sorted(group, key=lambda r: float(r["window_ms"]))
+        x = np.array([float(r["window_ms"]) for r in group])
+        y = 100.0 * np.array([float(r[metric]) for r in group])
+        ax.plot(x, y, marker=_MARKERS[i % len(_MARKERS)], ms=4, lw=1.4, label=method)
+    ax.set_xscale("log")
+    ax.xaxis.set_major_formatter(FuncFormatter(_ms_label))
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.set_xlabel("window size (ms, log scale)")
+    ax.set_ylabel(f"{metric.replace('recall', 'Recall')} (%)")
+    ax.set_ylim(bottom=0)
+    if title:
+        ax.set_title(title)
+    _style_axes(ax, legend=True)
+    return _finish(fig, path, dpi)
+
+
+def plot_tcm_cdf(
+    correct_by_method: Mapping[str, np.ndarray],
+    *,
+    window_us,
+    horizon_ms: float = 1.0,
+    max_ms: float | None = None,
+    path=None,
+    title: str | None = None,
+    dpi: int = 150,
+) -> Figure:
+    """The CDF of the time between correct matches, one step curve per method.
+
+    ``F(tau)`` is normalised by all queries (method.md section 5), so each
+    curve ends at that method's Recall@1. A dashed vertical line marks the
+    horizon (the headline "CDF at 1 ms").
+
+    Args:
+      correct_by_method: method name -> bool ``(N,)`` top-1 correctness in
+        traverse order.
+      window_us: the window duration of these queries, microseconds.
+      horizon_ms: where to draw the horizon line, milliseconds.
+      max_ms: right end of the x axis, milliseconds; default
+        ``max(10 * horizon, largest TCM)`` capped at what the data reach.
+      path: optional PNG destination.
+      title: optional title.
+      dpi: PNG resolution.
+
+    Returns:
+      The Figure.
+    """
+    if not isinstance(correct_by_method, Mapping) or not correct_by_method:
+        raise ValueError("correct_by_method must be a non-empty dict: method -> correctness")
+    window_ms = float(as_window_us(window_us)) / 1000.0
+    tau_h = tcm_horizon_windows(window_us, horizon_ms=horizon_ms)
+    fig = _new_figure()
+    ax = fig.add_subplot()
+    curves = []
+    for method, correct in correct_by_method.items():
+        steps, cdf = tcm_cdf(correct)
+        at_h = float(tcm_cdf(correct, [tau_h])[1][0])
+        curves.append((method, steps * window_ms, cdf, at_h, len(np.asarray(correct))))
+    reach = max((float(c[1][-1]) for c in curves if c[1].size), default=0.0)
+    right = max_ms if max_ms is not None else max(10.0 * horizon_ms, min(reach, 100 * horizon_ms))
+    for method, x_ms, cdf, at_h, n in curves:
+        # Start at (0, 0) and hold the last level to the right edge of the axes.
+        x = np.concatenate([[0.0], x_ms, [max(right, float(x_ms[-1]) if x_ms.size else 0.0)]])
+        y = 100.0 * np.concatenate([[0.0], cdf, [cdf[-1] if cdf.size else 0.0]])
+        label = f"{method} (F({horizon_ms:g} ms) = {100 * at_h:.2f} %, N = {n})"
+        ax.step(x, y, where="post", lw=1.4, label=label)
+    ax.axvline(horizon_ms, color="0.3", ls="--", lw=1)
+    ax.annotate(
+        f"{horizon_ms:g} ms",
+        (horizon_ms, 1.0),
+        xycoords=("data", "axes fraction"),
+        xytext=(3, -12),
+        textcoords="offset points",
+        fontsize="small",
+        color="0.3",
+    )
+    ax.set_xlim(0, right)
+    ax.set_ylim(bottom=0)
+    ax.set_xlabel(f"time between correct matches (ms; window {window_ms:g} ms)")
+    ax.set_ylabel("CDF, fraction of all queries (%)")
+    if title:
+        ax.set_title(title)
+    _style_axes(ax, legend=True)
+    return _finish(fig, path, dpi)
+
+
+def plot_recall_vs_subsampling(
+    rows,
+    *,
+    path=None,
+    title: str | None = None,
+    dpi: int = 150,
+) -> Figure:
+    """Recall@1 vs database subsampling factor (log2 x axis), one line per method.
+
+    Args:
+      rows: rows of :func:`flash_jax.metrics.subsampling_study` (``factor``,
+        ``recall@1``), optionally with a ``method`` key to draw several
+        methods; or a dict method -> such rows.
+      path: optional PNG destination.
+      title: optional title.
+      dpi: PNG resolution.
+
+    Returns:
+      The Figure.
+    """
+    if isinstance(rows, Mapping):
+        rows = [dict(r, method=m) for m, rs in rows.items() for r in rs]
+    rows = _check_rows(rows, ("factor", "recall@1"), "rows")
+    fig = _new_figure()
+    ax = fig.add_subplot()
+    groups = _groups(rows, "method")
+    for i, (method, group) in enumerate(groups.items()):
+        group = sorted(group, key=lambda r: int(r["factor"]))
+        x = np.array([int(r["factor"]) for r in group])
+        y = 100.0 * np.array([float(r["recall@1"]) for r in group])
+        ax.plot(x, y, marker=_MARKERS[i % len(_MARKERS)], ms=4, lw=1.4, label=method or None)
+    ax.set_xscale("log", base=2)
+    ax.xaxis.set_major_locator(LogLocator(base=2))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _p: f"{v:g}"))
+    ax.set_xlabel("database subsampling factor (every k-th reference, log scale)")
+    ax.set_ylabel("Recall@1 (%)")
+    ax.set_ylim(bottom=0)
+    if title:
+        ax.set_title(title)
+    _style_axes(ax, legend=any(groups))
+    return _finish(fig, path, dpi)
+
+
+def plot_event_statistics(
+    rows,
+    *,
+    path=None,
+    title: str | None = None,
+    dpi: int = 150,
+) -> Figure:
+    """Mean events and active pixels per window vs window size, plus the table.
+
+    Left: log-log curves (solid = events, dashed = active downsampled pixels)
+    per ``dataset``; right: the numbers as a table (the paper's layout).
+
+    Args:
+      rows: rows of :func:`flash_jax.metrics.event_statistics` (``window_ms``,
+        ``mean_events``, ``mean_active_pixels``), optionally with a
+        ``dataset`` key.
+      path: optional PNG destination.
+      title: optional title.
+      dpi: PNG resolution.
+
+    Returns:
+      The Figure.
+    """
+    rows = _check_rows(rows, ("window_ms", "mean_events", "mean_active_pixels"), "rows")
+    fig = _new_figure(figsize=(11.0, 4.2))
+    ax, tab = fig.subplots(1, 2, width_ratios=[1.1, 1.0])
+    groups = _groups(rows, "dataset")
+    for i, (dataset, group) in enumerate(groups.items()):
+        group = sorted(group, key=lambda r: float(r["window_ms"]))
+        x = np.array([float(r["window_ms"]) for r in group])
+        ev = np.array([float(r["mean_events"]) for r in group])
+        act = np.array([float(r["mean_active_pixels"]) for r in group])
+        color = f"C{i % 10}"
+        name = f"{dataset}: " if dataset else ""
+        ax.plot(x, ev, marker="o", ms=4, color=color, label=f"{name}events")
+        ax.plot(x, act, marker="s", ms=4, ls="--", color=color, label=f"{name}active pixels")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.xaxis.set_major_formatter(FuncFormatter(_ms_label))
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.set_xlabel("window size (ms, log scale)")
+    ax.set_ylabel("mean per window (log scale)")
+    _style_axes(ax, legend=True)
+
+    tab.axis("off")
+    header = ["window (ms)"]
+    for dataset in groups:
+        name = f"{dataset} " if dataset else ""
+        header += [f"{name}events", f"{name}active"]
+    windows = sorted({float(r["window_ms"]) for r in rows})
+    cells = []
+    for w in windows:
+        line = [f"{w:g}"]
+        for group in groups.values():
+            match = [r for r in group if float(r["window_ms"]) == w]
+            if match:
+                line += [
+                    f"{float(match[0]['mean_events']):.2f}",
+                    f"{float(match[0]['mean_active_pixels']):.2f}",
+                ]
+            else:
+                line += ["", ""]
+        cells.append(line)
+    table = tab.table(cellText=cells, colLabels=header, loc="center", cellLoc="right")
+    table.auto_set_font_size(False)
+    table.set_fontsize(8)
+    table.scale(1.0, 1.25)
+    if title:
+        fig.suptitle(title)
+    return _finish(fig, path, dpi)
+
+
+def event_statistics_markdown(rows) -> str:
+    """The event-statistics rows as a Markdown table (window, events, active, active %).
+
+    Args:
+      rows: rows of :func:`flash_jax.metrics.event_statistics`, optionally
+        with a ``dataset`` key (one column group per dataset).
+
+    Returns:
+      The table as a string, one line per window size.
+    """
+    rows = _check_rows(rows, ("window_ms", "mean_events", "mean_active_pixels"), "rows")
+    groups = _groups(rows, "dataset")
+    header = ["window ms"]
+    for dataset in groups:
+        name = f"{dataset} " if dataset else ""
+        header += [f"{name}events", f"{name}active", f"{name}active %"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for w in sorted({float(r["window_ms"]) for r in rows}):
+        line = [f"{w:g}"]
+        for group in groups.values():
+            match = [r for r in group if float(r["window_ms"]) == w]
+            if match:
+                r = match[0]
+                frac = r.get("active_fraction")
+                line += [
+                    f"{float(r['mean_events']):.2f}",
+                    f"{float(r['mean_active_pixels']):.2f}",
+                    "" if frac is None else f"{100 * float(frac):.2f}",
+                ]
+            else:
+                line += ["", "", ""]
+        lines.append("| " + " | ".join(line) + " |")
+    return "\n".join(lines) + "\n"
