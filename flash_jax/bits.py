@@ -67,7 +67,9 @@ def unpack_frames(packed, frame_size) -> np.ndarray:
         raise ValueError(
             f"packed frames have {arr.shape[1]} words, but {width}x{height} frames need {words}"
         )
-    bits = np.unpackbits(arr.astype("<u4").view(np.uint8), axis=1, bitorder="little")
+    # C order: a byte view needs a contiguous last axis (Fortran-ordered input would fail).
+    little = np.ascontiguousarray(arr, dtype="<u4")
+    bits = np.unpackbits(little.view(np.uint8), axis=1, bitorder="little")
     if bits[:, width * height :].any():
         raise ValueError("packed frames have padding bits set (corrupt data?)")
     return bits[:, : width * height].astype(bool).reshape(-1, height, width)

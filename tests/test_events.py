@@ -1,0 +1,358 @@
+"""Tests for flash_jax.events: the validated event container and time slicing."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+from hypothesis import Phase, given, settings
+from hypothesis import strategies as st
+
+from flash_jax.events import DAVIS346, EVENT_DTYPE, events_between, make_events, validate_events
+
+# No "explain" phase: it imports libcst, whose DeprecationWarning trips filterwarnings=error.
+PHASES = [Phase.explicit, Phase.reuse, Phase.generate, Phase.shrink]
+
+
+def test_container_dtype_is_the_documented_one():
+    assert EVENT_DTYPE.names == ("t", "x", "y", "p")
+    assert EVENT_DTYPE["t"] == np.dtype(np.int64)
+    assert EVENT_DTYPE["x"] == np.dtype(np.uint16)
+    assert EVENT_DTYPE["y"] == np.dtype(np.uint16)
+    assert EVENT_DTYPE["p"] == np.dtype(np.int8)
+    assert DAVIS346 == (346, 260)
+
+
+def test_make_events_keeps_values():
+    t = [0, 5, 5, 9]
+    x = [0, 345, 10, 3]
+    y = [259, 0, 7, 3]
+    p = [1, 0, 0, 1]
+    ev = make_events(t, x, y, p)
+    assert ev.dtype == EVENT_DTYPE and ev.shape == (4,)
+    assert ev["t"].tolist() == t
+    assert ev["x"].tolist() == x
+    assert ev["y"].tolist() == y
+    assert ev["p"].tolist() == p
+
+
+def test_make_events_empty():
+    ev = make_events([], [], [], [])
+    assert ev.dtype == EVENT_DTYPE and ev.shape == (0,)
+    ev = make_events(np.array([], np.int64), np.array([], np.uint16), np.array([], np.uint16), [])
+    assert ev.shape == (0,)
+
+
+@pytest.mark.parametrize(
+    "lengths",
+    [(3, 2, 3, 3), (3, 3, 4, 3), (3, 3, 3, 1), (0, 1, 1, 1)],
+    ids=["x-short", "y-long", "p-short", "t-empty"],
+)
+def test_unequal_lengths_rejected(lengths):
+    nt, nx, ny, np_ = lengths
+    with pytest.raises(ValueError, match="equal lengths"):
+        make_events(np.arange(nt), np.zeros(nx, int), np.zeros(ny, int), np.ones(np_, int))
+
+
+@pytest.mark.parametrize(
+    "field,value,sensor",
+    [
+        ("x", 346, DAVIS346),
+        ("y", 260, DAVIS346),
+        ("x", -1, DAVIS346),
+        ("y", -5, DAVIS346),
+        ("x", 70000, DAVIS346),
+        ("x", 4, (4, 3)),
+        ("y", 3, (4, 3)),
+    ],
+    ids=[
+        "x-eq-width",
+        "y-eq-height",
+        "x-negative",
+        "y-negative",
+        "x-beyond-uint16",
+        "x-small",
+        "y-small",
+    ],
+)
+def test_coordinates_outside_sensor_rejected(field, value, sensor):
+    coords = {"x": [0, 1, 2], "y": [0, 1, 2]}
+    coords[field][1] = value
+    with pytest.raises(ValueError, match=rf"{field}\[1\] = {value}"):
+        make_events([0, 1, 2], coords["x"], coords["y"], [0, 1, 0], sensor_size=sensor)
+
+
+def test_coordinates_on_the_last_pixel_accepted():
+    ev = make_events([0, 1], [345, 0], [259, 0], [1, 1])
+    assert ev["x"].tolist() == [345, 0] and ev["y"].tolist() == [259, 0]
+    ev = make_events([0], [3], [2], [0], sensor_size=(4, 3))
+    assert ev["x"][0] == 3 and ev["y"][0] == 2
+
+
+@pytest.mark.parametrize(
+    "t,first_bad",
+    [([0, 2, 1], 2), ([5, 4, 3, 2], 1), ([0, 1, 1, 7, 8, 3, 2], 5), ([10, 10, 9], 2)],
+    ids=["last", "second", "middle", "after-tie"],
+)
+def test_unsorted_timestamps_name_first_offending_index(t, first_bad):
+    n = len(t)
+    with pytest.raises(ValueError) as err:
+        make_events(t, np.zeros(n, int), np.zeros(n, int), np.ones(n, int))
+    message = str(err.value)
+    assert f"t[{first_bad}] = {t[first_bad]}" in message
+    assert "sort=True" in message
+    # No other index is blamed.
+    assert re.findall(r"t\[(\d+)\] =", message)[0] == str(first_bad)
+
+
+def test_equal_timestamps_are_sorted():
+    ev = make_events([3, 3, 3], [0, 1, 2], [0, 0, 0], [1, 0, 1])
+    assert ev["t"].tolist() == [3, 3, 3]
+
+
+def test_sort_true_sorts_stably():
+    rng = np.random.default_rng(7)
+    n = 500
+    t = rng.integers(0, 20, n)  # many ties
+    x = np.arange(n) % 346
+    y = (np.arange(n) // 346) % 260
+    p = rng.integers(0, 2, n)
+    ev = make_events(t, x, y, p, sort=True)
+    order = sorted(range(n), key=lambda i: (t[i], i))  # independent stable sort
+    assert ev["t"].tolist() == [int(t[i]) for i in order]
+    assert ev["x"].tolist() == [int(x[i]) for i in order]
+    assert ev["y"].tolist() == [int(y[i]) for i in order]
+    assert ev["p"].tolist() == [int(p[i]) for i in order]
+
+
+def test_sort_true_on_sorted_input_is_identity():
+    ev = make_events([1, 2, 3], [3, 2, 1], [0, 0, 0], [0, 1, 0], sort=True)
+    assert ev["x"].tolist() == [3, 2, 1]
+
+
+@pytest.mark.parametrize(
+    "p,expected",
+    [
+        (np.array([True, False, True]), [1, 0, 1]),
+        ([0, 1, 1], [0, 1, 1]),
+        ([-1, 1, -1], [0, 1, 0]),
+        (np.array([-1, -1, -1], np.int8), [0, 0, 0]),
+        (np.array([1, 1, 1], np.uint8), [1, 1, 1]),
+        (np.array([0.0, 1.0, 0.0]), [0, 1, 0]),
+        (np.array([-1.0, 1.0, 1.0]), [0, 1, 1]),
+    ],
+    ids=["bool", "0-1", "pm1", "all-minus-1-int8", "all-on-uint8", "float-0-1", "float-pm1"],
+)
+def test_polarity_encodings_accepted(p, expected):
+    ev = make_events([0, 1, 2], [0, 0, 0], [0, 0, 0], p)
+    assert ev["p"].dtype == np.int8
+    assert ev["p"].tolist() == expected
+
+
+@pytest.mark.parametrize(
+    "p,error",
+    [
+        ([0, 2, 1], ValueError),
+        ([-1, 0, 1], ValueError),
+        ([-1, 0, 0], ValueError),
+        ([0.5, 1, 0], ValueError),
+        ([np.nan, 1, 0], ValueError),
+        (["on", "off", "on"], TypeError),
+        (np.zeros((3, 1), int), ValueError),
+    ],
+    ids=["value-2", "mixed-three-values", "minus1-and-0", "half", "nan", "strings", "2-D"],
+)
+def test_polarity_other_values_rejected(p, error):
+    with pytest.raises(error):
+        make_events([0, 1, 2], [0, 0, 0], [0, 0, 0], p)
+
+
+def test_float_timestamps_whole_numbers_accepted():
+    ev = make_events(np.array([1.0, 2.0, 1e12]), [0, 0, 0], [0, 0, 0], [0, 1, 0])
+    assert ev["t"].tolist() == [1, 2, 10**12]
+
+
+@pytest.mark.parametrize(
+    "t,bad_index",
+    [([0.0, 1.5, 2.0], 1), ([0.25, 1.0, 2.0], 0), ([0.0, 1.0, 2.000001], 2)],
+    ids=["middle", "first", "tiny-fraction"],
+)
+def test_float_timestamps_with_fractions_rejected(t, bad_index):
+    with pytest.raises(ValueError, match=rf"index {bad_index}"):
+        make_events(np.array(t), [0, 0, 0], [0, 0, 0], [0, 1, 0])
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf], ids=["nan", "inf", "-inf"])
+def test_non_finite_timestamps_rejected(bad):
+    with pytest.raises(ValueError, match="non-finite"):
+        make_events(np.array([0.0, bad]), [0, 0], [0, 0], [0, 1])
+
+
+def test_float_coordinates_with_fractions_rejected():
+    with pytest.raises(ValueError, match="whole numbers"):
+        make_events([0, 1], np.array([0.0, 1.5]), [0, 0], [0, 1])
+
+
+@pytest.mark.parametrize(
+    "field",
+    ["t", "x", "y"],
+)
+@pytest.mark.parametrize(
+    "value",
+    [
+        np.array(["a", "b"]),
+        np.array([True, False]),
+        np.array([1 + 1j, 2j]),
+        np.array([1, 2], dtype=object),
+    ],
+    ids=["strings", "bool", "complex", "object"],
+)
+def test_wrong_types_rejected(field, value):
+    arrays = {"t": [0, 1], "x": [0, 1], "y": [0, 1]}
+    arrays[field] = value
+    with pytest.raises(TypeError, match=field):
+        make_events(arrays["t"], arrays["x"], arrays["y"], [0, 1])
+
+
+def test_non_1d_arrays_rejected():
+    with pytest.raises(ValueError, match="1-D"):
+        make_events(np.zeros((2, 2), int), [0, 0], [0, 0], [0, 0])
+
+
+@pytest.mark.parametrize(
+    "sensor,error",
+    [
+        ((0, 10), ValueError),
+        ((10, -1), ValueError),
+        ((10,), TypeError),
+        ("346x260", TypeError),
+        (None, TypeError),
+    ],
+    ids=["zero-width", "negative-height", "one-value", "string", "none"],
+)
+def test_bad_sensor_size_rejected(sensor, error):
+    with pytest.raises(error):
+        make_events([0], [0], [0], [0], sensor_size=sensor)
+
+
+# --- validate_events --------------------------------------------------------------------
+
+
+def test_validate_returns_valid_stream_itself():
+    ev = make_events([0, 1], [1, 2], [3, 4], [0, 1])
+    assert validate_events(ev) is ev
+
+
+def test_validate_converts_other_structured_dtypes():
+    other = np.zeros(
+        3, dtype=[("t", "<f8"), ("x", "<i4"), ("y", "<i4"), ("p", "<i2"), ("extra", "<f4")]
+    )
+    other["t"] = [0, 1, 2]
+    other["x"] = [0, 345, 7]
+    other["y"] = [259, 0, 7]
+    other["p"] = [-1, 1, -1]
+    ev = validate_events(other)
+    assert ev.dtype == EVENT_DTYPE
+    assert ev["t"].tolist() == [0, 1, 2]
+    assert ev["x"].tolist() == [0, 345, 7]
+    assert ev["p"].tolist() == [0, 1, 0]
+
+
+@pytest.mark.parametrize("missing", ["t", "x", "y", "p"])
+def test_validate_names_missing_field(missing):
+    fields = [(name, "<i8") for name in ("t", "x", "y", "p") if name != missing]
+    arr = np.zeros(2, dtype=fields)
+    with pytest.raises(TypeError, match=rf"'{missing}'"):
+        validate_events(arr)
+
+
+@pytest.mark.parametrize(
+    "value",
+    [np.zeros((4, 4), np.int64), [(0, 0, 0, 1)], None, {"t": [0], "x": [0], "y": [0], "p": [0]}],
+    ids=["plain-array", "list", "none", "dict"],
+)
+def test_validate_rejects_non_structured(value):
+    with pytest.raises(TypeError, match="structured"):
+        validate_events(value)
+
+
+def test_validate_rejects_out_of_sensor_and_unsorted():
+    ev = make_events([0, 1, 2], [0, 5, 9], [0, 1, 2], [0, 1, 0], sensor_size=(10, 10))
+    with pytest.raises(ValueError, match=r"x\[2\] = 9"):
+        validate_events(ev, sensor_size=(9, 10))
+    with pytest.raises(ValueError, match=r"y\[2\] = 2"):
+        validate_events(ev, sensor_size=(10, 2))
+    broken = ev.copy()
+    broken["t"] = [0, 2, 1]
+    with pytest.raises(ValueError, match=r"t\[2\] = 1"):
+        validate_events(broken, sensor_size=(10, 10))
+    broken = ev.copy()
+    broken["p"][1] = -1
+    with pytest.raises(ValueError, match="p must be"):
+        validate_events(broken, sensor_size=(10, 10))
+
+
+def test_validate_rejects_2d_structured():
+    ev = np.zeros((2, 2), dtype=EVENT_DTYPE)
+    with pytest.raises(ValueError, match="1-D"):
+        validate_events(ev)
+
+
+def test_validate_empty_stream():
+    ev = np.zeros(0, dtype=EVENT_DTYPE)
+    assert validate_events(ev).shape == (0,)
+
+
+# --- events_between ---------------------------------------------------------------------
+
+
+def mask_reference(events, t0, t1):
+    t = events["t"]
+    keep = np.ones(len(t), dtype=bool)
+    if t0 is not None:
+        keep &= t >= t0
+    if t1 is not None:
+        keep &= t < t1
+    return events[keep]
+
+
+@st.composite
+def streams_and_ranges(draw):
+    n = draw(st.integers(0, 40))
+    ts = sorted(draw(st.lists(st.integers(-50, 50), min_size=n, max_size=n)))
+    xs = draw(st.lists(st.integers(0, 345), min_size=n, max_size=n))
+    ys = draw(st.lists(st.integers(0, 259), min_size=n, max_size=n))
+    ps = draw(st.lists(st.booleans(), min_size=n, max_size=n))
+    bound = st.one_of(st.none(), st.integers(-60, 60))
+    return make_events(ts, xs, ys, ps), draw(bound), draw(bound)
+
+
+@settings(max_examples=150, deadline=None, phases=PHASES)
+@given(streams_and_ranges())
+def test_events_between_matches_mask(case):
+    events, t0, t1 = case
+    got = events_between(events, t0, t1)
+    expected = mask_reference(events, t0, t1)
+    assert got.dtype == EVENT_DTYPE
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_events_between_is_a_view():
+    ev = make_events(np.arange(10), np.zeros(10, int), np.zeros(10, int), np.ones(10, int))
+    part = events_between(ev, 3, 7)
+    assert part["t"].tolist() == [3, 4, 5, 6]
+    assert np.shares_memory(part, ev)
+
+
+def test_events_between_edge_cases():
+    ev = make_events([1, 2, 2, 5], [0, 1, 2, 3], [0, 0, 0, 0], [1, 1, 0, 0])
+    assert events_between(ev, 6, 3).shape == (0,)  # t0 > t1
+    assert events_between(ev, 2, 2).shape == (0,)  # empty range
+    assert events_between(ev, 2, 3)["x"].tolist() == [1, 2]  # both ties included
+    assert events_between(ev, 0, 5)["t"].tolist() == [1, 2, 2]  # t1 exclusive
+    assert events_between(ev, 5, None)["t"].tolist() == [5]
+    assert events_between(ev, None, None).shape == (4,)
+    empty = make_events([], [], [], [])
+    assert events_between(empty, 0, 10).shape == (0,)
+    assert events_between(empty, None, None).dtype == EVENT_DTYPE
