@@ -23,6 +23,44 @@ from .events import EVENT_DTYPE as EVENT_DTYPE
 from .events import events_between as events_between
 from .events import make_events as make_events
 from .events import validate_events as validate_events
+from .traverse import Positions as Positions
+from .traverse import Traverse as Traverse
+from .windows import WindowGrid as WindowGrid
+from .windows import as_window_us as as_window_us
+from .windows import format_window as format_window
+from .windows import window_grid as window_grid
+from .frames import DEFAULT_FRAME_SIZE as DEFAULT_FRAME_SIZE
+from .frames import FrameConfig as FrameConfig
+from .frames import binary_frames as binary_frames
+from .frames import count_frames as count_frames
+from .frames import packed_frames as packed_frames
+from .bits import n_words as n_words
+from .bits import pack_frames as pack_frames
+from .bits import popcount as popcount
+from .bits import unpack_frames as unpack_frames
+from .search import PreparedRefs as PreparedRefs
+from .search import flash_match as flash_match
+from .search import flash_overlaps as flash_overlaps
+from .search import flash_scores as flash_scores
+from .search import prepare_refs as prepare_refs
+from .database import ReferenceDatabase as ReferenceDatabase
+from .ground_truth import distance as distance
+from .ground_truth import has_true_match as has_true_match
+from .ground_truth import haversine_m as haversine_m
+from .ground_truth import match_is_correct as match_is_correct
+from .metrics import event_statistics as event_statistics
+from .metrics import recall_at_n as recall_at_n
+from .metrics import recall_table as recall_table
+from .metrics import subsampling_study as subsampling_study
+from .metrics import tcm_cdf as tcm_cdf
+from .metrics import tcm_cdf_at as tcm_cdf_at
+from .metrics import tcm_distribution as tcm_distribution
+from .metrics import tcm_values as tcm_values
+from .metrics import tcm_values_ms as tcm_values_ms
+from .readers import EventFile as EventFile
+from .readers import load_events as load_events
+from .readers import save_events as save_events
+from .datasets import load_traverse as load_traverse
 
 try:
     __version__ = version("flash-jax")

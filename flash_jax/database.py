@@ -1,0 +1,362 @@
+"""The reference database: packed frames + everything needed to query them.
+
+A :class:`ReferenceDatabase` holds, for ``n`` reference windows:
+
+* ``packed`` -- uint32 ``(n, n_words)`` binary frames (bit order of
+  :mod:`flash_jax.bits`);
+* ``popcounts`` -- int32 ``(n,)`` active pixels ``|R|``;
+* ``times_us`` -- float64 ``(n,)`` window start times (µs);
+* ``positions`` -- optional float64 ``(n, d)`` ground truth at the window
+  starts, with its ``position_kind`` (see :mod:`flash_jax.traverse`);
+* ``config`` -- the :class:`~flash_jax.frames.FrameConfig` (sensor size, frame
+  size, window) every query must share.
+
+It saves to / loads from HDF5 (``format = "flash_jax.reference_database"``,
+``format_version = 1``; layout in :meth:`ReferenceDatabase.save`), written
+atomically.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_path
+from .bits import popcount
+from .frames import DEFAULT_FRAME_SIZE, FrameConfig, packed_frames
+from .search import PreparedRefs, flash_match, prepare_refs
+from .traverse import POSITION_KINDS, Positions, Traverse
+
+__all__ = ["DATABASE_FORMAT", "DATABASE_FORMAT_VERSION", "ReferenceDatabase"]
+
+DATABASE_FORMAT = "flash_jax.reference_database"
+DATABASE_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True, eq=False)
+class ReferenceDatabase:
+    """Packed reference frames with their times, positions and frame config.
+
+    Build one with :meth:`from_events` or :meth:`from_traverse`; query it with
+    :meth:`match` (packed frames) or :meth:`match_events` (raw events).
+
+    Attributes:
+      packed: uint32 ``(n, n_words)``.
+      popcounts: int32 ``(n,)``.
+      times_us: float64 ``(n,)`` window starts in µs.
+      config: the frame configuration.
+      positions: float64 ``(n, d)`` or None.
+      position_kind: one of ``metres, latlon, percent, frame`` or None.
+      metadata: free-form str/number facts (source, traverse name, ...).
+    """
+
+    packed: np.ndarray
+    popcounts: np.ndarray
+    times_us: np.ndarray
+    config: FrameConfig
+    positions: np.ndarray | None = None
+    position_kind: str | None = None
+    metadata: dict = field(default_factory=dict)
+    _prepared: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self):
+        packed = np.asarray(self.packed)
+        if packed.dtype != np.uint32 or packed.ndim != 2:
+            raise TypeError(
+                f"packed must be uint32 (n, n_words), got {packed.dtype} {packed.shape}"
+            )
+        if packed.shape[1] != self.config.n_words:
+            raise ValueError(
+                f"packed frames have {packed.shape[1]} words but {self.config.frame_size[0]}x"
+                f"{self.config.frame_size[1]} frames need {self.config.n_words}"
+            )
+        n = packed.shape[0]
+        pops = np.asarray(self.popcounts, dtype=np.int32)
+        times = np.asarray(self.times_us, dtype=np.float64)
+        if pops.shape != (n,) or times.shape != (n,):
+            raise ValueError(
+                f"popcounts {pops.shape} and times_us {times.shape} must both be ({n},)"
+            )
+        if self.positions is not None:
+            pos = np.asarray(self.positions, dtype=np.float64)
+            if pos.ndim == 1:
+                pos = pos[:, None]
+            if pos.ndim != 2 or pos.shape[0] != n:
+                raise ValueError(f"positions must be ({n}, d), got {pos.shape}")
+            if self.position_kind not in POSITION_KINDS:
+                raise ValueError(
+                    f"position_kind must be one of {POSITION_KINDS}, got {self.position_kind!r}"
+                )
+            object.__setattr__(self, "positions", pos)
+        elif self.position_kind is not None:
+            raise ValueError("position_kind given without positions")
+        object.__setattr__(self, "packed", packed)
+        object.__setattr__(self, "popcounts", pops)
+        object.__setattr__(self, "times_us", times)
+
+    # ------------------------------------------------------------------ building
+
+    @classmethod
+    def from_events(
+        cls,
+        events,
+        window_us,
+        *,
+        sensor_size=(346, 260),
+        frame_size=DEFAULT_FRAME_SIZE,
+        t_start=None,
+        t_end=None,
+        positions: Positions | None = None,
+        metadata: dict | None = None,
+    ) -> ReferenceDatabase:
+        """Cut an event stream into windows and pack one reference per window.
+
+        Args:
+          events: event stream (:data:`flash_jax.EVENT_DTYPE`).
+          window_us: window duration (µs, or a string such as ``"0.125ms"``).
+          sensor_size, frame_size, t_start, t_end: as :func:`flash_jax.binary_frames`.
+          positions: optional ground truth; sampled at each window **start**.
+          metadata: extra facts to store with the database.
+        """
+        config = FrameConfig(sensor_size=sensor_size, frame_size=frame_size, window_us=window_us)
+        packed, starts = packed_frames(
+            events, config.window_us, sensor_size=config.sensor_size,
+            frame_size=config.frame_size, t_start=t_start, t_end=t_end,
+        )
+        pos = positions.at(starts) if positions is not None else None
+        return cls(
+            packed=packed, popcounts=popcount(packed), times_us=starts, config=config,
+            positions=pos, position_kind=positions.kind if positions is not None else None,
+            metadata=dict(metadata or {}),
+        )
+
+    @classmethod
+    def from_traverse(
+        cls, traverse: Traverse, window_us, *, frame_size=DEFAULT_FRAME_SIZE, t_start=None,
+        t_end=None,
+    ) -> ReferenceDatabase:
+        """:meth:`from_events` on a :class:`~flash_jax.traverse.Traverse` (positions included)."""
+        return cls.from_events(
+            traverse.events, window_us, sensor_size=traverse.sensor_size, frame_size=frame_size,
+            t_start=t_start, t_end=t_end, positions=traverse.positions,
+            metadata={"traverse": traverse.name},
+        )
+
+    def __len__(self) -> int:
+        return int(self.packed.shape[0])
+
+    def subsample(self, step: int) -> ReferenceDatabase:
+        """Every ``step``-th reference (``refs[::step]``), as in the paper's halving study.
+
+        Indices of the result are into the subsampled database; the original
+        index of result ``j`` is ``j * step``.
+        """
+        if isinstance(step, bool) or not isinstance(step, int | np.integer) or step < 1:
+            raise ValueError(f"step must be a positive integer, got {step!r}")
+        meta = dict(self.metadata)
+        meta["subsample_step"] = int(meta.get("subsample_step", 1)) * int(step)
+        return replace(
+            self,
+            packed=self.packed[::step].copy(),
+            popcounts=self.popcounts[::step].copy(),
+            times_us=self.times_us[::step].copy(),
+            positions=None if self.positions is None else self.positions[::step].copy(),
+            metadata=meta,
+            _prepared={},
+        )
+
+    # ------------------------------------------------------------------ querying
+
+    def prepared(self, *, ref_chunk: int = 2048) -> PreparedRefs:
+        """The device layout for :func:`flash_jax.flash_match` (built once, cached)."""
+        if ref_chunk not in self._prepared:
+            self._prepared[ref_chunk] = prepare_refs(self.packed, ref_chunk=ref_chunk)
+        return self._prepared[ref_chunk]
+
+    def check_compatible(self, config: FrameConfig, *, check_window: bool = False) -> None:
+        """Raise ValueError if frames made with ``config`` cannot query this database."""
+        mine = self.config
+        if config.frame_size != mine.frame_size:
+            raise ValueError(
+                f"query frames are {config.frame_size[0]}x{config.frame_size[1]} but the database "
+                f"was built for {mine.frame_size[0]}x{mine.frame_size[1]}"
+            )
+        if config.sensor_size != mine.sensor_size:
+            raise ValueError(
+                f"query events come from a {config.sensor_size[0]}x{config.sensor_size[1]} sensor "
+                f"but the database was built from {mine.sensor_size[0]}x{mine.sensor_size[1]}"
+            )
+        if check_window and config.window_us != mine.window_us:
+            raise ValueError(
+                f"query windows are {config.window_us} us but the database uses "
+                f"{mine.window_us} us (pass check_window=False to allow it)"
+            )
+
+    def match(
+        self, queries, *, frame_size=None, rac: bool = True, top_k: int | None = None,
+        query_batch: int = 256, ref_chunk: int = 2048,
+    ):
+        """Best reference(s) of packed query frames; see :func:`flash_jax.flash_match`.
+
+        Args:
+          queries: uint32 ``(n_query, n_words)`` packed frames.
+          frame_size: the queries' ``(width, height)``, checked against the
+            database when given (recommended; the word count is always checked).
+
+        Returns:
+          ``(indices, scores)`` as numpy arrays (int32, float32).
+        """
+        if frame_size is not None:
+            self.check_compatible(
+                FrameConfig(sensor_size=self.config.sensor_size, frame_size=frame_size,
+                            window_us=self.config.window_us)
+            )
+        q = np.asarray(queries)
+        if q.ndim == 2 and q.shape[1] != self.config.n_words:
+            raise ValueError(
+                f"query frames have {q.shape[1]} words per frame but the database's "
+                f"{self.config.frame_size[0]}x{self.config.frame_size[1]} frames have "
+                f"{self.config.n_words}: they were built with another frame size"
+            )
+        idx, score = flash_match(
+            q, self.prepared(ref_chunk=ref_chunk), rac=rac, top_k=top_k, query_batch=query_batch
+        )
+        return np.asarray(idx), np.asarray(score)
+
+    def query_frames(self, events, *, window_us=None, sensor_size=None, t_start=None, t_end=None):
+        """Packed query frames from ``events`` made with this database's config.
+
+        Returns:
+          ``(packed, starts_us)`` as :func:`flash_jax.packed_frames`.
+        """
+        config = FrameConfig(
+            sensor_size=self.config.sensor_size if sensor_size is None else sensor_size,
+            frame_size=self.config.frame_size,
+            window_us=self.config.window_us if window_us is None else window_us,
+        )
+        self.check_compatible(config)
+        return packed_frames(
+            events, config.window_us, sensor_size=config.sensor_size,
+            frame_size=config.frame_size, t_start=t_start, t_end=t_end,
+        )
+
+    def match_events(self, events, *, rac: bool = True, top_k: int | None = None, **frame_options):
+        """Cut ``events`` into query windows with this database's config and match them.
+
+        Returns:
+          ``(indices, scores, starts_us)``.
+        """
+        packed, starts = self.query_frames(events, **frame_options)
+        idx, score = self.match(packed, rac=rac, top_k=top_k)
+        return idx, score, starts
+
+    # ------------------------------------------------------------------ files
+
+    def save(self, path) -> Path:
+        """Write the database to HDF5, atomically (temp file + rename).
+
+        Layout::
+
+            /packed     uint32  (n, n_words)
+            /popcounts  int32   (n,)
+            /times_us   float64 (n,)
+            /positions  float64 (n, d)   optional, attr kind
+            attrs: format, format_version, sensor_width, sensor_height,
+                   frame_width, frame_height, window_us_numerator,
+                   window_us_denominator, n_frames, meta_<key>...
+        """
+        import h5py
+
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            with h5py.File(tmp, "w") as f:
+                f.attrs["format"] = DATABASE_FORMAT
+                f.attrs["format_version"] = DATABASE_FORMAT_VERSION
+                c = self.config
+                f.attrs["sensor_width"], f.attrs["sensor_height"] = c.sensor_size
+                f.attrs["frame_width"], f.attrs["frame_height"] = c.frame_size
+                f.attrs["window_us_numerator"] = c.window_us.numerator
+                f.attrs["window_us_denominator"] = c.window_us.denominator
+                f.attrs["n_frames"] = len(self)
+                for key, value in self.metadata.items():
+                    f.attrs[f"meta_{key}"] = value
+                f.create_dataset("packed", data=self.packed, chunks=self._h5_chunks())
+                f.create_dataset("popcounts", data=self.popcounts)
+                f.create_dataset("times_us", data=self.times_us)
+                if self.positions is not None:
+                    ds = f.create_dataset("positions", data=self.positions)
+                    ds.attrs["kind"] = self.position_kind
+        return path
+
+    def _h5_chunks(self):
+        if len(self) == 0:
+            return None
+        return (max(1, min(len(self), (1 << 20) // (4 * self.config.n_words))), self.config.n_words)
+
+    @classmethod
+    def load(cls, path) -> ReferenceDatabase:
+        """Read a database written by :meth:`save`.
+
+        Raises:
+          FileNotFoundError: no such file.
+          ValueError: not a flash_jax database, another format version,
+            truncated or corrupt (shapes disagree with the attributes, or the
+            stored popcounts do not match the frames).
+        """
+        import h5py
+
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"no reference database at {path}")
+        try:
+            f = h5py.File(path, "r")
+        except OSError as err:
+            raise ValueError(f"{path} is not a readable HDF5 file (truncated or corrupt?): {err}")
+        try:
+            with f:
+                fmt = f.attrs.get("format")
+                if fmt != DATABASE_FORMAT:
+                    raise ValueError(f"{path} is not a flash_jax reference database (format={fmt!r})")
+                version = int(f.attrs.get("format_version", -1))
+                if version != DATABASE_FORMAT_VERSION:
+                    raise ValueError(
+                        f"{path} has database format version {version}; this flash_jax reads "
+                        f"version {DATABASE_FORMAT_VERSION}"
+                    )
+                a = f.attrs
+                config = FrameConfig(
+                    sensor_size=(int(a["sensor_width"]), int(a["sensor_height"])),
+                    frame_size=(int(a["frame_width"]), int(a["frame_height"])),
+                    window_us=Fraction(int(a["window_us_numerator"]), int(a["window_us_denominator"])),
+                )
+                n = int(a["n_frames"])
+                for name in ("packed", "popcounts", "times_us"):
+                    if name not in f:
+                        raise ValueError(f"{path} lacks the dataset {name!r} (truncated?)")
+                packed = f["packed"][...]
+                popcounts = f["popcounts"][...]
+                times = f["times_us"][...]
+                positions = kind = None
+                if "positions" in f:
+                    positions = f["positions"][...]
+                    kind = str(f["positions"].attrs["kind"])
+                metadata = {
+                    k[5:]: (v.item() if hasattr(v, "item") else v)
+                    for k, v in a.items() if k.startswith("meta_")
+                }
+        except (OSError, KeyError) as err:
+            raise ValueError(f"{path} is truncated or corrupt: {err}") from None
+        if packed.shape != (n, config.n_words):
+            raise ValueError(
+                f"{path}: packed frames are {packed.shape}, expected ({n}, {config.n_words}) "
+                "(truncated or corrupt)"
+            )
+        if popcounts.shape != (n,) or not np.array_equal(popcount(packed), popcounts):
+            raise ValueError(f"{path}: stored popcounts do not match the frames (corrupt file)")
+        return cls(
+            packed=packed, popcounts=popcounts, times_us=times, config=config,
+            positions=positions, position_kind=kind, metadata=metadata,
+        )
