@@ -216,6 +216,10 @@ def test_same_route_matches_better_than_a_different_route():
     assert PRESETS["indoor"].sensor_size == (346, 260)
     ref, query = synthetic_pair(preset="indoor", duration_s=4.0)
     other = load_synthetic("indoor-other", duration_s=4.0)
+    assert query.metadata["speed_profile"] == "stop"
+    assert query.metadata["illumination"] != ref.metadata["illumination"]
+    assert query.metadata["seed"] != ref.metadata["seed"]
+    assert other.metadata["route"]["seed"] != ref.metadata["route"]["seed"]
     window_us, tol_m = 5000, 0.5
 
     def frames(trav):
