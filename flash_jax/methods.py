@@ -1,0 +1,313 @@
+"""Every matching method behind one interface, by name.
+
+    method = get_method("zoom")                 # or METHODS["zoom"], or with options:
+    method = get_method("randpix-sad", n_pixels=100, seed=3)
+    method.frames                               # "binary" or "count": what to feed it
+    db = method.prepare(ref_frames)             # once per reference traverse
+    idx, scores = method.match(db, query_frames)            # idx int32 (n_query,)
+    idx, scores = method.match(db, query_frames, top_k=5)   # (n_query, 5), best first
+
+Frames:
+
+* ``method.frames == "binary"`` (Flash): **packed** uint32 ``(n, n_words)``
+  (:func:`flash_jax.frames.packed_frames` or :func:`flash_jax.bits.pack_frames`);
+* ``method.frames == "count"`` (all others): uint8/uint16 ``(n, H, W)``
+  (:func:`flash_jax.frames.count_frames`; counts above the dtype saturate).
+
+Results are always **best first**: ``indices[q]`` (or ``indices[q, 0]``) is
+the best reference of query ``q``, ties -> lowest reference index, empty
+queries answered (index 0 by the tie rule). ``scores`` (float32, same shape)
+are each method's native score: a similarity for Flash
+(``method.higher_is_better`` True), a distance for the others (False).
+
+=================================  ======  ===================================
+name                               frames  score
+=================================  ======  ===================================
+``flash``                          binary  ``S_w`` (RAC), higher is better
+``flash-norac``                    binary  ``S = |Q AND R|``
+``zoom``                           count   ``D * w'`` over ``Omega_Q``, lower
+``zoom-norac``                     count   ``D`` over ``Omega_Q``
+``sad``                            count   SAD over all pixels
+``randpix-sad``                    count   SAD over 150 uniform random pixels
+``sparse-event-vpr``               count   SAD over the 150 highest-variance
+                                           reference pixels
+``sparse-event-vpr-mean-sampling`` count   SAD over 150 pixels sampled by mean
+                                           count (the original code), clip 10
+=================================  ======  ===================================
+
+Methods are frozen dataclasses of their options (keyword-only);
+``get_method(name, **options)`` is ``dataclasses.replace(METHODS[name], ...)``
+with a clear error for unknown options. Pixel-selection methods expose the
+chosen pixels as ``db.pixels`` (a :class:`~flash_jax.pixel_selection.PixelSelection`
+with ``.x``, ``.y``, ``.xy``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import ClassVar, Literal, NamedTuple
+
+import jax
+import numpy as np
+
+from .distances import PreparedCounts, check_count_frames, count_match, prepare_counts
+from .pixel_selection import (
+    PixelSelection,
+    mean_sampling_pixels,
+    random_pixels,
+    variance_pixels,
+)
+from .search import PreparedRefs, flash_match, prepare_refs
+
+__all__ = [
+    "METHODS",
+    "CountDatabase",
+    "CountMethod",
+    "FlashDatabase",
+    "FlashMethod",
+    "Matches",
+    "get_method",
+]
+
+
+class Matches(NamedTuple):
+    """Result of :meth:`match`: unpack as ``idx, scores = method.match(...)``.
+
+    Attributes:
+      indices: int32 ``(n_query,)`` or ``(n_query, top_k)``, best first.
+      scores: float32, same shape: the method's score of those references.
+    """
+
+    indices: jax.Array
+    scores: jax.Array
+
+
+@dataclass(frozen=True)
+class FlashDatabase:
+    """A packed binary reference database prepared by :class:`FlashMethod`."""
+
+    refs: PreparedRefs
+    method: str
+
+    @property
+    def n_refs(self) -> int:
+        return self.refs.n_refs
+
+
+@dataclass(frozen=True)
+class CountDatabase:
+    """A count reference database prepared by :class:`CountMethod`.
+
+    Attributes:
+      counts: the chunked device layout (:class:`~flash_jax.distances.PreparedCounts`).
+      pixels: the chosen pixels, or None for all-pixel methods.
+      method: name of the method that prepared it.
+    """
+
+    counts: PreparedCounts
+    pixels: PixelSelection | None
+    method: str
+
+    @property
+    def n_refs(self) -> int:
+        return self.counts.n_refs
+
+    @property
+    def frame_shape(self) -> tuple[int, int]:
+        """``(H, W)`` of the frames it was built from."""
+        return self.counts.frame_shape
+
+
+def _check_kind(method: str, db, kind: type):
+    if not isinstance(db, kind):
+        raise TypeError(
+            f"method {method!r} needs a database from its own prepare(), got {type(db).__name__}"
+        )
+    if db.method != method:
+        raise TypeError(f"this database was prepared by {db.method!r}, not by {method!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FlashMethod:
+    """Flash (binary frames, popcount overlap, optional RAC); higher is better.
+
+    Attributes:
+      name: registry name.
+      rac: Reference Activity Compensation.
+      ref_chunk: references per scan step (power of two).
+      query_batch: queries per compiled call.
+    """
+
+    frames: ClassVar[Literal["binary"]] = "binary"
+    higher_is_better: ClassVar[bool] = True
+
+    name: str = "flash"
+    rac: bool = True
+    ref_chunk: int = 2048
+    query_batch: int = 256
+
+    def prepare(self, ref_frames) -> FlashDatabase:
+        """Lay out packed uint32 ``(n_ref, n_words)`` reference frames."""
+        _check_packed(self.name, "reference frames", ref_frames)
+        return FlashDatabase(prepare_refs(ref_frames, ref_chunk=self.ref_chunk), self.name)
+
+    def match(self, db: FlashDatabase, query_frames, *, top_k: int | None = None) -> Matches:
+        """Best references of packed uint32 ``(n_query, n_words)`` queries (see module doc)."""
+        _check_kind(self.name, db, FlashDatabase)
+        _check_packed(self.name, "query frames", query_frames)
+        if query_frames.shape[1] != db.refs.n_words:
+            raise ValueError(
+                f"query frames have {query_frames.shape[1]} words but the database was built "
+                f"from frames of {db.refs.n_words} words: different frame sizes"
+            )
+        idx, scores = flash_match(
+            query_frames, db.refs, rac=self.rac, top_k=top_k, query_batch=self.query_batch
+        )
+        return Matches(idx, scores)
+
+
+def _check_packed(method: str, what: str, frames) -> None:
+    dtype = getattr(frames, "dtype", None)
+    shape = getattr(frames, "shape", None)
+    if dtype != np.uint32 or shape is None or len(shape) != 2:
+        raise TypeError(
+            f"{method!r} takes packed binary {what}: uint32 (n, n_words) from "
+            f"flash_jax.packed_frames/pack_frames; got dtype {dtype} shape {shape}"
+        )
+
+
+_Selection = Literal["all", "random", "variance", "mean-sampling"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class CountMethod:
+    """SAD-family and Zoom methods on count frames; lower is better.
+
+    Attributes:
+      name: registry name.
+      distance: ``"sad"`` (all selected pixels) or ``"zoom"`` (masked to the
+        query's active pixels).
+      rac: Zoom's weight ``w' = |R|/|Q|`` when ``|R| >= |Q|`` (Zoom only).
+      selection: which pixels: ``"all"``, ``"random"`` (uniform, seeded),
+        ``"variance"`` (top variance of the references) or
+        ``"mean-sampling"`` (Sparse-Event-VPR's sampler,
+        :func:`~flash_jax.pixel_selection.mean_sampling_pixels`).
+      n_pixels: pixels to select (not for ``"all"``).
+      seed: seed of the random selections.
+      exclusion_radius: mean-sampling's minimum pixel distance (exclusive).
+      clip: clip counts at this value in references and queries (and in
+        the selection statistics); None for no clipping.
+      outlier_value: mean-sampling's weight of outlier pixels.
+      ref_chunk: references per scan step (power of two).
+      query_batch: queries per compiled call.
+    """
+
+    frames: ClassVar[Literal["count"]] = "count"
+    higher_is_better: ClassVar[bool] = False
+
+    name: str
+    distance: Literal["sad", "zoom"] = "sad"
+    rac: bool = False
+    selection: _Selection = "all"
+    n_pixels: int = 150
+    seed: int = 0
+    exclusion_radius: float = 7.0
+    clip: int | None = None
+    outlier_value: float = 0.01
+    ref_chunk: int = 1024
+    query_batch: int = 64
+
+    def __post_init__(self):
+        if self.distance not in ("sad", "zoom"):
+            raise ValueError(f"distance must be 'sad' or 'zoom', got {self.distance!r}")
+        if self.selection not in ("all", "random", "variance", "mean-sampling"):
+            raise ValueError(
+                "selection must be 'all', 'random', 'variance' or 'mean-sampling', "
+                f"got {self.selection!r}"
+            )
+        if self.rac and self.distance != "zoom":
+            raise ValueError("rac applies to distance='zoom' only")
+        if self.distance == "zoom" and self.selection != "all":
+            raise ValueError("zoom compares all pixels (selection='all')")
+
+    def select_pixels(self, ref_frames) -> PixelSelection | None:
+        """The pixels this method compares (None: all), from the reference frames."""
+        refs = check_count_frames("reference frames", ref_frames)
+        if self.selection == "all":
+            return None
+        if self.selection == "random":
+            return random_pixels(refs.shape[1:], n_pixels=self.n_pixels, seed=self.seed)
+        if self.selection == "variance":
+            return variance_pixels(refs, n_pixels=self.n_pixels, clip=self.clip)
+        return mean_sampling_pixels(
+            refs,
+            n_pixels=self.n_pixels,
+            seed=self.seed,
+            exclusion_radius=self.exclusion_radius,
+            clip=self.clip,
+            outlier_value=self.outlier_value,
+        )
+
+    def prepare(self, ref_frames) -> CountDatabase:
+        """Pick pixels (if any) and lay out uint8/uint16 ``(n_ref, H, W)`` references."""
+        refs = check_count_frames("reference frames", ref_frames)
+        pixels = self.select_pixels(refs)
+        counts = prepare_counts(
+            refs,
+            pixel_index=None if pixels is None else pixels.flat_index,
+            clip=self.clip,
+            ref_chunk=self.ref_chunk,
+        )
+        return CountDatabase(counts, pixels, self.name)
+
+    def match(self, db: CountDatabase, query_frames, *, top_k: int | None = None) -> Matches:
+        """Best references of uint8/uint16 ``(n_query, H, W)`` queries (see module doc)."""
+        _check_kind(self.name, db, CountDatabase)
+        idx, scores = count_match(
+            query_frames,
+            db.counts,
+            masked=self.distance == "zoom",
+            rac=self.rac,
+            top_k=top_k,
+            query_batch=self.query_batch,
+        )
+        return Matches(idx, scores)
+
+
+Method = FlashMethod | CountMethod
+
+#: Every method by name, with the paper's settings (see the module docstring).
+METHODS: dict[str, Method] = {
+    "flash": FlashMethod(name="flash", rac=True),
+    "flash-norac": FlashMethod(name="flash-norac", rac=False),
+    "zoom": CountMethod(name="zoom", distance="zoom", rac=True),
+    "zoom-norac": CountMethod(name="zoom-norac", distance="zoom", rac=False),
+    "sad": CountMethod(name="sad"),
+    "randpix-sad": CountMethod(name="randpix-sad", selection="random"),
+    "sparse-event-vpr": CountMethod(name="sparse-event-vpr", selection="variance"),
+    "sparse-event-vpr-mean-sampling": CountMethod(
+        name="sparse-event-vpr-mean-sampling", selection="mean-sampling", clip=10
+    ),
+}
+
+
+def get_method(name: str, **options) -> Method:
+    """The method ``name`` of :data:`METHODS`, with some options changed.
+
+    Args:
+      name: a key of :data:`METHODS`.
+      **options: fields of its dataclass (e.g. ``n_pixels=100``, ``seed=1``,
+        ``ref_chunk=4096``).
+
+    Raises:
+      ValueError: unknown name. TypeError: unknown option.
+    """
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; choose one of {sorted(METHODS)}")
+    base = METHODS[name]
+    fields = {f.name for f in dataclasses.fields(base)} - {"name"}
+    unknown = sorted(set(options) - fields)
+    if unknown:
+        raise TypeError(f"method {name!r} has no option(s) {unknown}; options: {sorted(fields)}")
+    return dataclasses.replace(base, **options)
