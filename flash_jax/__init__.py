@@ -18,36 +18,36 @@ Conventions (stated once, used everywhere):
 
 from importlib.metadata import PackageNotFoundError, version
 
+from .bits import n_words as n_words
+from .bits import pack_frames as pack_frames
+from .bits import popcount as popcount
+from .bits import unpack_frames as unpack_frames
+from .database import ReferenceDatabase as ReferenceDatabase
+from .datasets import load_traverse as load_traverse
+from .distances import count_match as count_match
+from .distances import prepare_counts as prepare_counts
+from .evaluation import QuerySubset as QuerySubset
+from .evaluation import evaluate as evaluate
+from .evaluation import save_table as save_table
 from .events import DAVIS346 as DAVIS346
 from .events import EVENT_DTYPE as EVENT_DTYPE
 from .events import events_between as events_between
 from .events import make_events as make_events
 from .events import validate_events as validate_events
-from .traverse import Positions as Positions
-from .traverse import Traverse as Traverse
-from .windows import WindowGrid as WindowGrid
-from .windows import as_window_us as as_window_us
-from .windows import format_window as format_window
-from .windows import window_grid as window_grid
 from .frames import DEFAULT_FRAME_SIZE as DEFAULT_FRAME_SIZE
 from .frames import FrameConfig as FrameConfig
 from .frames import binary_frames as binary_frames
 from .frames import count_frames as count_frames
 from .frames import packed_frames as packed_frames
-from .bits import n_words as n_words
-from .bits import pack_frames as pack_frames
-from .bits import popcount as popcount
-from .bits import unpack_frames as unpack_frames
-from .search import PreparedRefs as PreparedRefs
-from .search import flash_match as flash_match
-from .search import flash_overlaps as flash_overlaps
-from .search import flash_scores as flash_scores
-from .search import prepare_refs as prepare_refs
-from .database import ReferenceDatabase as ReferenceDatabase
 from .ground_truth import distance as distance
 from .ground_truth import has_true_match as has_true_match
 from .ground_truth import haversine_m as haversine_m
 from .ground_truth import match_is_correct as match_is_correct
+from .methods import METHODS as METHODS
+from .methods import CountMethod as CountMethod
+from .methods import FlashMethod as FlashMethod
+from .methods import Matches as Matches
+from .methods import get_method as get_method
 from .metrics import event_statistics as event_statistics
 from .metrics import recall_at_n as recall_at_n
 from .metrics import recall_table as recall_table
@@ -57,10 +57,24 @@ from .metrics import tcm_cdf_at as tcm_cdf_at
 from .metrics import tcm_distribution as tcm_distribution
 from .metrics import tcm_values as tcm_values
 from .metrics import tcm_values_ms as tcm_values_ms
+from .pixel_selection import PixelSelection as PixelSelection
+from .pixel_selection import mean_sampling_pixels as mean_sampling_pixels
+from .pixel_selection import random_pixels as random_pixels
+from .pixel_selection import variance_pixels as variance_pixels
 from .readers import EventFile as EventFile
 from .readers import load_events as load_events
 from .readers import save_events as save_events
-from .datasets import load_traverse as load_traverse
+from .search import PreparedRefs as PreparedRefs
+from .search import flash_match as flash_match
+from .search import flash_overlaps as flash_overlaps
+from .search import flash_scores as flash_scores
+from .search import prepare_refs as prepare_refs
+from .traverse import Positions as Positions
+from .traverse import Traverse as Traverse
+from .windows import WindowGrid as WindowGrid
+from .windows import as_window_us as as_window_us
+from .windows import format_window as format_window
+from .windows import window_grid as window_grid
 
 try:
     __version__ = version("flash-jax")

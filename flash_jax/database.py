@@ -123,25 +123,43 @@ class ReferenceDatabase:
         """
         config = FrameConfig(sensor_size=sensor_size, frame_size=frame_size, window_us=window_us)
         packed, starts = packed_frames(
-            events, config.window_us, sensor_size=config.sensor_size,
-            frame_size=config.frame_size, t_start=t_start, t_end=t_end,
+            events,
+            config.window_us,
+            sensor_size=config.sensor_size,
+            frame_size=config.frame_size,
+            t_start=t_start,
+            t_end=t_end,
         )
         pos = positions.at(starts) if positions is not None else None
         return cls(
-            packed=packed, popcounts=popcount(packed), times_us=starts, config=config,
-            positions=pos, position_kind=positions.kind if positions is not None else None,
+            packed=packed,
+            popcounts=popcount(packed),
+            times_us=starts,
+            config=config,
+            positions=pos,
+            position_kind=positions.kind if positions is not None else None,
             metadata=dict(metadata or {}),
         )
 
     @classmethod
     def from_traverse(
-        cls, traverse: Traverse, window_us, *, frame_size=DEFAULT_FRAME_SIZE, t_start=None,
+        cls,
+        traverse: Traverse,
+        window_us,
+        *,
+        frame_size=DEFAULT_FRAME_SIZE,
+        t_start=None,
         t_end=None,
     ) -> ReferenceDatabase:
         """:meth:`from_events` on a :class:`~flash_jax.traverse.Traverse` (positions included)."""
         return cls.from_events(
-            traverse.events, window_us, sensor_size=traverse.sensor_size, frame_size=frame_size,
-            t_start=t_start, t_end=t_end, positions=traverse.positions,
+            traverse.events,
+            window_us,
+            sensor_size=traverse.sensor_size,
+            frame_size=frame_size,
+            t_start=t_start,
+            t_end=t_end,
+            positions=traverse.positions,
             metadata={"traverse": traverse.name},
         )
 
@@ -196,8 +214,14 @@ class ReferenceDatabase:
             )
 
     def match(
-        self, queries, *, frame_size=None, rac: bool = True, top_k: int | None = None,
-        query_batch: int = 256, ref_chunk: int = 2048,
+        self,
+        queries,
+        *,
+        frame_size=None,
+        rac: bool = True,
+        top_k: int | None = None,
+        query_batch: int = 256,
+        ref_chunk: int = 2048,
     ):
         """Best reference(s) of packed query frames; see :func:`flash_jax.flash_match`.
 
@@ -211,8 +235,11 @@ class ReferenceDatabase:
         """
         if frame_size is not None:
             self.check_compatible(
-                FrameConfig(sensor_size=self.config.sensor_size, frame_size=frame_size,
-                            window_us=self.config.window_us)
+                FrameConfig(
+                    sensor_size=self.config.sensor_size,
+                    frame_size=frame_size,
+                    window_us=self.config.window_us,
+                )
             )
         q = np.asarray(queries)
         if q.ndim == 2 and q.shape[1] != self.config.n_words:
@@ -239,8 +266,12 @@ class ReferenceDatabase:
         )
         self.check_compatible(config)
         return packed_frames(
-            events, config.window_us, sensor_size=config.sensor_size,
-            frame_size=config.frame_size, t_start=t_start, t_end=t_end,
+            events,
+            config.window_us,
+            sensor_size=config.sensor_size,
+            frame_size=config.frame_size,
+            t_start=t_start,
+            t_end=t_end,
         )
 
     def match_events(self, events, *, rac: bool = True, top_k: int | None = None, **frame_options):
@@ -319,7 +350,9 @@ class ReferenceDatabase:
             with f:
                 fmt = f.attrs.get("format")
                 if fmt != DATABASE_FORMAT:
-                    raise ValueError(f"{path} is not a flash_jax reference database (format={fmt!r})")
+                    raise ValueError(
+                        f"{path} is not a flash_jax reference database (format={fmt!r})"
+                    )
                 version = int(f.attrs.get("format_version", -1))
                 if version != DATABASE_FORMAT_VERSION:
                     raise ValueError(
@@ -330,7 +363,9 @@ class ReferenceDatabase:
                 config = FrameConfig(
                     sensor_size=(int(a["sensor_width"]), int(a["sensor_height"])),
                     frame_size=(int(a["frame_width"]), int(a["frame_height"])),
-                    window_us=Fraction(int(a["window_us_numerator"]), int(a["window_us_denominator"])),
+                    window_us=Fraction(
+                        int(a["window_us_numerator"]), int(a["window_us_denominator"])
+                    ),
                 )
                 n = int(a["n_frames"])
                 for name in ("packed", "popcounts", "times_us"):
@@ -345,7 +380,8 @@ class ReferenceDatabase:
                     kind = str(f["positions"].attrs["kind"])
                 metadata = {
                     k[5:]: (v.item() if hasattr(v, "item") else v)
-                    for k, v in a.items() if k.startswith("meta_")
+                    for k, v in a.items()
+                    if k.startswith("meta_")
                 }
         except (OSError, KeyError) as err:
             raise ValueError(f"{path} is truncated or corrupt: {err}") from None
@@ -357,6 +393,11 @@ class ReferenceDatabase:
         if popcounts.shape != (n,) or not np.array_equal(popcount(packed), popcounts):
             raise ValueError(f"{path}: stored popcounts do not match the frames (corrupt file)")
         return cls(
-            packed=packed, popcounts=popcounts, times_us=times, config=config,
-            positions=positions, position_kind=kind, metadata=metadata,
+            packed=packed,
+            popcounts=popcounts,
+            times_us=times,
+            config=config,
+            positions=positions,
+            position_kind=kind,
+            metadata=metadata,
         )

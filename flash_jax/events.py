@@ -88,9 +88,7 @@ def _polarity(p) -> np.ndarray:
     allowed_01 = np.isin(values, [0, 1]).all()
     allowed_pm = np.isin(values, [-1, 1]).all()
     if not (allowed_01 or allowed_pm):
-        raise ValueError(
-            f"p must be bool, 0/1 or -1/+1, got values {values[:8].tolist()}"
-        )
+        raise ValueError(f"p must be bool, 0/1 or -1/+1, got values {values[:8].tolist()}")
     return (arr > 0).astype(np.int8)
 
 
@@ -219,4 +217,4 @@ def events_between(events: np.ndarray, t0, t1) -> np.ndarray:
     t = events["t"]
     lo = 0 if t0 is None else int(np.searchsorted(t, t0, side="left"))
     hi = len(t) if t1 is None else int(np.searchsorted(t, t1, side="left"))
-    return events[lo:max(lo, hi)]
+    return events[lo : max(lo, hi)]

@@ -98,7 +98,9 @@ def _pair(name, value) -> tuple[int, int]:
             raise TypeError
         a, b = int(a), int(b)
     except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a pair (width, height) of integers, got {value!r}") from None
+        raise TypeError(
+            f"{name} must be a pair (width, height) of integers, got {value!r}"
+        ) from None
     if a <= 0 or b <= 0:
         raise ValueError(f"{name} must be positive, got {(a, b)}")
     return a, b
@@ -182,9 +184,11 @@ def count_frames(
 
     Args:
       dtype: unsigned output type, ``uint8``, ``uint16`` (default) or
-        ``uint32``. Counts above the type's maximum **saturate** (a uint8
-        database of 1.3 M 86x65 frames takes 0.73 GB; at sub-ms windows counts
-        rarely exceed a few events per pixel).
+        ``uint32``. Counts above the type's maximum **saturate** (at sub-ms
+        windows counts rarely exceed a few events per pixel). A uint8 stack
+        of N 86x65 frames takes N * 5,590 bytes: 0.56 GB for 10^5 frames,
+        7.3 GB for the 1.3 M frames of QCR at 0.125 ms (use the 150-pixel
+        baselines, or subsample, at that scale).
 
     Returns:
       ``(frames, starts_us)``: ``dtype (n_windows, H, W)`` and float64 starts.

@@ -26,8 +26,13 @@ import numpy as np
 
 __all__ = ["WindowGrid", "as_window_us", "format_window", "window_grid"]
 
-_UNITS = {"ns": Fraction(1, 1000), "us": Fraction(1), "µs": Fraction(1), "ms": Fraction(1000),
-          "s": Fraction(1_000_000)}
+_UNITS = {
+    "ns": Fraction(1, 1000),
+    "us": Fraction(1),
+    "µs": Fraction(1),
+    "ms": Fraction(1000),
+    "s": Fraction(1_000_000),
+}
 _DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(ns|us|µs|ms|s)?\s*$")
 _INT64_SAFE = 2**62
 

@@ -15,5 +15,7 @@ AEDAT_CLIP = SHARED / "data" / "davis346_road.aedat4"
 def aedat_clip() -> Path:
     """Path of the real DAVIS346 clip in ../shared, or skip when it is absent."""
     if not AEDAT_CLIP.exists():
-        pytest.skip(f"shared data not found at {AEDAT_CLIP} (CI places ../shared beside the checkout)")
+        pytest.skip(
+            f"shared data not found at {AEDAT_CLIP} (CI places ../shared beside the checkout)"
+        )
     return AEDAT_CLIP

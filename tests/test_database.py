@@ -173,6 +173,10 @@ def test_constructor_validates():
         )
     with pytest.raises(ValueError, match="positions"):
         ReferenceDatabase(
-            packed=np.zeros((2, 175), np.uint32), popcounts=[0, 0], times_us=[0, 1],
-            config=config, positions=np.zeros((3, 1)), position_kind="metres",
+            packed=np.zeros((2, 175), np.uint32),
+            popcounts=[0, 0],
+            times_us=[0, 1],
+            config=config,
+            positions=np.zeros((3, 1)),
+            position_kind="metres",
         )

@@ -1,0 +1,347 @@
+"""The experiment runner: traverses x window sizes x methods -> one tidy table.
+
+:func:`evaluate` takes a reference and a query :class:`~flash_jax.Traverse`,
+a list of window sizes and a list of method names (:data:`flash_jax.METHODS`),
+and returns one row per (window, method)::
+
+    method, window_ms, window_us, recall@1, recall@5, tcm_cdf@1ms,
+    n_ref, n_query, n_query_windows, query_subset, query_step, seconds,
+    frame_seconds
+
+Frames for one window size are built once and shared by all methods that
+need them (packed binary frames for Flash, count frames for the baselines).
+Ground truth is the traverses' positions at the window **starts**; a match is
+correct within ``tolerance`` (units of the position kind; edge inclusive, see
+:func:`flash_jax.match_is_correct`). Recall uses all evaluated queries as the
+denominator (empty windows included).
+
+Query traverses at sub-ms windows have millions of windows, so a documented
+subset can be evaluated (:class:`QuerySubset`: a time range, every k-th
+window, at most n evenly spaced queries, or runs of consecutive windows);
+the row says which subset was used. TCM is computed within each run of
+consecutive evaluated queries (spacing ``step * window``) and pooled over
+runs: evenly spaced queries far apart (spacing > 1 ms) have a TCM CDF@1ms of
+0 by definition, so use ``blocks`` for the TCM at sub-ms windows.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_path
+from .frames import DEFAULT_FRAME_SIZE, count_frames, packed_frames
+from .ground_truth import match_is_correct
+from .methods import get_method
+from .metrics import recall_at_n, tcm_cdf_at
+from .traverse import Traverse
+from .windows import as_window_us
+
+__all__ = [
+    "TABLE_COLUMNS",
+    "EvaluationResult",
+    "QuerySubset",
+    "evaluate",
+    "pooled_tcm_cdf_at",
+    "save_table",
+]
+
+TABLE_COLUMNS = (
+    "method",
+    "window_ms",
+    "window_us",
+    "recall@1",
+    "recall@5",
+    "tcm_cdf@1ms",
+    "n_ref",
+    "n_query",
+    "n_query_windows",
+    "query_subset",
+    "query_step",
+    "seconds",
+    "frame_seconds",
+)
+
+
+@dataclass(frozen=True)
+class QuerySubset:
+    """Which query windows to evaluate.
+
+    Selection happens in this order: the time range, then every ``step``-th
+    window, then either ``blocks`` (contiguous runs) or ``max_queries``.
+
+    Attributes:
+      step: every ``step``-th window (1 = all).
+      t_range_us: optional ``(t0, t1)``: only windows starting in
+        ``[t0, t1)`` (µs, the query traverse's clock).
+      max_queries: optional cap; if more windows remain, the step is
+        enlarged so that at most ``max_queries`` evenly spaced windows remain.
+      blocks: optional number of contiguous runs of ``block_size`` windows,
+        evenly spread over the traverse. TCM needs consecutive queries, so
+        this is the subset to use for the TCM at sub-ms windows; the TCM of
+        each run starts at the run's first window (``t_0 = 0``) and the
+        distribution is pooled over runs, normalised by all evaluated queries.
+      block_size: windows per run (with ``blocks``).
+    """
+
+    step: int = 1
+    t_range_us: tuple[float, float] | None = None
+    max_queries: int | None = None
+    blocks: int | None = None
+    block_size: int = 32
+
+    def __post_init__(self):
+        for name in ("step", "block_size"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        for name in ("max_queries", "blocks"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or int(v) != v or v < 1):
+                raise ValueError(f"{name} must be a positive integer or None, got {v!r}")
+        if self.blocks is not None and self.max_queries is not None:
+            raise ValueError("give either blocks or max_queries, not both")
+        if self.t_range_us is not None and not (self.t_range_us[0] < self.t_range_us[1]):
+            raise ValueError(f"t_range_us must be (t0, t1) with t0 < t1, got {self.t_range_us}")
+
+    def select(self, starts_us: np.ndarray) -> tuple[np.ndarray, int, list[tuple[int, int]]]:
+        """Select windows from their start times.
+
+        Returns:
+          ``(indices, step, runs)``: the selected window indices (increasing),
+          the spacing between consecutive selected windows within a run (in
+          windows), and the runs as ``(begin, end)`` slices of ``indices``.
+        """
+        idx = np.arange(len(starts_us))
+        if self.t_range_us is not None:
+            t0, t1 = self.t_range_us
+            idx = idx[(starts_us >= t0) & (starts_us < t1)]
+        step = int(self.step)
+        if self.blocks is not None:
+            idx = idx[::step]
+            size = min(self.block_size, len(idx))
+            n_blocks = min(self.blocks, len(idx) // size) if size else 0
+            if n_blocks == 0:
+                return idx[:0], step, []
+            firsts = np.linspace(0, len(idx) - size, n_blocks).round().astype(int)
+            firsts = np.unique(firsts)
+            # runs may touch but never overlap: linspace spacing >= size when n_blocks*size <= n
+            chosen = np.concatenate([idx[f : f + size] for f in firsts])
+            runs = [(i * size, (i + 1) * size) for i in range(len(firsts))]
+            return chosen, step, runs
+        if self.max_queries is not None and math.ceil(len(idx) / step) > self.max_queries:
+            step = math.ceil(len(idx) / self.max_queries)
+        idx = idx[::step]
+        return idx, step, [(0, len(idx))]
+
+    def describe(self, step: int) -> str:
+        """A label for the output table, e.g. ``'10 runs of 32 windows, every window'``."""
+        parts = []
+        if self.blocks is not None:
+            parts.append(f"{self.blocks} runs of {self.block_size} consecutive windows")
+        parts.append(f"every {step}th window" if step > 1 else "every window")
+        if self.t_range_us is not None:
+            parts.append(f"starting in [{self.t_range_us[0]:g}, {self.t_range_us[1]:g}) us")
+        return ", ".join(parts)
+
+
+def pooled_tcm_cdf_at(correct, runs, window_us, *, horizon_ms=1.0) -> float:
+    """TCM CDF at the horizon, pooled over runs of consecutive queries.
+
+    ``sum over runs of #{TCM <= horizon}`` divided by all queries: each run
+    is an independent traverse segment (``t_0`` = its first window).
+    """
+    correct = np.asarray(correct, dtype=bool)
+    total = 0.0
+    for begin, end in runs:
+        if end > begin:
+            total += tcm_cdf_at(correct[begin:end], window_us, horizon_ms=horizon_ms) * (
+                end - begin
+            )
+    return total / len(correct) if len(correct) else float("nan")
+
+
+@dataclass
+class EvaluationResult:
+    """What :func:`evaluate` returns.
+
+    Attributes:
+      rows: the tidy table (list of dicts with :data:`TABLE_COLUMNS`).
+      correct: ``(method, window_us) -> bool (n_query,)`` top-1 correctness
+        of the evaluated queries in traverse order (for TCM plots).
+      matches: ``(method, window_us) -> int32 (n_query, top_n)`` best first.
+    """
+
+    rows: list[dict] = field(default_factory=list)
+    correct: dict = field(default_factory=dict)
+    matches: dict = field(default_factory=dict)
+
+
+def _frames(traverse: Traverse, window, kind: str, frame_size, count_dtype):
+    if kind == "binary":
+        return packed_frames(
+            traverse.events, window, sensor_size=traverse.sensor_size, frame_size=frame_size
+        )
+    return count_frames(
+        traverse.events,
+        window,
+        sensor_size=traverse.sensor_size,
+        frame_size=frame_size,
+        dtype=count_dtype,
+    )
+
+
+def evaluate(
+    reference: Traverse,
+    query: Traverse,
+    *,
+    windows: Sequence,
+    methods: Sequence[str] = ("flash",),
+    tolerance: float,
+    frame_size=DEFAULT_FRAME_SIZE,
+    query_subset: QuerySubset = QuerySubset(),
+    top_n: int = 5,
+    horizon_ms: float = 1.0,
+    count_dtype=np.uint8,
+    method_options: dict | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> EvaluationResult:
+    """Evaluate every method at every window size on a reference/query pair.
+
+    Args:
+      reference: the reference traverse (the database).
+      query: the query traverse (same route, another time).
+      windows: window durations (µs numbers or strings such as ``"0.125ms"``).
+      methods: names from :data:`flash_jax.METHODS`.
+      tolerance: ground-truth tolerance in the unit of the positions' kind
+        (metres, percent, frames).
+      frame_size: ``(width, height)`` of the frames.
+      query_subset: which query windows to evaluate (see :class:`QuerySubset`).
+      top_n: how many matches to keep per query (for Recall@N; >= 5 for the
+        table's recall@5 column, which is NaN otherwise).
+      horizon_ms: horizon of the TCM CDF column (1 ms in the paper).
+      count_dtype: dtype of count frames (uint8 saturates at 255; see
+        :func:`flash_jax.count_frames`).
+      method_options: optional ``name -> dict`` of options for
+        :func:`flash_jax.get_method` (e.g. the number of pixels).
+      progress: called with a short label after each (window, method).
+
+    Returns:
+      An :class:`EvaluationResult`.
+
+    Raises:
+      ValueError: different sensors or position kinds, unknown methods,
+        no complete window, empty method or window lists.
+    """
+    if reference.sensor_size != query.sensor_size:
+        raise ValueError(
+            f"reference sensor {reference.sensor_size} differs from query sensor "
+            f"{query.sensor_size}"
+        )
+    if reference.positions.kind != query.positions.kind:
+        raise ValueError(
+            f"reference positions are {reference.positions.kind!r} but query positions are "
+            f"{query.positions.kind!r}"
+        )
+    if not windows or not methods:
+        raise ValueError("give at least one window size and one method")
+    options = dict(method_options or {})
+    resolved = {name: get_method(name, **options.get(name, {})) for name in methods}
+    kind = reference.positions.kind
+    result = EvaluationResult()
+    for window in windows:
+        w = as_window_us(window)
+        frames: dict[str, tuple] = {}
+        for name, method in resolved.items():
+            t0 = time.perf_counter()
+            if method.frames not in frames:
+                ref_f, ref_t = _frames(reference, w, method.frames, frame_size, count_dtype)
+                q_f, q_t = _frames(query, w, method.frames, frame_size, count_dtype)
+                if len(ref_f) == 0 or len(q_f) == 0:
+                    raise ValueError(
+                        f"no complete {float(w)} us window in the "
+                        f"{'reference' if len(ref_f) == 0 else 'query'} traverse"
+                    )
+                sel, step, runs = query_subset.select(q_t)
+                if len(sel) == 0:
+                    raise ValueError(f"the query subset selects no window ({query_subset})")
+                frames[method.frames] = (ref_f, ref_t, q_f[sel], q_t[sel], len(q_f), step, runs)
+            ref_f, ref_t, q_f, q_t, n_windows, step, runs = frames[method.frames]
+            t_build = time.perf_counter() - t0
+            k = min(top_n, len(ref_f))
+            t0 = time.perf_counter()
+            prepared = method.prepare(ref_f)
+            idx, _ = method.match(prepared, q_f, top_k=k)
+            idx = np.asarray(idx)
+            seconds = time.perf_counter() - t0
+            correct = match_is_correct(
+                query.positions.at(q_t),
+                reference.positions.at(ref_t),
+                idx,
+                tolerance=tolerance,
+                kind=kind,
+            )
+            spacing = w * step
+            row = {
+                "method": name,
+                "window_ms": float(w) / 1000.0,
+                "window_us": float(w),
+                "recall@1": recall_at_n(correct, 1),
+                "recall@5": recall_at_n(correct, 5) if k >= 5 else float("nan"),
+                "tcm_cdf@1ms": pooled_tcm_cdf_at(
+                    correct[:, 0], runs, spacing, horizon_ms=horizon_ms
+                ),
+                "n_ref": int(len(ref_f)),
+                "n_query": int(len(q_f)),
+                "n_query_windows": int(n_windows),
+                "query_subset": query_subset.describe(step),
+                "query_step": int(step),
+                "seconds": seconds,
+                "frame_seconds": t_build,
+            }
+            result.rows.append(row)
+            result.correct[(name, float(w))] = correct[:, 0]
+            result.matches[(name, float(w))] = idx
+            if progress is not None:
+                progress(f"{name} @ {float(w) / 1000:g} ms")
+    return result
+
+
+def save_table(rows: Sequence[dict], path) -> Path:
+    """Write a tidy table as CSV (``.csv``) or JSON (anything else), atomically."""
+    path = Path(path)
+    rows = [dict(r) for r in rows]
+    with atomic_path(path) as tmp:
+        if path.suffix.lower() == ".csv":
+            columns = list(dict.fromkeys(k for r in rows for k in r))
+            with open(tmp, "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=columns)
+                writer.writeheader()
+                writer.writerows(rows)
+        else:
+            clean = [{k: _json_value(v) for k, v in r.items()} for r in rows]
+            with open(tmp, "w") as f:
+                json.dump(clean, f, indent=2, default=_json_default, allow_nan=False)
+                f.write("\n")
+    return path
+
+
+def _json_value(value):
+    if isinstance(value, float | np.floating) and not np.isfinite(value):
+        return None  # JSON has no NaN
+    return value
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
