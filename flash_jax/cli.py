@@ -155,24 +155,17 @@ def cmd_stats(args) -> int:
 
 
 def _traverses(args):
-    if args.dataset == "synthetic":
-        from .simulator import load_synthetic
-
-        ref = load_synthetic(
-            args.reference or f"{args.preset}-ref", cache_dir=args.cache, duration_s=args.duration
-        )
-        qry = load_synthetic(
-            args.query or f"{args.preset}-query", cache_dir=args.cache, duration_s=args.duration
-        )
-        return ref, qry
     from .datasets import load_traverse
 
-    if not (args.root and args.reference and args.query):
-        raise CliError(f"--dataset {args.dataset} needs --root, --reference and --query")
-    return (
-        load_traverse(args.dataset, args.reference, root=args.root),
-        load_traverse(args.dataset, args.query, root=args.root),
-    )
+    if args.dataset == "synthetic":
+        names = (args.reference or f"{args.preset}-ref", args.query or f"{args.preset}-query")
+        kw = {"duration_s": args.duration}
+        root = args.cache
+    else:
+        if not (args.root and args.reference and args.query):
+            raise CliError(f"--dataset {args.dataset} needs --root, --reference and --query")
+        names, kw, root = (args.reference, args.query), {}, args.root
+    return tuple(load_traverse(args.dataset, name, root=root, **kw) for name in names)
 
 
 _DEFAULT_TOLERANCE = {"metres": 0.5, "latlon": 70.0, "percent": 2.0, "frame": 2.0}

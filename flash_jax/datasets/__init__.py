@@ -26,17 +26,20 @@ __all__ = [
     "read_nmea",
 ]
 
-DATASETS = ("brisbane", "qcr")
+DATASETS = ("brisbane", "qcr", "synthetic")
 
 
-def load_traverse(dataset: str, traverse: str, *, root, **options) -> Traverse:
-    """Load one traverse of a real dataset.
+def load_traverse(dataset: str, traverse: str, *, root=None, **options) -> Traverse:
+    """Load one traverse of a dataset.
 
     Args:
-      dataset: ``"brisbane"`` or ``"qcr"``.
+      dataset: ``"brisbane"``, ``"qcr"`` or ``"synthetic"`` (the simulator's
+        standard traverses, e.g. ``"indoor-ref"``; no files needed).
       traverse: a traverse name of that dataset.
-      root: the folder holding its files.
-      **options: keyword options of :func:`load_brisbane` / :func:`load_qcr`.
+      root: the folder holding its files (brisbane, qcr); for synthetic, an
+        optional cache folder for the simulated events.
+      **options: keyword options of :func:`load_brisbane` / :func:`load_qcr`
+        / :func:`flash_jax.simulator.load_synthetic`.
 
     Returns:
       A :class:`flash_jax.Traverse`.
@@ -44,6 +47,12 @@ def load_traverse(dataset: str, traverse: str, *, root, **options) -> Traverse:
     Raises:
       ValueError: unknown dataset (and as the dataset loader).
     """
+    if dataset == "synthetic":
+        from ..simulator import load_synthetic
+
+        return load_synthetic(traverse, cache_dir=root, **options)
+    if root is None:
+        raise ValueError(f"dataset {dataset!r} needs root= (the folder holding its files)")
     if dataset == "brisbane":
         return load_brisbane(traverse, root=root, **options)
     if dataset == "qcr":
