@@ -36,18 +36,21 @@ def _size(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 86x65, got {text!r}")
 
 
-def _windows(text: str) -> list[str]:
+def _window(text: str) -> str:
     from .windows import as_window_us
 
+    try:
+        as_window_us(text.strip())
+    except (ValueError, TypeError) as err:
+        raise argparse.ArgumentTypeError(str(err))
+    return text.strip()
+
+
+def _windows(text: str) -> list[str]:
     items = [t.strip() for t in text.split(",") if t.strip()]
     if not items:
         raise argparse.ArgumentTypeError("give at least one window, e.g. 0.125ms,1ms")
-    for item in items:
-        try:
-            as_window_us(item)
-        except (ValueError, TypeError) as err:
-            raise argparse.ArgumentTypeError(str(err))
-    return items
+    return [_window(item) for item in items]
 
 
 def _methods(text: str) -> list[str]:
@@ -177,7 +180,6 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
     from .evaluation import QuerySubset, evaluate, save_table
     from .plots import plot_recall_vs_window, plot_tcm_cdf
 
-    out.mkdir(parents=True, exist_ok=True)
     print(f"loading traverses ({args.dataset}) ...", flush=True)
     ref, qry = _traverses(args)
     tol = args.tolerance if args.tolerance is not None else _DEFAULT_TOLERANCE[ref.positions.kind]
@@ -220,6 +222,7 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
             "seconds",
         ],
     )
+    out.mkdir(parents=True, exist_ok=True)  # only once there is something to write
     save_table(result.rows, out / "results.csv")
     save_table(result.rows, out / "results.json")
     plot_recall_vs_window(
@@ -353,7 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
         cmd_index,
     )
     p.add_argument("events", help="event file (aedat4, parquet, bag, h5, txt, npy, npz)")
-    p.add_argument("--window", required=True, help="window duration with unit: 125us, 0.125ms")
+    p.add_argument(
+        "--window", type=_window, required=True, help="window duration with unit: 125us, 0.125ms"
+    )
     p.add_argument("--frame-size", type=_size, default=(86, 65), help="frame WxH (default 86x65)")
     p.add_argument("--out", required=True, help="database file (.h5)")
     event_options(p)

@@ -141,11 +141,18 @@ class QuerySubset:
         idx = idx[::step]
         return idx, step, [(0, len(idx))]
 
-    def describe(self, step: int) -> str:
-        """A label for the output table, e.g. ``'10 runs of 32 windows, every window'``."""
+    def describe(self, step: int, runs: Sequence[tuple[int, int]] | None = None) -> str:
+        """A label for the output table, e.g. ``'10 runs of 32 windows, every window'``.
+
+        ``runs`` (from :meth:`select`) gives the runs actually selected, which
+        are fewer or shorter than asked for when the traverse is too short.
+        """
         parts = []
         if self.blocks is not None:
-            parts.append(f"{self.blocks} runs of {self.block_size} consecutive windows")
+            n_runs, size = self.blocks, self.block_size
+            if runs is not None:
+                n_runs, size = len(runs), (runs[0][1] - runs[0][0] if runs else 0)
+            parts.append(f"{n_runs} runs of {size} consecutive windows")
         parts.append(f"every {step}th window" if step > 1 else "every window")
         if self.t_range_us is not None:
             parts.append(f"starting in [{self.t_range_us[0]:g}, {self.t_range_us[1]:g}) us")
@@ -301,7 +308,7 @@ def evaluate(
                 "n_ref": int(len(ref_f)),
                 "n_query": int(len(q_f)),
                 "n_query_windows": int(n_windows),
-                "query_subset": query_subset.describe(step),
+                "query_subset": query_subset.describe(step, runs),
                 "query_step": int(step),
                 "seconds": seconds,
                 "frame_seconds": t_build,

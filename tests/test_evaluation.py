@@ -1,0 +1,512 @@
+"""Tests of the experiment runner (flash_jax/evaluation.py).
+
+The traverses are built by hand so that the answers are known without running
+the code under test: every reference window shows one distinct random pattern
+of frame pixels ("place" ``i`` at ``i`` metres), and each query window shows
+an exact copy of one place's pattern. An exact copy is the unique best match
+of Flash (``S_w = |Q|`` only for ``R == Q``) and of SAD (distance 0), so the
+top-1 match is the shown place, and the query's position decides by design
+whether that match is correct.
+
+Flash compiles one kernel per shape and ``top_k``; the tests keep to few
+shapes (4-word frames, 200 references, 6 queries) so the file stays fast.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import flash_jax.evaluation as evaluation
+from flash_jax import (
+    EVENT_DTYPE,
+    Positions,
+    QuerySubset,
+    Traverse,
+    count_frames,
+    evaluate,
+    get_method,
+    match_is_correct,
+    packed_frames,
+    recall_at_n,
+    save_table,
+)
+from flash_jax.evaluation import TABLE_COLUMNS, pooled_tcm_cdf_at
+
+SENSOR = (32, 16)  # 2x2 sensor pixels per frame pixel
+FRAME = (16, 8)  # 128 pixels = 4 packed words
+W = 250  # us
+N_PLACES = 200
+CELLS_PER_PLACE = 10
+
+# The query: which place each of its 6 windows shows, and whether its position
+# is that place's (correct) or 50 m away from it (incorrect).
+SHOWN = np.array([17, 3, 150, 42, 99, 120])
+CORRECT = np.array([True, False, False, False, False, True])
+# recall@1 = 2/6; TCM (1-based t = 1, 6) = 1, 5 windows; the 1 ms horizon at
+# 0.25 ms windows is floor(1000 / 250) = 4 windows -> only TCM 1 counts: 1/6.
+RECALL1 = 2 / 6
+TCM_CDF_1MS = 1 / 6
+
+
+def _place_cells(n_places=N_PLACES, seed=0):
+    rng = np.random.default_rng(seed)
+    cells = [
+        rng.choice(FRAME[0] * FRAME[1], size=CELLS_PER_PLACE, replace=False)
+        for _ in range(n_places)
+    ]
+    assert len({tuple(sorted(c)) for c in cells}) == n_places  # all patterns distinct
+    return cells
+
+
+CELLS = _place_cells()
+
+
+def _events(places, window_us=W):
+    """Window ``i`` holds one event per cell of ``places[i]``, the first cell twice
+    (at the window's first and last microsecond, so every window is complete)."""
+    out = []
+    for i, place in enumerate(places):
+        t0 = i * window_us
+        cells = CELLS[place]
+        offsets = np.linspace(0, window_us - 2, len(cells)).astype(np.int64)
+        for c, off in zip(cells, offsets, strict=True):
+            fx, fy = c % FRAME[0], c // FRAME[0]
+            out.append((t0 + off, 2 * fx + 1, 2 * fy, 1))
+        fx, fy = cells[0] % FRAME[0], cells[0] // FRAME[0]
+        out.append((t0 + window_us - 1, 2 * fx, 2 * fy + 1, 0))
+    ev = np.array(out, dtype=EVENT_DTYPE)
+    return ev[np.argsort(ev["t"], kind="stable")]
+
+
+def _traverse(name, places, positions_m, *, kind="metres", sensor=SENSOR):
+    starts = np.arange(len(places), dtype=np.float64) * W
+    return Traverse(
+        name=name,
+        events=_events(places),
+        sensor_size=sensor,
+        positions=Positions(times_us=starts, values=np.asarray(positions_m, float), kind=kind),
+    )
+
+
+@pytest.fixture(scope="module")
+def pair():
+    ref = _traverse("ref", list(range(N_PLACES)), np.arange(N_PLACES))
+    q_pos = np.where(CORRECT, SHOWN, SHOWN + 50)
+    qry = _traverse("query", list(SHOWN), q_pos)
+    return ref, qry
+
+
+def _direct(ref, qry, name, window, top_k, **options):
+    """One method called directly, as a user would: (indices, correct)."""
+    method = get_method(name, **options)
+    if method.frames == "binary":
+        rf, rt = packed_frames(ref.events, window, sensor_size=SENSOR, frame_size=FRAME)
+        qf, qt = packed_frames(qry.events, window, sensor_size=SENSOR, frame_size=FRAME)
+    else:
+        rf, rt = count_frames(
+            ref.events, window, sensor_size=SENSOR, frame_size=FRAME, dtype=np.uint8
+        )
+        qf, qt = count_frames(
+            qry.events, window, sensor_size=SENSOR, frame_size=FRAME, dtype=np.uint8
+        )
+    idx, _ = method.match(method.prepare(rf), qf, top_k=top_k)
+    idx = np.asarray(idx)
+    correct = match_is_correct(
+        qry.positions.at(qt), ref.positions.at(rt), idx, tolerance=0.5, kind="metres"
+    )
+    return idx, correct
+
+
+# --------------------------------------------------------------------------- the table
+
+
+def test_rows_match_calling_each_method_directly(pair):
+    ref, qry = pair
+    methods = ("flash", "sad", "zoom")
+    result = evaluate(
+        ref, qry, windows=["0.25ms"], methods=methods, tolerance=0.5, frame_size=FRAME, top_n=5
+    )
+    assert [r["method"] for r in result.rows] == list(methods)
+    for row in result.rows:
+        assert set(row) == set(TABLE_COLUMNS)
+        name = row["method"]
+        idx, correct = _direct(ref, qry, name, W, 5)
+        np.testing.assert_array_equal(result.matches[(name, 250.0)], idx)
+        np.testing.assert_array_equal(result.correct[(name, 250.0)], correct[:, 0])
+        assert row["recall@1"] == recall_at_n(correct, 1)
+        assert row["recall@5"] == recall_at_n(correct, 5)
+        assert row["window_us"] == 250.0 and row["window_ms"] == 0.25
+        assert (row["n_ref"], row["n_query"], row["n_query_windows"]) == (N_PLACES, 6, 6)
+        assert row["query_step"] == 1
+        assert row["query_subset"] == "every window"
+        assert row["seconds"] >= 0 and row["frame_seconds"] >= 0
+    # independent of the code under test: the exact copies are found and the
+    # designed correctness gives recall@1 = 2/6 and a TCM CDF@1ms of 1/6
+    for name in ("flash", "sad"):
+        np.testing.assert_array_equal(result.matches[(name, 250.0)][:, 0], SHOWN)
+        np.testing.assert_array_equal(result.correct[(name, 250.0)], CORRECT)
+        row = next(r for r in result.rows if r["method"] == name)
+        assert row["recall@1"] == RECALL1
+        assert row["tcm_cdf@1ms"] == TCM_CDF_1MS
+
+
+class _ExactLookup:
+    """A stand-in method (no kernel to compile): the first reference frame equal to
+    the query frame (index 0 if none); records the frames it was given."""
+
+    def __init__(self, name, frames, log):
+        self.name, self.frames, self.log = name, frames, log
+
+    def prepare(self, ref_frames):
+        self.log.append((self.name, "prepare", ref_frames))
+        return ref_frames
+
+    def match(self, db, query_frames, *, top_k=None):
+        self.log.append((self.name, "match", query_frames))
+        ref = np.asarray(db).reshape(len(db), -1)
+        idx = np.zeros(len(query_frames), np.int32)
+        for q, frame in enumerate(np.asarray(query_frames).reshape(len(query_frames), -1)):
+            hits = np.flatnonzero((ref == frame).all(axis=1))
+            idx[q] = hits[0] if hits.size else 0
+        idx = np.repeat(idx[:, None], top_k, axis=1)
+        return idx, np.zeros(idx.shape, np.float32)
+
+
+@pytest.fixture
+def fake_methods(monkeypatch):
+    """Methods ``bin-a``, ``bin-b`` (packed frames), ``cnt-a``, ``cnt-b`` (counts)."""
+    log = []
+    real = evaluation.get_method
+
+    def get(name, **options):
+        if name[:4] in ("bin-", "cnt-"):
+            return _ExactLookup(name, "binary" if name[:3] == "bin" else "count", log)
+        return real(name, **options)
+
+    monkeypatch.setattr(evaluation, "get_method", get)
+    return log
+
+
+def test_frames_built_once_per_window_and_shared(pair, monkeypatch, fake_methods):
+    ref, qry = pair
+    calls = {"binary": [], "count": []}
+
+    def counting(kind, fn):
+        def wrapper(events, window, **kw):
+            calls[kind].append((len(events), float(window)))
+            return fn(events, window, **kw)
+
+        return wrapper
+
+    monkeypatch.setattr(evaluation, "packed_frames", counting("binary", packed_frames))
+    monkeypatch.setattr(evaluation, "count_frames", counting("count", count_frames))
+    labels = []
+    names = ["bin-a", "cnt-a", "bin-b", "cnt-b"]
+    result = evaluate(
+        ref,
+        qry,
+        windows=[250, "0.5ms"],
+        methods=names,
+        tolerance=0.5,
+        frame_size=FRAME,
+        top_n=5,
+        progress=labels.append,
+    )
+    expected = sorted((n, w) for w in (250.0, 500.0) for n in (len(ref.events), len(qry.events)))
+    assert sorted(calls["binary"]) == expected  # once per (traverse, window), not per method
+    assert sorted(calls["count"]) == expected
+    assert [(r["method"], r["window_us"]) for r in result.rows] == [
+        (m, w) for w in (250.0, 500.0) for m in names
+    ]
+    assert len(labels) == 8
+    # the two methods of a kind got the very same arrays at each window
+    for w in range(2):
+        step = fake_methods[8 * w : 8 * (w + 1)]
+        given = {(name, what): arr for name, what, arr in step}
+        for what in ("prepare", "match"):
+            assert given[("bin-a", what)] is given[("bin-b", what)]
+            assert given[("cnt-a", what)] is given[("cnt-b", what)]
+        assert given[("bin-a", "prepare")].dtype == np.uint32
+        assert given[("cnt-a", "prepare")].shape == (N_PLACES // (w + 1), FRAME[1], FRAME[0])
+    by_window = {w: [r for r in result.rows if r["window_us"] == w] for w in (250.0, 500.0)}
+    assert {(r["n_ref"], r["n_query"]) for r in by_window[250.0]} == {(200, 6)}
+    assert {(r["n_ref"], r["n_query"]) for r in by_window[500.0]} == {(100, 3)}
+    # exact copies found by both frame kinds: the designed correctness
+    for r in by_window[250.0]:
+        np.testing.assert_array_equal(result.matches[(r["method"], 250.0)][:, 0], SHOWN)
+        assert r["recall@1"] == RECALL1 and r["tcm_cdf@1ms"] == TCM_CDF_1MS
+
+
+# --------------------------------------------------------------------------- subsets
+
+
+STARTS = np.arange(10, dtype=np.float64) * 250.0
+
+
+@pytest.mark.parametrize(
+    "subset, indices, step",
+    [
+        pytest.param(QuerySubset(), list(range(10)), 1, id="all"),
+        pytest.param(QuerySubset(step=3), [0, 3, 6, 9], 3, id="step-3"),
+        pytest.param(QuerySubset(step=10), [0], 10, id="step-equals-n"),
+        # [t0, t1): 500 included, 1500 excluded
+        pytest.param(QuerySubset(t_range_us=(500, 1500)), [2, 3, 4, 5], 1, id="t-range-edges"),
+        pytest.param(QuerySubset(t_range_us=(501, 1501)), [3, 4, 5, 6], 1, id="t-range-inner"),
+        pytest.param(QuerySubset(step=2, t_range_us=(500, 2500)), [2, 4, 6, 8], 2, id="range-step"),
+        # ceil(10 / 4) = 3 -> 4 evenly spaced
+        pytest.param(QuerySubset(max_queries=4), [0, 3, 6, 9], 3, id="max-4"),
+        pytest.param(QuerySubset(max_queries=10), list(range(10)), 1, id="max-not-reached"),
+        pytest.param(QuerySubset(max_queries=1), [0], 10, id="max-1"),
+        # every 2nd leaves 5 > 3 -> the step grows to ceil(10 / 3) = 4
+        pytest.param(QuerySubset(step=2, max_queries=3), [0, 4, 8], 4, id="step-then-max"),
+    ],
+)
+def test_subset_step_range_max(subset, indices, step):
+    idx, got_step, runs = subset.select(STARTS)
+    assert idx.tolist() == indices
+    assert got_step == step
+    assert runs == [(0, len(indices))]
+
+
+def test_subset_blocks_are_consecutive_and_spread():
+    starts = np.arange(100, dtype=np.float64) * 250.0
+    idx, step, runs = QuerySubset(blocks=3, block_size=5).select(starts)
+    # firsts at linspace(0, 95, 3) = 0, 47.5, 95 -> 0, 48 (round half to even), 95
+    assert idx.tolist() == [0, 1, 2, 3, 4, 48, 49, 50, 51, 52, 95, 96, 97, 98, 99]
+    assert step == 1
+    assert runs == [(0, 5), (5, 10), (10, 15)]
+    idx, step, runs = QuerySubset(step=2, blocks=2, block_size=3).select(starts[:20])
+    # every 2nd window (10 left), runs of 3 at 0 and 7 of those
+    assert idx.tolist() == [0, 2, 4, 14, 16, 18]
+    assert step == 2 and runs == [(0, 3), (3, 6)]
+    # more runs asked for than fit: as many as fit, touching, never overlapping
+    idx, _, runs = QuerySubset(blocks=10, block_size=4).select(starts[:12])
+    assert idx.tolist() == list(range(12)) and runs == [(0, 4), (4, 8), (8, 12)]
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    n=st.integers(0, 300),
+    blocks=st.integers(1, 20),
+    size=st.integers(1, 40),
+    step=st.integers(1, 4),
+)
+def test_subset_blocks_property(n, blocks, size, step):
+    starts = np.arange(n, dtype=np.float64) * 125.0
+    idx, got_step, runs = QuerySubset(step=step, blocks=blocks, block_size=size).select(starts)
+    assert got_step == step
+    avail = len(range(0, n, step))
+    eff = min(size, avail)
+    n_runs = min(blocks, avail // eff) if eff else 0
+    assert len(runs) == n_runs
+    assert len(idx) == n_runs * eff
+    assert np.all(np.diff(idx) > 0)  # increasing: runs never overlap
+    assert np.all(idx % step == 0) and np.all(idx < max(n, 1))
+    for b, e in runs:
+        assert e - b == eff
+        assert np.all(np.diff(idx[b:e]) == step)  # consecutive (selected) windows
+    if n_runs >= 2:
+        firsts = np.array([idx[b] for b, _ in runs]) // step
+        # evenly spread: first run at the start, last run at the end, gaps within 1
+        assert firsts[0] == 0 and firsts[-1] == avail - eff
+        gaps = np.diff(firsts)
+        assert gaps.max() - gaps.min() <= 1
+
+
+def test_subset_validation():
+    with pytest.raises(ValueError, match="step"):
+        QuerySubset(step=0)
+    with pytest.raises(ValueError, match="block_size"):
+        QuerySubset(block_size=0)
+    with pytest.raises(ValueError, match="max_queries"):
+        QuerySubset(max_queries=0)
+    with pytest.raises(ValueError, match="either"):
+        QuerySubset(blocks=2, max_queries=3)
+    with pytest.raises(ValueError, match="t0 < t1"):
+        QuerySubset(t_range_us=(5, 5))
+
+
+def test_subset_in_evaluate_rows_describe_it(pair, fake_methods):
+    ref, qry = pair
+    cases = [
+        # windows 1..4 of the 6: correct = F F F F
+        (QuerySubset(t_range_us=(250, 1250)), [1, 2, 3, 4], 1, "[250, 1250) us", 0.0),
+        # windows 0 and 3 (step 3): correct = T F; 0.75 ms spacing > the 0.5 ms horizon
+        (QuerySubset(max_queries=2), [0, 3], 3, "every 3", 0.0),
+        # runs (0, 1) and (4, 5): T F | F T; TCM 1 | 2 -> both <= 2 windows (pooled, not
+        # concatenated: [T F F T] as one run would give TCM 1, 3 -> 1/4)
+        (QuerySubset(blocks=2, block_size=2), [0, 1, 4, 5], 1, "2 runs of 2", 2 / 4),
+        # 10 runs asked for, 2 of 3 fit: T F F | F F T; TCM 1 | 3 -> 1 of 6
+        (QuerySubset(blocks=10, block_size=3), [0, 1, 2, 3, 4, 5], 1, "2 runs of 3", 1 / 6),
+    ]
+    for subset, chosen, step, text, tcm in cases:
+        result = evaluate(
+            ref,
+            qry,
+            windows=[W],
+            methods=["cnt-a"],
+            tolerance=0.5,
+            frame_size=FRAME,
+            query_subset=subset,
+            top_n=1,
+            horizon_ms=0.5,
+        )
+        (row,) = result.rows
+        expect = CORRECT[chosen]
+        np.testing.assert_array_equal(result.correct[("cnt-a", 250.0)], expect)
+        np.testing.assert_array_equal(result.matches[("cnt-a", 250.0)][:, 0], SHOWN[chosen])
+        assert row["n_query"] == len(chosen) and row["n_query_windows"] == 6
+        assert row["query_step"] == step
+        assert text in row["query_subset"], row["query_subset"]
+        assert row["recall@1"] == expect.sum() / len(chosen)
+        assert row["tcm_cdf@1ms"] == tcm
+    # describe() states what was evaluated
+    assert "every 3" in QuerySubset(step=3).describe(3)
+    assert QuerySubset().describe(1) == "every window"
+
+
+# --------------------------------------------------------------------------- TCM pooling
+
+
+@pytest.mark.parametrize(
+    "correct, runs, window_us, horizon_ms, expected",
+    [
+        # runs [0,1,1,0] and [1,0,0,0]: TCM 2,1 | 1 windows; horizon 1 ms / 0.25 ms = 4
+        # windows: all three count -> 3 of 8 queries
+        pytest.param([0, 1, 1, 0, 1, 0, 0, 0], [(0, 4), (4, 8)], 250, 1.0, 3 / 8, id="brief"),
+        # horizon 0.25 ms = 1 window: only the TCMs of 1 -> 2 of 8
+        pytest.param([0, 1, 1, 0, 1, 0, 0, 0], [(0, 4), (4, 8)], 250, 0.25, 2 / 8, id="tau-1"),
+        # [1,0,0,0] | [0,0,0,1]: TCM 1 | 4 -> both <= 4 (one run [1,0,0,0,0,0,0,1]
+        # would give TCM 1, 7 -> 1/8): each run restarts at t_0 = 0
+        pytest.param([1, 0, 0, 0, 0, 0, 0, 1], [(0, 4), (4, 8)], 250, 1.0, 2 / 8, id="restart"),
+        pytest.param([1, 0, 0, 0, 0, 0, 0, 1], [(0, 8)], 250, 1.0, 1 / 8, id="one-run"),
+        # 0.5 ms windows: 2 windows in 1 ms; TCM 4 no longer counts
+        pytest.param([1, 0, 0, 0, 0, 0, 0, 1], [(0, 4), (4, 8)], 500, 1.0, 1 / 8, id="w-0.5ms"),
+        # a window longer than the horizon: nothing counts
+        pytest.param([1, 1, 1, 1], [(0, 2), (2, 4)], 2000, 1.0, 0.0, id="w>horizon"),
+        # 15.625 us: 64 windows in 1 ms; TCMs 64 and 65
+        pytest.param(
+            [0] * 63 + [1] + [0] * 64 + [1], [(0, 129)], 15.625, 1.0, 1 / 129, id="15.625us"
+        ),
+        pytest.param([0, 0, 0], [(0, 3)], 250, 1.0, 0.0, id="none-correct"),
+    ],
+)
+def test_pooled_tcm_cdf_at(correct, runs, window_us, horizon_ms, expected):
+    got = pooled_tcm_cdf_at(np.array(correct, bool), runs, window_us, horizon_ms=horizon_ms)
+    assert got == expected
+
+
+def test_pooled_tcm_cdf_at_no_queries_is_nan():
+    assert math.isnan(pooled_tcm_cdf_at(np.zeros(0, bool), [], 250))
+
+
+# --------------------------------------------------------------------------- errors
+
+
+def test_errors(pair):
+    ref, qry = pair
+    kw = dict(windows=[W], methods=["sad"], tolerance=0.5, frame_size=FRAME)
+    wide = _traverse("wide", list(SHOWN), SHOWN, sensor=(64, 16))
+    with pytest.raises(ValueError, match="sensor"):
+        evaluate(ref, wide, **kw)
+    pct = _traverse("pct", list(SHOWN), SHOWN / 2, kind="percent")
+    with pytest.raises(ValueError, match="positions"):
+        evaluate(ref, pct, **kw)
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        evaluate(ref, qry, **{**kw, "methods": ["sad", "nope"]})
+    with pytest.raises(ValueError, match="window"):
+        evaluate(ref, qry, **{**kw, "windows": []})
+    with pytest.raises(ValueError, match="method"):
+        evaluate(ref, qry, **{**kw, "methods": []})
+    with pytest.raises(ValueError, match="selects no window"):
+        evaluate(ref, qry, **kw, query_subset=QuerySubset(t_range_us=(1e9, 2e9)))
+    with pytest.raises(ValueError, match="no complete"):
+        evaluate(ref, qry, **{**kw, "windows": ["1s"]})
+
+
+# --------------------------------------------------------------------------- save_table
+
+
+ROWS = [
+    {
+        "method": "flash",
+        "window_ms": 0.125,
+        "recall@1": 0.1 + 0.2,
+        "n_ref": 3,
+        "recall@5": math.nan,
+    },
+    {
+        "method": "sad",
+        "window_ms": 1.0,
+        "recall@1": np.float32(0.5),
+        "n_ref": np.int64(7),
+        "recall@5": np.float64(np.inf),
+        "extra": "x, y",
+    },
+]
+
+
+def test_save_table_csv_round_trip(tmp_path):
+    path = save_table(ROWS, tmp_path / "t.csv")
+    assert path == tmp_path / "t.csv"
+    with open(path, newline="") as f:
+        back = list(csv.DictReader(f))
+    assert list(back[0]) == ["method", "window_ms", "recall@1", "n_ref", "recall@5", "extra"]
+    assert [r["method"] for r in back] == ["flash", "sad"]
+    assert float(back[0]["recall@1"]) == 0.1 + 0.2  # floats round-trip exactly
+    assert int(back[0]["n_ref"]) == 3 and int(back[1]["n_ref"]) == 7
+    assert math.isnan(float(back[0]["recall@5"])) and float(back[1]["recall@5"]) == math.inf
+    assert back[0]["extra"] == "" and back[1]["extra"] == "x, y"
+    assert os.listdir(tmp_path) == ["t.csv"]
+
+
+def test_save_table_json_round_trip(tmp_path):
+    path = save_table(ROWS, tmp_path / "t.json")
+    text = path.read_text()
+    assert "NaN" not in text and "Infinity" not in text  # valid JSON
+    back = json.loads(text)
+    assert back[0] == {
+        "method": "flash",
+        "window_ms": 0.125,
+        "recall@1": 0.1 + 0.2,
+        "n_ref": 3,
+        "recall@5": None,
+    }
+    assert back[1] == {
+        "method": "sad",
+        "window_ms": 1.0,
+        "recall@1": 0.5,
+        "n_ref": 7,
+        "recall@5": None,
+        "extra": "x, y",
+    }
+    assert os.listdir(tmp_path) == ["t.json"]
+
+
+class _Unprintable:
+    def __str__(self):
+        raise RuntimeError("cannot format")
+
+    __repr__ = __str__
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".json"])
+def test_save_table_is_atomic(tmp_path, suffix):
+    path = tmp_path / f"t{suffix}"
+    save_table(ROWS[:1], path)
+    before = path.read_bytes()
+    with pytest.raises(RuntimeError, match="cannot format"):
+        save_table([*ROWS, {"method": _Unprintable()}], path)
+    assert path.read_bytes() == before  # the old table is intact
+    assert os.listdir(tmp_path) == [path.name]  # and no temporary file is left
+    with pytest.raises(FileNotFoundError):
+        save_table(ROWS, tmp_path / "missing" / f"t{suffix}")
+    assert os.listdir(tmp_path) == [path.name]
