@@ -153,10 +153,15 @@ class QuerySubset:
             if runs is not None:
                 n_runs, size = len(runs), (runs[0][1] - runs[0][0] if runs else 0)
             parts.append(f"{n_runs} runs of {size} consecutive windows")
-        parts.append(f"every {step}th window" if step > 1 else "every window")
+        parts.append(f"every {_ordinal(step)} window" if step > 1 else "every window")
         if self.t_range_us is not None:
             parts.append(f"starting in [{self.t_range_us[0]:g}, {self.t_range_us[1]:g}) us")
         return ", ".join(parts)
+
+
+def _ordinal(n: int) -> str:
+    suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{suffix}"
 
 
 def pooled_tcm_cdf_at(correct, runs, window_us, *, horizon_ms=1.0) -> float:
