@@ -115,18 +115,10 @@ def add_subset_options(p: argparse.ArgumentParser, *, blocks=None, block_size=32
 def query_subset(args, query: fj.Traverse) -> fj.QuerySubset:
     """The :class:`flash_jax.QuerySubset` of the parsed options for this query traverse."""
     margin = args.margin if args.margin is not None else (0.5 if args.dataset == "synthetic" else 0)
-    t_range = None
-    if margin > 0:
-        t = query.events["t"]
-        t0, t1 = float(t[0]) + margin * 1e6, float(t[-1]) - margin * 1e6
-        if t1 <= t0:
-            raise SystemExit(f"--margin {margin} s leaves nothing of the {query.name} traverse")
-        t_range = (t0, t1)
+    kw = dict(step=args.query_step, margin_s=margin)
     if args.blocks is not None:
-        return fj.QuerySubset(
-            step=args.query_step, blocks=args.blocks, block_size=args.block_size, t_range_us=t_range
-        )
-    return fj.QuerySubset(step=args.query_step, max_queries=args.max_queries, t_range_us=t_range)
+        return fj.QuerySubset(blocks=args.blocks, block_size=args.block_size, **kw)
+    return fj.QuerySubset(max_queries=args.max_queries, **kw)
 
 
 def _synthetic_kw(args) -> dict:

@@ -183,10 +183,13 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
     print(f"loading traverses ({args.dataset}) ...", flush=True)
     ref, qry = _traverses(args)
     tol = args.tolerance if args.tolerance is not None else _DEFAULT_TOLERANCE[ref.positions.kind]
+    margin = args.margin if args.margin is not None else (0.5 if args.dataset == "synthetic" else 0)
     if args.max_queries is not None:
-        subset = QuerySubset(step=args.query_step, max_queries=args.max_queries)
+        subset = QuerySubset(step=args.query_step, max_queries=args.max_queries, margin_s=margin)
     else:
-        subset = QuerySubset(step=args.query_step, blocks=args.blocks, block_size=args.block_size)
+        subset = QuerySubset(
+            step=args.query_step, blocks=args.blocks, block_size=args.block_size, margin_s=margin
+        )
     bar = tqdm(total=len(windows) * len(methods), unit="run", desc="evaluating")
 
     def progress(label):
@@ -338,6 +341,14 @@ def build_parser() -> argparse.ArgumentParser:
             help="instead of runs: at most this many evenly spaced queries",
         )
         p.add_argument("--query-step", type=int, default=1, help="evaluate every k-th query")
+        p.add_argument(
+            "--margin",
+            type=float,
+            default=None,
+            help="seconds of the query traverse left out at each end (default 0.5 "
+            "on synthetic: its short route makes the first 0.5 m a free hit "
+            "for the tie rule's answer 'reference 0'; 0 on real data)",
+        )
 
     p = add(
         "demo",

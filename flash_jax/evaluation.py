@@ -89,6 +89,10 @@ class QuerySubset:
         each run starts at the run's first window (``t_0 = 0``) and the
         distribution is pooled over runs, normalised by all evaluated queries.
       block_size: windows per run (with ``blocks``).
+      margin_s: seconds of query windows left out at each end of the
+        traverse (applied before everything else). On short routes the
+        first ``tolerance`` metres are a free hit for the tie rule's answer
+        "reference 0" to empty queries; a margin removes that bias.
     """
 
     step: int = 1
@@ -96,8 +100,11 @@ class QuerySubset:
     max_queries: int | None = None
     blocks: int | None = None
     block_size: int = 32
+    margin_s: float = 0.0
 
     def __post_init__(self):
+        if not (self.margin_s >= 0):
+            raise ValueError(f"margin_s must be >= 0, got {self.margin_s!r}")
         for name in ("step", "block_size"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
@@ -120,9 +127,13 @@ class QuerySubset:
           windows), and the runs as ``(begin, end)`` slices of ``indices``.
         """
         idx = np.arange(len(starts_us))
+        if self.margin_s > 0 and len(starts_us):
+            lo = starts_us[0] + self.margin_s * 1e6
+            hi = starts_us[-1] - self.margin_s * 1e6
+            idx = idx[(starts_us >= lo) & (starts_us <= hi)]
         if self.t_range_us is not None:
             t0, t1 = self.t_range_us
-            idx = idx[(starts_us >= t0) & (starts_us < t1)]
+            idx = idx[(starts_us[idx] >= t0) & (starts_us[idx] < t1)]
         step = int(self.step)
         if self.blocks is not None:
             idx = idx[::step]
@@ -154,6 +165,8 @@ class QuerySubset:
                 n_runs, size = len(runs), (runs[0][1] - runs[0][0] if runs else 0)
             parts.append(f"{n_runs} runs of {size} consecutive windows")
         parts.append(f"every {_ordinal(step)} window" if step > 1 else "every window")
+        if self.margin_s > 0:
+            parts.append(f"{self.margin_s:g} s left out at each end")
         if self.t_range_us is not None:
             parts.append(f"starting in [{self.t_range_us[0]:g}, {self.t_range_us[1]:g}) us")
         return ", ".join(parts)

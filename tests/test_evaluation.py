@@ -510,3 +510,14 @@ def test_save_table_is_atomic(tmp_path, suffix):
     with pytest.raises(FileNotFoundError):
         save_table(ROWS, tmp_path / "missing" / f"t{suffix}")
     assert os.listdir(tmp_path) == [path.name]
+
+
+def test_margin_leaves_out_both_ends():
+    starts = np.arange(0.0, 3_000_000.0, 250_000.0)  # 12 windows of 0.25 s
+    idx, step, runs = QuerySubset(margin_s=0.5).select(starts)
+    # kept: starts in [0.5 s, 2.75 s - 0.5 s] -> 0.5, 0.75, ..., 2.25 s
+    np.testing.assert_array_equal(idx, np.arange(2, 10))
+    assert (step, runs) == (1, [(0, 8)])
+    assert "0.5 s left out at each end" in QuerySubset(margin_s=0.5).describe(1)
+    with pytest.raises(ValueError, match="margin_s"):
+        QuerySubset(margin_s=-1)

@@ -50,10 +50,7 @@ def _argv(cache, out, *extra):
 
 
 def _subset(qry, **kw):
-    t = qry.events["t"]
-    return fj.QuerySubset(
-        t_range_us=(float(t[0]) + MARGIN * 1e6, float(t[-1]) - MARGIN * 1e6), **kw
-    )
+    return fj.QuerySubset(margin_s=MARGIN, **kw)
 
 
 def _outputs(out: Path, *stems: str):
