@@ -11,20 +11,45 @@ For a query ``Q`` and a reference ``R`` (packed binary frames, see
 
 Scores are **higher is better**; matrices are ``scores[query, ref]``.
 
-Exactness: ranking never goes through a float. Two candidates are compared by
-integer cross-multiplication ``S1 * M2 > S2 * M1`` (``M = max(|R|, |Q|, 1)``),
-with a 2-limb split when ``n_pixels**2`` would overflow int32, so the kernel
-equals a rational (numpy ``Fraction``) reference bit for bit on every backend.
-Ties go to the lowest reference index, also across chunk boundaries. The
-returned *score* is ``S_w`` rounded to float32 (``S`` without RAC, exact).
+Exactness: the ranking is exact, ties go to the lowest reference index (also
+across chunk boundaries), and the kernel equals a rational (``Fraction``)
+reference bit for bit. Per chunk, a vectorised float32 pass finds
+``k_max = max fl(S / M)`` (``M = max(|R|, |Q|, 1)``). IEEE division is
+correctly rounded, hence monotone: ``S1/M1 > S2/M2`` implies
+``fl(S1/M1) >= fl(S2/M2)``, so every exact maximiser has ``fl(S/M) = k_max``;
+the kernel keeps the wider candidate set ``fl(S/M) >= k_max - |k_max| 2**-20``
+(safe for any division error below ~2**-22). The winner among the candidates
+is then found exactly with integer cross-multiplication ``S1 * M2 > S2 * M1``
+(a 2-limb split when ``n_pixels**2`` would overflow int32): start from the
+lowest-index candidate and, while some candidate is strictly better, move to
+the lowest-index strictly better one. That ends on the lowest-index exact
+maximiser and usually takes zero iterations. Without RAC, ``S`` is an integer
+and the max / lowest-index pass is exact by itself. Chunk winners are merged
+into the running best with the same exact comparison. The returned *score* is
+``S_w`` rounded to float32 (``S`` without RAC, exact).
 
-Memory: the database is laid out once in word-major chunks
-``(n_chunks, n_words, chunk)`` (:func:`prepare_refs`); a ``lax.scan`` over the
-chunks carries each query's running best, so peak scratch is
-O(query_batch x chunk), never O(n_query x n_ref x n_words). One compilation per
-(query_batch, n_chunks, n_words, chunk, rac, top_k); a short last query batch
-is padded and a database whose size is not a multiple of the chunk is masked,
-so repeated calls never recompile.
+Layout and loops (see ``docs/perf-notes.md``): the database is laid out once
+as ``(n_chunks, chunk // 16, n_words, 16)`` uint32 (:func:`prepare_refs`):
+each row of 16 consecutive references is one 512-bit vector per word, and a
+row's words sit within 11 KB, so the vectorised loop touches few pages. Two
+compute layouts share it:
+
+* *references in lanes* (query blocks of fewer than 8 queries): per query, an
+  unrolled chain of ``popcount(q[w] & row[w])`` adds over the words, 16
+  references per vector (vmapped over the queries of the block);
+* *queries in lanes* (8 or more queries): the block is padded to a multiple of
+  16 and transposed to ``(n_blocks, n_words, 16)``; each database word is
+  broadcast against 16 queries, so one database load serves 16 comparisons.
+
+A ``lax.scan`` over the chunks is software-pipelined: step ``c`` computes the
+overlaps of chunk ``c`` into the carry and reduces those of chunk ``c - 1``
+(fusing the popcount chain into the reduction made XLA recompute it per
+consumer). Peak scratch is O(query_batch x chunk). One compilation per
+(query_batch, n_chunks, n_words, chunk, rac, top_k, layout); a short last
+query batch is padded and a database whose size is not a multiple of the
+chunk is masked, so repeated calls never recompile. On CPU the kernel is
+compiled with ``xla_cpu_prefer_vector_width=512`` (512-bit vectors where the
+CPU has them; a no-op elsewhere).
 """
 
 from __future__ import annotations
@@ -49,6 +74,13 @@ _INVALID_INDEX = np.iinfo(np.int32).max
 _SMALL_PRODUCTS = 46340  # n_pixels up to this: S1 * M2 fits int32
 _MAX_PIXELS = 1 << 17  # the 2-limb comparison holds up to here (346x260 = 89,960)
 _TRACE_COUNT = {"search": 0}
+_ROW = 16  # references per layout row (one 512-bit vector of uint32)
+_LANES = 16  # queries per lane block in the queries-in-lanes layout
+_LANES_FROM = 8  # query blocks at least this large use the queries-in-lanes layout
+_CANDIDATE_SLACK = 2.0**-20  # relative width of the float32 candidate filter
+_CPU_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+_UNROLL_WORDS = 256  # frames up to this many words unroll the whole word sum
+_WORD_GROUP = 128  # wider frames: a fori_loop over groups of this many unrolled words
 
 
 @dataclass(frozen=True)
@@ -56,22 +88,27 @@ class PreparedRefs:
     """A reference database laid out for :func:`flash_match` (device arrays).
 
     Attributes:
-      words: uint32 ``(n_chunks, n_words, chunk)``, word-major chunks, zero-padded.
+      words: uint32 ``(n_chunks, chunk // row, padded_words, row)``, ``row =
+        min(16, chunk)`` consecutive references per row, word-major inside a
+        row, zero-padded past ``n_refs`` (and, for frames wider than 256 words,
+        past ``n_words`` to a multiple of 128 words).
       popcounts: int32 ``(n_chunks, chunk)``, ``|R|`` per reference.
       n_refs: number of real references (the rest of the last chunk is padding).
+      frame_words: words per packed frame (``n_words``).
     """
 
     words: jax.Array
     popcounts: jax.Array
     n_refs: int
+    frame_words: int
 
     @property
     def n_words(self) -> int:
-        return int(self.words.shape[1])
+        return int(self.frame_words)
 
     @property
     def chunk(self) -> int:
-        return int(self.words.shape[2])
+        return int(self.words.shape[1] * self.words.shape[3])
 
 
 def _check_packed(name: str, arr) -> jax.Array | np.ndarray:
@@ -79,7 +116,8 @@ def _check_packed(name: str, arr) -> jax.Array | np.ndarray:
         arr = np.asarray(arr)
     if arr.dtype != np.uint32:
         raise TypeError(
-            f"{name} must be packed uint32 frames (see flash_jax.pack_frames), got dtype {arr.dtype}"
+            f"{name} must be packed uint32 frames (see flash_jax.pack_frames), "
+            f"got dtype {arr.dtype}"
         )
     if arr.ndim != 2:
         raise ValueError(f"{name} must have shape (n, n_words), got {tuple(arr.shape)}")
@@ -93,28 +131,38 @@ def _check_packed(name: str, arr) -> jax.Array | np.ndarray:
     return arr
 
 
-def prepare_refs(refs, *, ref_chunk: int = 2048) -> PreparedRefs:
+def prepare_refs(refs, *, ref_chunk: int = 512) -> PreparedRefs:
     """Lay a packed database out for :func:`flash_match` (once; reuse it).
 
     Args:
       refs: uint32 ``(n_ref, n_words)`` packed reference frames.
-      ref_chunk: references per scan step, a power of two (default 2048:
-        the best size measured on CPU; memory per step is
-        ``query_batch * ref_chunk * 4`` bytes).
+      ref_chunk: references per scan step, a power of two (default 512, the best
+        measured on CPU for 175-word frames; it is
+        capped at the database size rounded up to a power of two; memory per
+        step is ``query_batch * ref_chunk * 4`` bytes).
 
     Returns:
       A :class:`PreparedRefs` on the default device.
+
+    Raises:
+      TypeError: non-uint32 input.
+      ValueError: wrong shape, empty database, invalid ``ref_chunk``.
     """
     refs = _check_packed("refs", refs)
     if refs.shape[0] == 0:
         raise ValueError("the reference database is empty")
-    if not isinstance(ref_chunk, int | np.integer) or ref_chunk < 1 or ref_chunk & (ref_chunk - 1):
+    if (
+        isinstance(ref_chunk, bool)
+        or not isinstance(ref_chunk, int | np.integer)
+        or ref_chunk < 1
+        or ref_chunk & (ref_chunk - 1)
+    ):
         raise ValueError(f"ref_chunk must be a positive power of two, got {ref_chunk!r}")
     ref_chunk = int(min(ref_chunk, _next_pow2(refs.shape[0])))
     n_refs, n_words = refs.shape
     n_chunks = -(-n_refs // ref_chunk)
     words, pops = _layout(jnp.asarray(refs), n_chunks=n_chunks, chunk=ref_chunk)
-    return PreparedRefs(words=words, popcounts=pops, n_refs=int(n_refs))
+    return PreparedRefs(words=words, popcounts=pops, n_refs=int(n_refs), frame_words=int(n_words))
 
 
 def _next_pow2(n: int) -> int:
@@ -124,9 +172,11 @@ def _next_pow2(n: int) -> int:
 @functools.partial(jax.jit, static_argnames=("n_chunks", "chunk"))
 def _layout(refs, *, n_chunks, chunk):
     n_refs, n_words = refs.shape
-    padded = jnp.zeros((n_chunks * chunk, n_words), jnp.uint32).at[:n_refs].set(refs)
+    row = min(_ROW, chunk)
+    width = _padded_words(n_words)
+    padded = jnp.zeros((n_chunks * chunk, width), jnp.uint32).at[:n_refs, :n_words].set(refs)
     pops = jnp.sum(lax.population_count(padded), axis=1, dtype=jnp.int32)
-    words = padded.reshape(n_chunks, chunk, n_words).transpose(0, 2, 1)
+    words = padded.reshape(n_chunks, chunk // row, row, width).transpose(0, 1, 3, 2)
     return words, pops.reshape(n_chunks, chunk)
 
 
@@ -184,86 +234,246 @@ def _pad_pow2(cand):
         return cand
     fill = (-1, 1, _INVALID_INDEX)
     return tuple(
-        jnp.concatenate([x, jnp.full((extra,), f, x.dtype)]) for x, f in zip(cand, fill, strict=True)
+        jnp.concatenate([x, jnp.full((extra,), f, x.dtype)])
+        for x, f in zip(cand, fill, strict=True)
     )
+
+
+# --------------------------------------------------------------------------- overlaps
+
+
+def _padded_words(n_words: int) -> int:
+    if n_words <= _UNROLL_WORDS:
+        return n_words
+    return -(-n_words // _WORD_GROUP) * _WORD_GROUP
+
+
+def _word_groups(fn, q, rows, *, q_axis: int):
+    """``fn(q, rows)`` summed over groups of words (one unrolled group per loop step).
+
+    Frames up to ``_UNROLL_WORDS`` words are summed in one unrolled chain; wider
+    ones (346x260 = 2,812 words) in a ``fori_loop`` over groups of
+    ``_WORD_GROUP`` words, which keeps the compile time small.
+    """
+    n_words = rows.shape[1]
+    if n_words <= _UNROLL_WORDS:
+        return fn(q, rows)
+
+    def body(g, acc):
+        start = g * _WORD_GROUP
+        q_g = lax.dynamic_slice_in_dim(q, start, _WORD_GROUP, axis=q_axis)
+        rows_g = lax.dynamic_slice_in_dim(rows, start, _WORD_GROUP, axis=1)
+        return acc + fn(q_g, rows_g)
+
+    first = fn(
+        lax.slice_in_dim(q, 0, _WORD_GROUP, axis=q_axis),
+        lax.slice_in_dim(rows, 0, _WORD_GROUP, axis=1),
+    )
+    return lax.fori_loop(1, n_words // _WORD_GROUP, body, first)
+
+
+def _overlaps_refs_in_lanes(q, rows):
+    """``S`` of one query ``q (n_words,)`` against ``rows (n_rows, n_words, row)``.
+
+    Returns uint32 ``(n_rows, row)``; see :func:`_flat_overlaps`.
+
+    An unrolled chain of elementwise adds over the words: XLA compiles it to one
+    vectorised ``popcount`` loop, 16 references per vector (perf-notes.md item 1).
+    """
+    acc = lax.population_count(q[0] & rows[:, 0, :])
+    for w in range(1, rows.shape[1]):
+        acc = acc + lax.population_count(q[w] & rows[:, w, :])
+    return acc
+
+
+def _overlaps_queries_in_lanes(q_t, rows):
+    """``S[ref, query]`` of a lane-blocked batch ``q_t (n_blocks, n_words, lanes)``.
+
+    Each database word is broadcast against a block of queries (perf-notes.md
+    item 6), references outermost so that a row of the database is loaded once
+    for every query block. Returns uint32 ``(chunk, n_blocks, lanes)``; see
+    :func:`_flat_overlaps`.
+    """
+    n_rows, n_words, row = rows.shape
+    # reference-major (chunk, n_words): a transposed copy of the chunk, so that XLA
+    # broadcasts one scalar per (reference, word); indexing the row layout directly
+    # compiled to a ~10x slower loop.
+    refs = rows.transpose(0, 2, 1).reshape(n_rows * row, n_words)
+    acc = lax.population_count(refs[:, None, 0, None] & q_t[None, :, 0, :])
+    for w in range(1, n_words):
+        acc = acc + lax.population_count(refs[:, None, w, None] & q_t[None, :, w, :])
+    chunk, n_blocks, lanes = acc.shape
+    return acc
+
+
+def _flat_overlaps(acc, *, lanes: bool):
+    """Raw overlap accumulators -> int32 ``S[ref, query]`` (lanes) or ``S[query, ref]``.
+
+    Kept separate on purpose: the scan carries the raw uint32 accumulators, and
+    this cast + reshape runs on them in the next step. Casting or reshaping
+    before the carry made XLA compile the popcount loop ~7x slower.
+    """
+    if lanes:
+        chunk, n_blocks, n_lanes = acc.shape
+        return acc.astype(jnp.int32).reshape(chunk, n_blocks * n_lanes)
+    n_q, n_rows, row = acc.shape
+    return acc.astype(jnp.int32).reshape(n_q, n_rows * row)
+
+
+# --------------------------------------------------------------------------- exact top-1
+
+
+def _chunk_best(s, m, *, axis: int, rac: bool, wide: bool):
+    """Exact best ``(s, m, local index)`` along ``axis`` (keepdims), ties -> lowest index.
+
+    ``s`` is int32 with -1 for padding, ``m >= 1`` the RAC denominators (ignored
+    without RAC). See the module docstring for why the float32 filter is exact.
+    """
+    n = s.shape[axis]
+    iota = lax.broadcasted_iota(jnp.int32, s.shape, axis)
+    if not rac:
+        s_max = jnp.max(s, axis=axis, keepdims=True)
+        i0 = jnp.min(jnp.where(s == s_max, iota, n), axis=axis, keepdims=True)
+        return s_max, jnp.ones_like(s_max), i0
+    key = s.astype(jnp.float32) / m.astype(jnp.float32)
+    k_max = jnp.max(key, axis=axis, keepdims=True)
+    cand = key >= k_max - jnp.abs(k_max) * jnp.float32(_CANDIDATE_SLACK)
+
+    def pick(mask):
+        i = jnp.min(jnp.where(mask, iota, n), axis=axis, keepdims=True)
+        i = jnp.minimum(i, n - 1)
+        return (
+            i,
+            jnp.take_along_axis(s, i, axis=axis, mode="clip"),
+            jnp.take_along_axis(m, i, axis=axis, mode="clip"),
+        )
+
+    def strictly_better(s_c, m_c):
+        gt, _ = _compare(s, m, s_c, m_c, wide=wide)
+        return cand & gt
+
+    i0, s0, m0 = pick(cand)
+
+    def body(state):
+        i, s_c, m_c, mask = state
+        has = jnp.any(mask, axis=axis, keepdims=True)
+        i_new, s_new, m_new = pick(mask)
+        i = jnp.where(has, i_new, i)
+        s_c = jnp.where(has, s_new, s_c)
+        m_c = jnp.where(has, m_new, m_c)
+        return i, s_c, m_c, strictly_better(s_c, m_c)
+
+    i, s_c, m_c, _ = lax.while_loop(
+        lambda state: jnp.any(state[3]), body, (i0, s0, m0, strictly_better(s0, m0))
+    )
+    return s_c, m_c, i
 
 
 # --------------------------------------------------------------------------- the kernel
 
 
-def _query_overlaps(q, chunk_words):
-    """``S`` of one query ``q (n_words,)`` against a chunk ``(n_words, chunk)`` -> int32 (chunk,).
+def _search_impl(queries, ref_words, ref_pops, n_refs, *, rac, top_k, wide, lanes):
+    """Running best of a query block over all chunks: ``(idx, score)``, ``(n_q,)`` or ``(n_q, k)``.
 
-    The word sum is an unrolled chain of elementwise adds over word-major rows,
-    which XLA compiles to one vectorised popcount loop (perf-notes.md, item 1).
+    ``lanes`` selects the compute layout (module docstring). The scan is
+    software-pipelined: step ``c`` computes the overlaps of chunk ``c`` into the
+    carry and reduces those of chunk ``c - 1``.
     """
-    acc = lax.population_count(q[0] & chunk_words[0])
-    for w in range(1, chunk_words.shape[0]):
-        acc = acc + lax.population_count(q[w] & chunk_words[w])
-    return acc.astype(jnp.int32)
-
-
-def _query_search(q, ref_words, ref_pops, n_refs, *, rac: bool, top_k: int, wide: bool):
-    """Running top-k of one query over all chunks: ``(idx, score)`` each ``()`` or ``(top_k,)``.
-
-    The scan is software-pipelined: step ``c`` computes the overlaps of chunk
-    ``c`` into the carry and reduces those of chunk ``c - 1``. Reducing the
-    overlaps in the step that computes them lets XLA fuse the popcount chain
-    into every consumer of the reduction (recomputing it many times over,
-    ~50x slower, perf-notes.md items 2 and 4).
-    """
-    q_pop = jnp.sum(lax.population_count(q), dtype=jnp.int32)
-    chunk = ref_words.shape[2]
+    _TRACE_COUNT["search"] += 1  # runs at trace time only: counts compilations
+    n_q, n_words = queries.shape
+    if ref_words.shape[2] > n_words:  # frames wider than _UNROLL_WORDS: zero word padding
+        queries = jnp.pad(queries, ((0, 0), (0, ref_words.shape[2] - n_words)))
+        n_words = ref_words.shape[2]
+    chunk = ref_words.shape[1] * ref_words.shape[3]
+    q_pop = jnp.sum(lax.population_count(queries), axis=1, dtype=jnp.int32)  # (n_q,)
     lane = jnp.arange(chunk, dtype=jnp.int32)
+    if lanes:
+        # scores laid out [ref, query]: reduce over axis 0, queries stay in vector lanes
+        q_t = queries.reshape(n_q // _LANES, _LANES, n_words).transpose(0, 2, 1)
+        overlaps = lambda rows: _word_groups(_overlaps_queries_in_lanes, q_t, rows, q_axis=1)  # noqa: E731
+        axis, q_shape, r_shape = 0, (1, n_q), (chunk, 1)
+    else:
+        # scores laid out [query, ref]
+        def overlaps(rows):
+            one = functools.partial(_word_groups, _overlaps_refs_in_lanes, q_axis=0)
+            return jax.vmap(one, (0, None))(queries, rows)
 
-    def reduce(best, s, m, idx):
+        axis, q_shape, r_shape = 1, (n_q, 1), (1, chunk)
+
+    def denominators(pops):
+        if not rac:
+            return jnp.ones((1, 1), jnp.int32)
+        return jnp.maximum(jnp.maximum(pops.reshape(r_shape), q_pop.reshape(q_shape)), 1)
+
+    def reduce(best, acc, pops, base):
+        s = _flat_overlaps(acc, lanes=lanes)
+        idx = (base + lane).reshape(r_shape)
         s = jnp.where(idx < n_refs, s, -1)
+        m = jnp.broadcast_to(denominators(pops), s.shape)
         if top_k == 1:
-            new = _tree_best((s, m, idx), wide=wide)
+            s_c, m_c, i_c = (
+                x.reshape(n_q) for x in _chunk_best(s, m, axis=axis, rac=rac, wide=wide)
+            )
+            i_c = jnp.where(s_c >= 0, base + i_c, _INVALID_INDEX)
+            new = (s_c, m_c, i_c)
             keep = _better(best, new, wide=wide)
             return tuple(jnp.where(keep, x, y) for x, y in zip(best, new, strict=True))
-        new = _top_k((s, m, idx), top_k, wide=wide)
-        merged = _pad_pow2(tuple(jnp.concatenate([x, y]) for x, y in zip(best, new, strict=True)))
-        return _top_k(merged, top_k, wide=wide)
-
-    def weights(pops):
-        if rac:
-            return jnp.maximum(jnp.maximum(pops, q_pop), 1)
-        return jnp.ones_like(pops)
+        if axis == 0:
+            s, m = s.T, m.T
+        idx = jnp.broadcast_to((base + lane)[None, :], s.shape)
+        merge = functools.partial(_merge_top_k, k=top_k, wide=wide)
+        return jax.vmap(merge)(best, (s, m, idx))
 
     def step(carry, xs):
-        best, prev_s, prev_m, prev_idx = carry
-        words, pops, c = xs
-        s = _query_overlaps(q, words)
-        best = reduce(best, prev_s, prev_m, prev_idx)
-        return (best, s, weights(pops), c * chunk + lane), None
+        best, prev_s, prev_pops, prev_base = carry
+        rows, pops, c = xs
+        s = overlaps(rows)
+        best = reduce(best, prev_s, prev_pops, prev_base)
+        return (best, s, pops, c * chunk), None
 
-    shape = () if top_k == 1 else (top_k,)
+    shape = (n_q,) if top_k == 1 else (n_q, top_k)
     best0 = (
         jnp.full(shape, -1, jnp.int32),
         jnp.ones(shape, jnp.int32),
         jnp.full(shape, _INVALID_INDEX, jnp.int32),
     )
-    # chunk "-1": all invalid (index past n_refs), so the first reduction is a no-op.
-    init = (best0, jnp.full((chunk,), -1, jnp.int32), jnp.ones((chunk,), jnp.int32),
-            jnp.full((chunk,), _INVALID_INDEX, jnp.int32))
+    if lanes:
+        acc_shape = (chunk, n_q // _LANES, _LANES)
+    else:
+        acc_shape = (n_q, ref_words.shape[1], ref_words.shape[3])
+    # chunk "-1": all padding (index past n_refs), so the first reduction is a no-op.
+    init = (
+        best0,
+        jnp.zeros(acc_shape, jnp.uint32),
+        jnp.zeros((chunk,), jnp.int32),
+        jnp.int32(_INVALID_INDEX - chunk),
+    )
     xs = (ref_words, ref_pops, jnp.arange(ref_words.shape[0], dtype=jnp.int32))
-    (best, last_s, last_m, last_idx), _ = lax.scan(step, init, xs)
-    s, m, idx = reduce(best, last_s, last_m, last_idx)
+    (best, last_s, last_pops, last_base), _ = lax.scan(step, init, xs)
+    s, m, idx = reduce(best, last_s, last_pops, last_base)
     score = s.astype(jnp.float32)
     if rac:
-        score = q_pop.astype(jnp.float32) * score / m.astype(jnp.float32)
+        q_f = q_pop.astype(jnp.float32)
+        score = (q_f if top_k == 1 else q_f[:, None]) * score / m.astype(jnp.float32)
     return idx, score
 
 
-@functools.partial(jax.jit, static_argnames=("rac", "top_k", "wide"))
-def _search(queries, ref_words, ref_pops, n_refs, *, rac, top_k, wide):
-    _TRACE_COUNT["search"] += 1  # runs at trace time only: counts compilations
-    per_query = functools.partial(
-        _query_search, ref_words=ref_words, ref_pops=ref_pops, n_refs=n_refs,
-        rac=rac, top_k=top_k, wide=wide,
-    )
-    return jax.vmap(per_query)(queries)
+def _merge_top_k(best, cand, *, k: int, wide: bool):
+    """One query's running top-k ``best`` (each ``(k,)``) merged with a chunk's candidates."""
+    new = _top_k(cand, k, wide=wide)
+    merged = _pad_pow2(tuple(jnp.concatenate([x, y]) for x, y in zip(best, new, strict=True)))
+    return _top_k(merged, k, wide=wide)
+
+
+_STATIC = ("rac", "top_k", "wide", "lanes")
+_search_cpu = jax.jit(_search_impl, static_argnames=_STATIC, compiler_options=_CPU_OPTIONS)
+_search_any = jax.jit(_search_impl, static_argnames=_STATIC)
+
+
+def _search(queries, ref_words, ref_pops, n_refs, **options):
+    platforms = {d.platform for d in ref_words.devices()}
+    kernel = _search_cpu if platforms == {"cpu"} else _search_any
+    return kernel(queries, ref_words, ref_pops, n_refs, **options)
 
 
 def flash_match(
@@ -273,7 +483,7 @@ def flash_match(
     rac: bool = True,
     top_k: int | None = None,
     query_batch: int = 256,
-    ref_chunk: int = 2048,
+    ref_chunk: int = 512,
 ) -> tuple[jax.Array, jax.Array]:
     """Best reference(s) for every query, over the whole database.
 
@@ -285,14 +495,17 @@ def flash_match(
       rac: apply Reference Activity Compensation (default True).
       top_k: None for the single best match; an int for the ``top_k`` best in
         rank order (costs ``top_k`` selection passes per chunk).
-      query_batch: queries per compiled call; the last batch is padded.
+      query_batch: queries per compiled call; the last batch is padded. Blocks
+        of 8 or more queries use the queries-in-lanes layout (padded to a
+        multiple of 16).
       ref_chunk: references per scan step (power of two; ignored when
         ``refs`` is already prepared).
 
     Returns:
       ``(indices, scores)``: int32 and float32, shape ``(n_query,)`` (or
-      ``(n_query, top_k)``). Scores are ``S_w`` (``S`` without RAC). An empty
-      query scores 0 everywhere and gets index 0 (ties -> lowest index).
+      ``(n_query, top_k)``), ``indices[query]`` into the references. Scores
+      are ``S_w`` (``S`` without RAC). An empty query scores 0 everywhere and
+      gets index 0 (ties -> lowest index).
 
     Raises:
       TypeError: non-uint32 input.
@@ -311,13 +524,20 @@ def flash_match(
         raise ValueError(f"top_k must be a positive integer or None, got {top_k!r}")
     if k > prepared.n_refs:
         raise ValueError(f"top_k={k} exceeds the database size {prepared.n_refs}")
-    if isinstance(query_batch, bool) or not isinstance(query_batch, int | np.integer) or query_batch < 1:
+    if (
+        isinstance(query_batch, bool)
+        or not isinstance(query_batch, int | np.integer)
+        or query_batch < 1
+    ):
         raise ValueError(f"query_batch must be a positive integer, got {query_batch!r}")
     n_query = queries.shape[0]
     out_shape = (n_query,) if top_k is None else (n_query, k)
     if n_query == 0:
         return jnp.zeros(out_shape, jnp.int32), jnp.zeros(out_shape, jnp.float32)
     batch = int(min(query_batch, n_query))
+    lanes = batch >= _LANES_FROM
+    if lanes:
+        batch = -(-batch // _LANES) * _LANES
     wide = prepared.n_words * 32 > _SMALL_PRODUCTS
     n_refs = jnp.int32(prepared.n_refs)
     indices, scores = [], []
@@ -327,7 +547,14 @@ def flash_match(
         if valid < batch:
             block = jnp.concatenate([block, jnp.zeros((batch - valid, block.shape[1]), jnp.uint32)])
         idx, score = _search(
-            block, prepared.words, prepared.popcounts, n_refs, rac=rac, top_k=int(k), wide=wide
+            block,
+            prepared.words,
+            prepared.popcounts,
+            n_refs,
+            rac=rac,
+            top_k=int(k),
+            wide=wide,
+            lanes=lanes,
         )
         indices.append(idx[:valid])
         scores.append(score[:valid])
@@ -367,7 +594,8 @@ def flash_overlaps(queries, refs) -> np.ndarray:
 
 @jax.jit
 def _overlap_matrix(queries, refs):
-    return jax.vmap(lambda q: _query_overlaps(q, refs.T))(queries)
+    rows = refs.T[None]  # one row of all references: (1, n_words, n_ref)
+    return _flat_overlaps(jax.vmap(_overlaps_refs_in_lanes, (0, None))(queries, rows), lanes=False)
 
 
 def flash_scores(queries, refs, *, rac: bool = True) -> np.ndarray:
