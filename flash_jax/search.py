@@ -217,14 +217,27 @@ def _tree_best(cand, *, wide: bool):
 
 
 def _top_k(cand, k: int, *, wide: bool):
-    """The k best candidates in rank order, each ``(k,)``; removes winners round by round."""
+    """The k best candidates in rank order, each ``(k,)``; removes winners round by round.
+
+    The rounds are a ``fori_loop`` (one traced body), so compile time does not
+    grow with ``k``; unrolling them made ``top_k=20`` take about a minute to
+    compile on CPU.
+    """
     s, m, i = cand
-    picked = []
-    for _ in range(k):
+    out = (
+        jnp.full((k,), -1, jnp.int32),
+        jnp.ones((k,), jnp.int32),
+        jnp.full((k,), _INVALID_INDEX, jnp.int32),
+    )
+
+    def round_(r, state):
+        s, out = state
         best = _tree_best((s, m, i), wide=wide)
-        picked.append(best)
-        s = jnp.where(i == best[2], -1, s)
-    return tuple(jnp.stack(field) for field in zip(*picked, strict=True))
+        out = tuple(o.at[r].set(b) for o, b in zip(out, best, strict=True))
+        return jnp.where(i == best[2], -1, s), out
+
+    _, out = lax.fori_loop(0, k, round_, (s, out))
+    return out
 
 
 def _pad_pow2(cand):
