@@ -188,10 +188,15 @@ class ReferenceDatabase:
 
     # ------------------------------------------------------------------ querying
 
-    def prepared(self, *, ref_chunk: int = 2048) -> PreparedRefs:
-        """The device layout for :func:`flash_jax.flash_match` (built once, cached)."""
+    def prepared(self, *, ref_chunk: int | None = None) -> PreparedRefs:
+        """The device layout for :func:`flash_jax.flash_match` (built once, cached).
+
+        Args:
+          ref_chunk: references per scan step; None = the kernel's default.
+        """
         if ref_chunk not in self._prepared:
-            self._prepared[ref_chunk] = prepare_refs(self.packed, ref_chunk=ref_chunk)
+            options = {} if ref_chunk is None else {"ref_chunk": ref_chunk}
+            self._prepared[ref_chunk] = prepare_refs(self.packed, **options)
         return self._prepared[ref_chunk]
 
     def check_compatible(self, config: FrameConfig, *, check_window: bool = False) -> None:
@@ -221,7 +226,7 @@ class ReferenceDatabase:
         rac: bool = True,
         top_k: int | None = None,
         query_batch: int = 256,
-        ref_chunk: int = 2048,
+        ref_chunk: int | None = None,
     ):
         """Best reference(s) of packed query frames; see :func:`flash_jax.flash_match`.
 
