@@ -42,7 +42,7 @@ from .ground_truth import match_is_correct
 from .methods import get_method
 from .metrics import recall_at_n, tcm_cdf_at
 from .traverse import Traverse
-from .windows import as_window_us
+from .windows import as_window_us, window_grid
 
 __all__ = [
     "TABLE_COLUMNS",
@@ -209,18 +209,11 @@ class EvaluationResult:
     matches: dict = field(default_factory=dict)
 
 
-def _frames(traverse: Traverse, window, kind: str, frame_size, count_dtype):
+def _frames(traverse: Traverse, window, kind: str, frame_size, count_dtype, windows=None):
+    common = dict(sensor_size=traverse.sensor_size, frame_size=frame_size, windows=windows)
     if kind == "binary":
-        return packed_frames(
-            traverse.events, window, sensor_size=traverse.sensor_size, frame_size=frame_size
-        )
-    return count_frames(
-        traverse.events,
-        window,
-        sensor_size=traverse.sensor_size,
-        frame_size=frame_size,
-        dtype=count_dtype,
-    )
+        return packed_frames(traverse.events, window, **common)
+    return count_frames(traverse.events, window, dtype=count_dtype, **common)
 
 
 def evaluate(
@@ -288,16 +281,20 @@ def evaluate(
             t0 = time.perf_counter()
             if method.frames not in frames:
                 ref_f, ref_t = _frames(reference, w, method.frames, frame_size, count_dtype)
-                q_f, q_t = _frames(query, w, method.frames, frame_size, count_dtype)
-                if len(ref_f) == 0 or len(q_f) == 0:
+                # only the selected query windows are built (a sub-ms query traverse has
+                # millions of windows; count frames of all of them would not fit)
+                q_all = window_grid(query.events["t"], w) if len(query.events) else None
+                n_windows = q_all.n_windows if q_all is not None else 0
+                if len(ref_f) == 0 or n_windows == 0:
                     raise ValueError(
                         f"no complete {float(w)} us window in the "
                         f"{'reference' if len(ref_f) == 0 else 'query'} traverse"
                     )
-                sel, step, runs = query_subset.select(q_t)
+                sel, step, runs = query_subset.select(q_all.starts_us())
                 if len(sel) == 0:
                     raise ValueError(f"the query subset selects no window ({query_subset})")
-                frames[method.frames] = (ref_f, ref_t, q_f[sel], q_t[sel], len(q_f), step, runs)
+                q_f, q_t = _frames(query, w, method.frames, frame_size, count_dtype, windows=sel)
+                frames[method.frames] = (ref_f, ref_t, q_f, q_t, n_windows, step, runs)
             ref_f, ref_t, q_f, q_t, n_windows, step, runs = frames[method.frames]
             t_build = time.perf_counter() - t0
             k = min(top_n, len(ref_f))

@@ -114,8 +114,8 @@ def frame_pixel_index(x, y, *, sensor_size=DAVIS346, frame_size=DEFAULT_FRAME_SI
     return ys * fw + xs
 
 
-def _windowed(events, window_us, sensor_size, frame_size, t_start, t_end):
-    """Validated config, grid, and (window index, flat pixel) of every event in a window."""
+def _windowed(events, window_us, sensor_size, frame_size, t_start, t_end, windows):
+    """Validated config, window count, starts, and (output window, flat pixel) per event."""
     config = FrameConfig(sensor_size=sensor_size, frame_size=frame_size, window_us=window_us)
     events = validate_events(events, sensor_size=config.sensor_size)
     t = events["t"]
@@ -126,7 +126,28 @@ def _windowed(events, window_us, sensor_size, frame_size, t_start, t_end):
     pix = frame_pixel_index(
         inside["x"], inside["y"], sensor_size=config.sensor_size, frame_size=config.frame_size
     )
-    return config, grid, win, pix
+    if windows is None:
+        return config, grid.n_windows, grid.starts_us(), win, pix
+    sel = _check_windows(windows, grid.n_windows)
+    pos = np.searchsorted(sel, win)
+    keep = pos < len(sel)
+    keep[keep] = sel[pos[keep]] == win[keep]
+    return config, len(sel), grid.starts_us()[sel], pos[keep], pix[keep]
+
+
+def _check_windows(windows, n_windows: int) -> np.ndarray:
+    sel = np.asarray(windows)
+    if sel.ndim != 1 or not (sel.size == 0 or np.issubdtype(sel.dtype, np.integer)):
+        raise TypeError(
+            f"windows must be a 1-D array of window indices, got {sel.dtype} {sel.shape}"
+        )
+    sel = sel.astype(np.int64)
+    if sel.size and (sel[0] < 0 or sel[-1] >= n_windows or np.any(np.diff(sel) <= 0)):
+        raise ValueError(
+            f"windows must be strictly increasing indices in [0, {n_windows}), got "
+            f"{sel[:5].tolist()}{'...' if sel.size > 5 else ''}"
+        )
+    return sel
 
 
 def _event_range(t: np.ndarray, grid: WindowGrid) -> tuple[int, int]:
@@ -145,6 +166,7 @@ def binary_frames(
     frame_size=DEFAULT_FRAME_SIZE,
     t_start=None,
     t_end=None,
+    windows=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Binary frames: pixel = 1 if at least one event of the window fell in it.
 
@@ -155,17 +177,21 @@ def binary_frames(
       frame_size: ``(width, height)`` of the output frames.
       t_start: start of window 0 in µs (default: first event).
       t_end: exclusive end of the covered span in µs (default: last event + 1).
+      windows: optional strictly increasing window indices: build only those
+        frames (e.g. a query subset of a long traverse; memory O(len(windows))).
 
     Returns:
       ``(frames, starts_us)``: bool ``(n_windows, H, W)`` and float64
       ``(n_windows,)`` window start times in µs. An empty stream needs
       ``t_start``/``t_end`` and gives all-zero frames (or ``(0, H, W)``).
     """
-    config, grid, win, pix = _windowed(events, window_us, sensor_size, frame_size, t_start, t_end)
+    config, n, starts, win, pix = _windowed(
+        events, window_us, sensor_size, frame_size, t_start, t_end, windows
+    )
     fw, fh = config.frame_size
-    frames = np.zeros(grid.n_windows * fw * fh, dtype=bool)
+    frames = np.zeros(n * fw * fh, dtype=bool)
     frames[win * (fw * fh) + pix] = True
-    return frames.reshape(grid.n_windows, fh, fw), grid.starts_us()
+    return frames.reshape(n, fh, fw), starts
 
 
 def count_frames(
@@ -176,6 +202,7 @@ def count_frames(
     frame_size=DEFAULT_FRAME_SIZE,
     t_start=None,
     t_end=None,
+    windows=None,
     dtype=np.uint16,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Count frames: pixel = number of events (ON + OFF) of the window in it.
@@ -196,16 +223,18 @@ def count_frames(
     dtype = np.dtype(dtype)
     if dtype not in (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.uint32)):
         raise TypeError(f"count frames must be uint8, uint16 or uint32, got {dtype}")
-    config, grid, win, pix = _windowed(events, window_us, sensor_size, frame_size, t_start, t_end)
+    config, n, starts, win, pix = _windowed(
+        events, window_us, sensor_size, frame_size, t_start, t_end, windows
+    )
     fw, fh = config.frame_size
     hw = fw * fh
-    out = np.zeros(grid.n_windows * hw, dtype=dtype)
+    out = np.zeros(n * hw, dtype=dtype)
     cap = np.iinfo(dtype).max
     # One sort of the event keys: O(events log events), independent of the number of
     # windows (a bincount over n_windows * H * W would not be, at sub-ms windows).
     keys, counts = np.unique(win * hw + pix, return_counts=True)
     out[keys] = np.minimum(counts, cap).astype(dtype)
-    return out.reshape(grid.n_windows, fh, fw), grid.starts_us()
+    return out.reshape(n, fh, fw), starts
 
 
 def packed_frames(
@@ -216,6 +245,7 @@ def packed_frames(
     frame_size=DEFAULT_FRAME_SIZE,
     t_start=None,
     t_end=None,
+    windows=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Binary frames built directly in packed form (no dense bool stack).
 
@@ -226,17 +256,19 @@ def packed_frames(
     Returns:
       ``(packed, starts_us)``: uint32 ``(n_windows, words)`` and float64 starts.
     """
-    config, grid, win, pix = _windowed(events, window_us, sensor_size, frame_size, t_start, t_end)
+    config, n, starts, win, pix = _windowed(
+        events, window_us, sensor_size, frame_size, t_start, t_end, windows
+    )
     words = config.n_words
-    out = np.zeros(grid.n_windows * words, dtype=np.uint32)
+    out = np.zeros(n * words, dtype=np.uint32)
     hw = config.n_pixels
     windows_per_block = max(1, _BLOCK_PIXELS // hw)
-    for w0 in range(0, grid.n_windows, windows_per_block):
-        w1 = min(grid.n_windows, w0 + windows_per_block)
+    for w0 in range(0, n, windows_per_block):
+        w1 = min(n, w0 + windows_per_block)
         a, b = np.searchsorted(win, [w0, w1], side="left")
         dense = np.zeros((w1 - w0) * hw, dtype=bool)
         dense[(win[a:b] - w0) * hw + pix[a:b]] = True
         out[w0 * words : w1 * words] = pack_frames(
             dense.reshape(w1 - w0, config.frame_size[1], config.frame_size[0])
         ).reshape(-1)
-    return out.reshape(grid.n_windows, words), grid.starts_us()
+    return out.reshape(n, words), starts

@@ -494,3 +494,27 @@ def test_builders_validate_events():
             builder(np.zeros((3, 4)), 1)
         with pytest.raises(ValueError):
             builder(outside, 0, sensor_size=(500, 260))
+
+
+@pytest.mark.parametrize("builder", [binary_frames, count_frames, packed_frames])
+def test_windows_subset_equals_rows_of_the_full_stack(builder):
+    rng = np.random.default_rng(7)
+    n = 5000
+    ev = make_events(
+        np.sort(rng.integers(0, 20_000, n)),
+        rng.integers(0, 346, n),
+        rng.integers(0, 260, n),
+        rng.integers(0, 2, n),
+    )
+    full, starts = builder(ev, "15.625us")
+    sel = np.array([0, 1, 7, 500, len(full) - 1])
+    part, part_starts = builder(ev, "15.625us", windows=sel)
+    np.testing.assert_array_equal(part, full[sel])
+    np.testing.assert_array_equal(part_starts, starts[sel])
+    empty, empty_starts = builder(ev, "15.625us", windows=np.array([], dtype=np.int64))
+    assert len(empty) == 0 and len(empty_starts) == 0
+    for bad in ([3, 2], [0, len(full)], [-1, 2], [1, 1]):
+        with pytest.raises(ValueError, match="strictly increasing"):
+            builder(ev, "15.625us", windows=np.array(bad))
+    with pytest.raises(TypeError, match="window indices"):
+        builder(ev, "15.625us", windows=np.array([0.5]))
