@@ -17,12 +17,12 @@ import json
 import os
 import platform
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from flash_jax.atomic import atomic_path
 from flash_jax.events import DAVIS346, make_events
 from flash_jax.frames import DEFAULT_FRAME_SIZE, binary_frames, count_frames, packed_frames
 
@@ -69,15 +69,9 @@ def machine_info() -> dict:
 
 def write_json_atomically(path: Path, data: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        json.dump(data, f, indent=2)
+        f.write("\n")
 
 
 def main(argv=None) -> dict:

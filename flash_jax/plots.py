@@ -20,8 +20,6 @@ Recalls and CDFs (fractions in ``[0, 1]``) are drawn in percent.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -30,6 +28,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
+from .atomic import atomic_path
 from .metrics import tcm_cdf, tcm_horizon_windows
 from .windows import as_window_us
 
@@ -65,15 +64,8 @@ def save_figure(fig: Figure, path, *, dpi: int = 150) -> Path:
     path = Path(path)
     if not path.parent.is_dir():
         raise ValueError(f"cannot save {path}: folder {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=dpi)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=dpi)
     return path
 
 

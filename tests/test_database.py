@@ -180,3 +180,11 @@ def test_constructor_validates():
             positions=np.zeros((3, 1)),
             position_kind="metres",
         )
+
+
+def test_saved_files_have_plain_open_permissions(db, tmp_path):
+    # mkstemp makes 0600 temp files; the published file gets what open() would give
+    path = db.save(tmp_path / "db.h5")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (path.stat().st_mode & 0o777) == (0o666 & ~mask)

@@ -23,11 +23,11 @@ DSEC files do not store the sensor size (DSEC's cameras are 640x480), so
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import atomic_path
 from ..events import _check_sensor_size, validate_events
 from ._common import EventFile, check_path, check_t_range, finish, resolve_sensor_size
 
@@ -74,10 +74,7 @@ def save_events(path, events, *, sensor_size, attrs=None, compression=None) -> P
     if clash:
         raise ValueError(f"attrs may not use the reserved names {clash}")
     path = Path(os.fspath(path))
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["format"] = FORMAT_NAME
             f.attrs["format_version"] = FORMAT_VERSION
@@ -94,13 +91,6 @@ def save_events(path, events, *, sensor_size, attrs=None, compression=None) -> P
                     chunks=chunks if len(events) else None,
                     compression=compression if len(events) else None,
                 )
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
     return path
 
 

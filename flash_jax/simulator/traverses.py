@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import atomic_path
 from ..events import make_events
 from ..traverse import Positions, Traverse
 from .camera import Illumination, log_texture, make_trajectory, render_view
@@ -287,29 +288,18 @@ def _cached(cache_dir: Path, name: str, spec: dict, route: Route, make) -> Trave
             )
     trav = make()
     cache_dir.mkdir(parents=True, exist_ok=True)
-    tmp_h5 = h5.with_name(f".{h5.name}.{os.getpid()}.tmp")
-    tmp_side = side.with_name(f".{side.stem}.{os.getpid()}.tmp.npz")
-    try:
-        save_events(
-            tmp_h5,
-            trav.events,
-            sensor_size=trav.sensor_size,
-            attrs={"simulator_key": key, "name": name},
-        )
-        os.replace(tmp_h5, h5)
+    save_events(  # atomic
+        h5, trav.events, sensor_size=trav.sensor_size, attrs={"simulator_key": key, "name": name}
+    )
+    with atomic_path(side) as tmp, open(tmp, "wb") as fh:  # written last: marks the pair complete
         np.savez(
-            tmp_side,
+            fh,
             key=np.array(key),
             times_us=trav.positions.times_us,
             values=trav.positions.values,
             metadata=np.array(json.dumps(trav.metadata)),
             sensor_size=np.array(trav.sensor_size),
         )
-        os.replace(tmp_side, side)  # written last: marks the pair complete
-    finally:
-        for tmp in (tmp_h5, tmp_side):
-            if tmp.exists():
-                tmp.unlink()
     return trav
 
 
