@@ -17,8 +17,9 @@ Conventions:
   (binary frames mark "any event", counts add ON and OFF).
 
 Measured with ``experiments/frame_building.py`` on the 2-core development
-machine: 10^7 events -> 86x65 frames at 1 ms windows in about 0.5 s (binary)
-and 0.6 s (count); see that script's JSON for the exact figures.
+machine (10^7 random DAVIS346 events, median of 3): at 1 ms windows 0.70 s
+(binary), 0.97 s (count), 0.60 s (packed); at 0.125 ms 1.14 s, 1.19 s and
+0.87 s.
 """
 
 from __future__ import annotations

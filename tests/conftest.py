@@ -4,8 +4,14 @@ from pathlib import Path
 
 import jax
 import pytest
+from hypothesis import Phase, settings
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+# Hypothesis' "explain" phase imports libcst, whose DeprecationWarning (an error under
+# filterwarnings=error) would hide the falsifying example behind an INTERNALERROR.
+settings.register_profile("flash_jax", phases=[p for p in Phase if p is not Phase.explain])
+settings.load_profile("flash_jax")
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 AEDAT_CLIP = SHARED / "data" / "davis346_road.aedat4"
