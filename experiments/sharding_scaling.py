@@ -172,7 +172,11 @@ def main(argv=None) -> int:
 
     args.out.mkdir(parents=True, exist_ok=True)
     record = {
-        "machine": {"processor": platform.processor(), "cpus": os.cpu_count()},
+        "machine": {
+            "processor": platform.processor(),
+            "cpus": os.cpu_count(),
+            "load_average_1_5_15_min_at_end": list(os.getloadavg()),
+        },
         "note": note,
         "rows": rows,
     }
