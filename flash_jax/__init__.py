@@ -69,6 +69,9 @@ from .search import flash_match as flash_match
 from .search import flash_overlaps as flash_overlaps
 from .search import flash_scores as flash_scores
 from .search import prepare_refs as prepare_refs
+from .sharding import ShardedRefs as ShardedRefs
+from .sharding import shard_refs as shard_refs
+from .sharding import sharded_match as sharded_match
 from .traverse import Positions as Positions
 from .traverse import Traverse as Traverse
 from .windows import WindowGrid as WindowGrid
