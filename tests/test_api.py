@@ -1,0 +1,48 @@
+"""The public API: keyword-only options, docstrings, version (after dm_pix's API test)."""
+
+import inspect
+
+import flash_jax
+
+# The one positional parameter with a default that reads as part of the name:
+# recall_at_n(correct, 5) is "Recall@5"; tcm_cdf(correct, taus) evaluates the CDF at taus.
+POSITIONAL_DEFAULTS = {("recall_at_n", "n"), ("recall_table", "ns"), ("tcm_cdf", "taus")}
+
+
+def _public_functions():
+    for name in sorted(dir(flash_jax)):
+        obj = getattr(flash_jax, name)
+        if not name.startswith("_") and inspect.isfunction(obj):
+            yield name, obj
+
+
+def test_options_are_keyword_only():
+    offenders = [
+        (name, p.name)
+        for name, fn in _public_functions()
+        for p in inspect.signature(fn).parameters.values()
+        if p.default is not inspect.Parameter.empty
+        and p.kind is inspect.Parameter.POSITIONAL_OR_KEYWORD
+        and (name, p.name) not in POSITIONAL_DEFAULTS
+    ]
+    assert offenders == [], f"options that should be keyword-only: {offenders}"
+
+
+def test_every_public_function_and_class_is_documented():
+    undocumented = [
+        name
+        for name in dir(flash_jax)
+        if not name.startswith("_")
+        and (
+            inspect.isfunction(getattr(flash_jax, name))
+            or inspect.isclass(getattr(flash_jax, name))
+        )
+        and not (inspect.getdoc(getattr(flash_jax, name)) or "").strip()
+    ]
+    assert undocumented == []
+
+
+def test_version_comes_from_the_package_metadata():
+    from importlib.metadata import version
+
+    assert flash_jax.__version__ == version("flash-jax")
