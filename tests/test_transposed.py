@@ -1,0 +1,222 @@
+"""flash_jax.transposed against flash_match and an independent numpy / Fraction reference."""
+
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from flash_jax import transposed
+from flash_jax.bits import pack_frames
+from flash_jax.search import flash_match
+from flash_jax.transposed import TransposedIndex, build_transposed_index, transposed_match
+
+SHAPE = (45, 86)  # (H, W): 3,870 px, 121 words
+FRAME_SIZE = (86, 45)
+SMALL = (24, 40)  # 960 px, 30 words: dense cases compile smaller buckets
+DENSITIES = {
+    "0.05%": (0.0005, SHAPE),
+    "0.5%": (0.005, SHAPE),
+    "9%": (0.09, SMALL),
+    "50%": (0.5, SMALL),
+}
+
+
+def random_frames(rng, n, density, shape=SHAPE):
+    return pack_frames(rng.random((n, *shape)) < density)
+
+
+def unpack(packed):
+    """``uint32 (n, words)`` -> int64 0/1 ``(n, words * 32)``, LSB first (bits.py order)."""
+    little = np.ascontiguousarray(packed, dtype="<u4")
+    return np.unpackbits(little.view(np.uint8), axis=1, bitorder="little").astype(np.int64)
+
+
+def reference_match(queries, refs, *, rac):
+    """Exact best by Fraction, ties -> lowest index: (indices, float32 scores)."""
+    qb, rb = unpack(queries), unpack(refs)
+    overlaps = qb @ rb.T
+    q_pop, r_pop = qb.sum(1), rb.sum(1)
+    out_i, out_s = [], []
+    for qi in range(len(queries)):
+        best = None
+        for ri in range(len(refs)):
+            s = int(overlaps[qi, ri])
+            m = max(int(r_pop[ri]), int(q_pop[qi]), 1) if rac else 1
+            key = (Fraction(s, m), -ri)
+            if best is None or key > best[0]:
+                best = (key, ri, s, m)
+        _, ri, s, m = best
+        out_i.append(ri)
+        if rac:
+            out_s.append(np.float32(q_pop[qi]) * np.float32(s) / np.float32(m))
+        else:
+            out_s.append(np.float32(s))
+    return np.array(out_i, np.int32), np.array(out_s, np.float32)
+
+
+def check(queries, refs, index, *, rac, dense=True):
+    idx, score = transposed_match(queries, index, rac=rac)
+    idx, score = np.asarray(idx), np.asarray(score)
+    assert idx.dtype == np.int32 and score.dtype == np.float32
+    want_i, want_s = reference_match(queries, refs, rac=rac)
+    np.testing.assert_array_equal(idx, want_i)
+    np.testing.assert_array_equal(score, want_s)
+    if dense:
+        d_idx, d_score = flash_match(queries, refs, rac=rac)
+        np.testing.assert_array_equal(idx, np.asarray(d_idx))
+        np.testing.assert_array_equal(score, np.asarray(d_score))
+
+
+@pytest.mark.parametrize(("density", "shape"), DENSITIES.values(), ids=DENSITIES.keys())
+def test_matches_reference_and_flash_match(density, shape):
+    # 50 % of 960 px: ~480 active pixels, the > 240-row loop path
+    rng = np.random.default_rng(int(density * 1e5))
+    refs = random_frames(rng, 203, density, shape)  # not a multiple of 32 nor of the chunk
+    index = build_transposed_index(refs, frame_size=shape[::-1], ref_chunk=64)
+    queries = np.concatenate([random_frames(rng, 6, density, shape), refs[[5, 200]]])
+    for rac in (True, False):
+        check(queries, refs, index, rac=rac)
+
+
+def test_ties_go_to_lowest_index():
+    rng = np.random.default_rng(1)
+    base = random_frames(rng, 1, 0.01)
+    other = random_frames(rng, 40, 0.01)
+    refs = np.concatenate([other[:17], base, other[17:30], base, base, other[30:]])
+    index = build_transposed_index(refs, ref_chunk=32)  # several chunks: ties across chunks
+    # a query equal to `base` ties at indices 17, 31, 32; S=0 ties everywhere for a far query
+    queries = np.concatenate([base, np.zeros((1, refs.shape[1]), np.uint32)])
+    for rac in (True, False):
+        check(queries, refs, index, rac=rac)
+        assert int(np.asarray(transposed_match(base, index, rac=rac)[0])[0]) == 17
+
+
+def test_rac_ties_between_different_fractions():
+    # S/max(R,Q): 1/2 (ref 3) equals 2/4 (ref 1): lowest index wins; 3/8 loses
+    frames = np.zeros((4, 2, 16), bool)
+    frames[0, 0, :8] = True  # S=1 of 8? query below has 2 px
+    frames[1, 0, [0, 1, 8, 9]] = True  # R=4, S=2 -> 2/4
+    frames[2, 1, :8] = True  # S=0
+    frames[3, 0, [0, 15]] = True  # R=2, S=1 -> 1/2
+    refs = pack_frames(frames)
+    query = np.zeros((1, 2, 16), bool)
+    query[0, 0, [0, 1]] = True
+    queries = pack_frames(query)
+    index = build_transposed_index(refs, frame_size=(16, 2))
+    for rac in (True, False):
+        check(queries, refs, index, rac=rac)
+    assert int(np.asarray(transposed_match(queries, index)[0])[0]) == 1
+
+
+def test_empty_queries_and_single_frame_database():
+    rng = np.random.default_rng(2)
+    refs = random_frames(rng, 1, 0.005)
+    index = build_transposed_index(refs, frame_size=FRAME_SIZE)
+    assert index.n_refs == 1
+    queries = np.concatenate(
+        [np.zeros((2, refs.shape[1]), np.uint32), random_frames(rng, 3, 0.005)]
+    )
+    for rac in (True, False):
+        check(queries, refs, index, rac=rac)
+    idx, score = transposed_match(queries[:1], index)
+    assert int(idx[0]) == 0 and float(score[0]) == 0.0
+    # no queries at all
+    idx, score = transposed_match(np.zeros((0, refs.shape[1]), np.uint32), index)
+    assert idx.shape == (0,) and score.shape == (0,)
+
+
+def sparse_queries(rng, ks, n_pixels):
+    frames = np.zeros((len(ks), n_pixels), bool)
+    for row, k in zip(frames, ks, strict=True):
+        row[rng.choice(n_pixels, size=k, replace=False)] = True
+    return frames
+
+
+@pytest.mark.parametrize("ks", [(14, 15, 16), (29, 30, 31, 44, 46), (119, 120, 121)], ids=str)
+def test_k_across_bucket_boundaries(ks):
+    rng = np.random.default_rng(sum(ks))
+    n_pixels = SHAPE[0] * SHAPE[1]
+    refs = random_frames(rng, 77, 0.08)
+    queries = pack_frames(sparse_queries(rng, ks, n_pixels).reshape(-1, *SHAPE))
+    buckets = {transposed._bucket(k) for k in ks}
+    assert len(buckets) >= 2
+    index = build_transposed_index(refs, frame_size=FRAME_SIZE)
+    for rac in (True, False):
+        check(queries, refs, index, rac=rac, dense=False)
+
+
+def test_frames_of_every_bit_without_frame_size():
+    rng = np.random.default_rng(3)
+    refs = random_frames(rng, 50, 0.1, shape=(3, 10))  # 30 px -> 1 word, 2 padding bits
+    index = build_transposed_index(refs)
+    assert index.n_pixels == 32
+    check(random_frames(rng, 5, 0.1, shape=(3, 10)), refs, index, rac=True)
+
+
+def test_transposition_round_trip():
+    rng = np.random.default_rng(4)
+    refs = random_frames(rng, 70, 0.05)
+    index = build_transposed_index(refs, frame_size=FRAME_SIZE, ref_chunk=32)
+    n_pixels = SHAPE[0] * SHAPE[1]
+    rows = np.asarray(index.rows)
+    assert rows.dtype == np.uint32 and rows.shape == (n_pixels + 1, 3)  # 96 refs padded
+    bits = unpack(refs)[:, :n_pixels]  # (n_ref, n_pixels)
+    want = np.zeros((n_pixels + 1, 3), np.uint64)
+    for r in range(70):
+        for p in np.flatnonzero(bits[r]):
+            want[p, r // 32] |= np.uint64(1) << np.uint64(r % 32)
+    np.testing.assert_array_equal(rows, want.astype(np.uint32))
+    assert not rows[n_pixels].any()
+    # popcounts are stored in the kernel's position order: decode them back
+    pos = np.arange(96)
+    ref_of_pos = (pos & ~31) | ((pos & 3) << 3) | ((pos >> 2) & 7)
+    pops = np.zeros(96, np.int64)
+    pops[ref_of_pos] = np.asarray(index.popcounts)
+    np.testing.assert_array_equal(pops[:70], bits.sum(1))
+    assert not pops[70:].any()
+
+
+def test_no_recompilation_in_the_same_bucket():
+    rng = np.random.default_rng(5)
+    n_pixels = SHAPE[0] * SHAPE[1]
+    refs = random_frames(rng, 100, 0.01)
+    index = build_transposed_index(refs, frame_size=FRAME_SIZE)
+    first = pack_frames(sparse_queries(rng, [20, 25], n_pixels).reshape(-1, *SHAPE))
+    second = pack_frames(sparse_queries(rng, [17, 30], n_pixels).reshape(-1, *SHAPE))
+    transposed_match(first, index)
+    before = transposed._TRACE_COUNT["match"]
+    idx, _ = transposed_match(second, index)
+    assert transposed._TRACE_COUNT["match"] == before
+    np.testing.assert_array_equal(np.asarray(idx), reference_match(second, refs, rac=True)[0])
+
+
+def test_validation_errors():
+    rng = np.random.default_rng(6)
+    refs = random_frames(rng, 10, 0.1)
+    index = TransposedIndex.build(refs, frame_size=FRAME_SIZE)
+    with pytest.raises(TypeError, match="uint32"):
+        build_transposed_index(refs.astype(np.int64))
+    with pytest.raises(ValueError, match="empty"):
+        build_transposed_index(np.zeros((0, 121), np.uint32))
+    with pytest.raises(ValueError, match="shape"):
+        build_transposed_index(refs[0])
+    with pytest.raises(ValueError, match="need 124"):
+        build_transposed_index(refs, frame_size=(86, 45 + 1))
+    with pytest.raises(ValueError, match="ref_chunk"):
+        build_transposed_index(refs, ref_chunk=48)
+    bad = refs.copy()
+    bad[0, -1] |= np.uint32(1 << 31)  # 3,870 px: bits past 3,870 of word 120 are padding
+    with pytest.raises(ValueError, match="padding bits"):
+        build_transposed_index(bad, frame_size=FRAME_SIZE)
+    with pytest.raises(ValueError, match="past pixel"):
+        transposed_match(bad[:1], index)
+    with pytest.raises(TypeError, match="uint32"):
+        transposed_match(refs.astype(np.float32), index)
+    with pytest.raises(ValueError, match="words per frame"):
+        transposed_match(refs[:, :100], index)
+    with pytest.raises(TypeError, match="TransposedIndex"):
+        transposed_match(refs, refs)
+    with pytest.raises(NotImplementedError, match="top_k"):
+        transposed_match(refs, index, top_k=2)
+    with pytest.raises(ValueError, match="query_batch"):
+        transposed_match(refs, index, query_batch=0)
