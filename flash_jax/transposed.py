@@ -12,34 +12,37 @@ zero columns to a whole number of chunks.
 Algorithm (per query, chunk by chunk over the references):
 
 1. the query's ``k`` active pixels are found on the host and padded with the
-   zero row to a bucket size (8, 16, 32, 64, then powers of two: 128, 256, ...)
+   zero row to a bucket size (15, 30, 45, 60, 90, 120, 180, 240 rows, then 480, 960, ...)
    so that a new ``k`` in the same bucket never recompiles;
-2. the ``k`` bit-rows of a chunk are gathered and counted *vertically*: a
-   carry-save (Wallace) tree of full adders (``s = a ^ b ^ c``, ``carry =
-   maj(a, b, c)``, 5 bitwise ops per row per word) turns them into
-   ``bit_length(k)`` bit-planes, plane ``j`` holding bit ``j`` of the overlap
-   ``S = |Q AND R|`` of 32 references per word. Buckets above 64 rows sum groups
-   of 64 with one tree each and add the planes with a ripple-carry adder;
-3. without RAC the maximum of ``S`` and its lowest index are found on the planes
-   themselves (bit-serial maximum: keep the references having the highest plane
-   set, plane by plane), so the work stays O(words);
-4. with RAC the planes are decoded to ``S`` per reference and ranked by
-   ``S / max(|R|, |Q|, 1)`` exactly, as in :func:`flash_jax.flash_match`: a
-   float32 filter ``fl(S * fl(1 / max(|R|, |Q|, 1)))`` (at most ~2 ulp from the
-   exact fraction, so every exact maximiser lies within the filter's relative
-   slack of ``2**-20`` of the maximum), then integer cross-multiplication among
-   the candidates (:func:`flash_jax.search._compare`). Chunk winners merge into
-   the running best with the same exact comparison; ties go to the lowest
-   reference index, also across chunks. Padding references have ``S = 0``, a
-   higher index than every real one, and can therefore never win.
+2. the ``k`` bit-rows of a chunk are read (one dynamic slice per row, fused)
+   and counted *vertically* with SWAR counters: groups of 15 rows are summed
+   into 4-bit counters (``(x >> s) & 0x11111111``, ``s = 0..3``: 3 ops per row
+   per lane word, 8 references per op), the groups' even and odd nibbles are
+   then added into 8-bit counters (up to 240 rows; larger buckets add blocks
+   of 120 rows in int32). This gives ``S = |Q AND R|`` per reference, in a
+   fixed permuted *position order* (position ``32 w + 4 s + b`` = reference
+   ``32 w + 8 b + s``; popcounts are stored in that order);
+   a carry-save (bit-plane) adder tree was tried first: XLA:CPU computes each
+   output bit-plane in its own fusion and recomputes the shared tree per plane
+   and per decoded reference (measured 3-10x slower than the SWAR counters);
+3. without RAC: max of ``S`` and the lowest reference index attaining it;
+4. with RAC, ranking by ``S / max(|R|, |Q|, 1)`` exactly, as in
+   :func:`flash_jax.flash_match`: a float32 filter ``fl(S * fl(1 / max(|R|,
+   |Q|, 1)))`` (at most ~2 ulp from the exact fraction, so every exact
+   maximiser lies within the filter's relative slack of ``2**-20`` of the
+   maximum), then integer cross-multiplication among the candidates
+   (:func:`flash_jax.search._compare`) when there are several. Chunk winners
+   merge into the running best with the same exact comparison; ties go to the
+   lowest reference index, also across chunks. Padding references have
+   ``S = 0`` and a higher index than every real one, so they never win.
 
 The returned score is ``S_w = |Q| * S / max(|R|, |Q|)`` as float32 (``S``
 without RAC), bit for bit what :func:`flash_jax.flash_match` returns, and the
 indices are identical. An empty query scores 0 everywhere and gets index 0.
 
 Cost. A query reads ``k`` rows of ``ceil(N / 32)`` words: O(k * N / 32) words
-and ~6 bitwise ops per word per row, plus, with RAC, O(N * bit_length(k)) for
-the decode; the dense kernel reads O(n_words * N) words (175 words per 86x65
+and ~12 ops per word per row (8 references per op), plus O(N) for the
+ranking; the dense kernel reads O(n_words * N) words (175 words per 86x65
 frame). The transposed index wins for sparse queries (sub-ms windows: tens of
 active pixels); the dense kernel wins for dense queries and for large batches
 (where its queries-in-lanes layout shares each database load between queries).
@@ -67,8 +70,6 @@ from .search import _better, _compare
 __all__ = ["TransposedIndex", "build_transposed_index", "transposed_match"]
 
 _TRACE_COUNT = {"match": 0}
-_GROUP = 64  # rows counted by one unrolled carry-save tree
-_SMALL_BUCKETS = (8, 16, 32, 64)
 _SMALL_PRODUCTS = 46340  # n_pixels up to this: S1 * M2 fits int32
 _MAX_PIXELS = 1 << 17  # the 2-limb comparison of search._compare holds up to here
 _SLACK = 2.0**-20  # relative width of the float32 candidate filter
@@ -86,9 +87,9 @@ class TransposedIndex:
         ``rows[p, w]`` is pixel ``p`` of reference ``32 * w + j``; the last row
         is all zero (bucket padding), so are the columns past ``n_refs``.
       popcounts: int32 ``(n_chunks * chunk,)``, ``|R|`` per reference (0 past
-        ``n_refs``).
-      inverse: float32 ``(n_chunks * chunk,)``, ``fl(1 / max(|R|, 1))`` (the
-        RAC filter; exactness does not depend on it).
+        ``n_refs``), in the kernel's position order (module docstring).
+      inverse: float32 ``(n_chunks * chunk,)``, ``fl(1 / max(|R|, 1))``, same
+        order (the RAC filter; exactness does not depend on it).
       n_refs: number of real references.
       frame_words: words per packed frame.
       n_pixels: pixels per frame (``W * H`` when built with ``frame_size``,
