@@ -15,6 +15,12 @@ FAISS stay on the host CPU and skip sizes that would exceed their time budget):
     python experiments/throughput.py --full --batches 1,64,1024,4096 \
         --out experiments/results/throughput_gpu
 
+Grid: N x B x density, except that combinations with ``N B > --heavy`` (5e6)
+run at the primary density 170 only (the dense kernels' work does not depend on
+the density; this keeps the default run under 10 minutes), and numpy / matmul
+combinations estimated (linearly from smaller ones) above ``--budget`` = 60 s,
+FAISS above ``--faiss-budget`` = 300 s, are skipped with a note.
+
 Workload (fixed seed; conventions of :mod:`flash_jax.bits`): packed 86x65
 binary frames (5,590 pixels, 175 uint32 words = 700 bytes per frame). Each
 frame has ``c`` distinct active pixels, ``c`` drawn uniformly from
@@ -56,8 +62,8 @@ whole batch; Flash's first 64 answers at B = 1024 against those at B = 64. Any
 disagreement raises :class:`DisagreementError` and no timing is written.
 
 Measures, per (method, N, B, density): median seconds over ``--repeats`` runs
-(default 5; 3 when one run takes over ``--slow`` seconds; the count is in the
-table) after one warm-up call; compile time = warm-up minus median (0 when the
+(default 5; 3 when one run takes over ``--slow`` = 2 s, 2 over 10 s; the count
+is in the table) after one warm-up call; compile time = warm-up minus median (0 when the
 shape was already compiled: ``new_compile``); comparisons/s = ``N B / t``;
 database bytes read per second = ``N * 700 B / t`` (one logical pass per
 batch); its fraction of the streaming-read bandwidth measured by the script
@@ -565,6 +571,7 @@ def environment() -> dict:
         "devices": [str(d) for d in devices],
         "device_kind": getattr(device, "device_kind", device.platform),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
     }
     try:
         import psutil
@@ -625,7 +632,8 @@ def _trace_count() -> int | None:
 def measure(fn: Callable, *, repeats: int, slow_s: float, check: Callable | None = None) -> Timing:
     """Warm-up call (RSS sampled, output checked), then ``repeats`` timed calls.
 
-    Calls slower than ``slow_s`` get at most 3 timed runs.
+    Calls slower than ``slow_s`` get at most 3 timed runs, slower than
+    ``5 slow_s`` at most 2 (the row's ``n_repeats`` says how many).
     """
     traces = _trace_count()
     with RssSampler() as rss:
@@ -642,7 +650,7 @@ def measure(fn: Callable, *, repeats: int, slow_s: float, check: Callable | None
         fn()
         times.append(time.perf_counter() - t0)
         if times[0] > slow_s:
-            target = min(repeats, 3)
+            target = min(repeats, 3 if times[0] <= 5 * slow_s else 2)
     return Timing(
         first_s=first,
         times=times,
@@ -669,7 +677,7 @@ class Config:
     check_queries: int = 8
     budget_s: float = 60.0
     faiss_budget_s: float = 300.0
-    heavy: float = 2e8
+    heavy: float = 5e6
     matmul_memory: int | None = None
     bandwidth_bytes: int = 2 << 30
     query_batch: int = 256
@@ -779,7 +787,8 @@ class Study:
                     budget = cfg.faiss_budget_s
                 est = self.estimate(m, n, b)
                 if budget is not None and est is not None:
-                    total = est * (1 + (cfg.repeats if est <= cfg.slow_s else 3))
+                    runs = cfg.repeats if est <= cfg.slow_s else 3 if est <= 5 * cfg.slow_s else 2
+                    total = est * (1 + runs)
                     if total > budget:
                         self.skip(m, n, b, density, f"estimated {total:.0f} s > {budget:.0f} s")
                         continue
@@ -1233,7 +1242,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=5, help=hidden)
     p.add_argument("--slow", type=float, default=2.0, help=hidden)
     p.add_argument("--block", type=int, default=1_000_000, help=hidden)
-    p.add_argument("--heavy", type=float, default=2e8, help=hidden)
+    p.add_argument("--heavy", type=float, default=5e6, help=hidden)
     p.add_argument("--check-queries", type=int, default=8, help=hidden)
     p.add_argument("--bandwidth-bytes", type=float, default=2 << 30, help=hidden)
     p.add_argument("--quiet", action="store_true", help=hidden)
@@ -1284,6 +1293,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = config_from_args(args)
     t_start = time.perf_counter()
     env = environment()
+    globals()["_LOAD_AT_START"] = env["load_average_at_start"]
     print(
         f"flash-vpr bench: jax {env['jax']} backend={env['backend']} devices={env['devices']} "
         f"cpus={env['cpu_count']} numpy {env['numpy']} "
@@ -1350,6 +1360,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         + [
             f"process peak RSS {_ru_maxrss() / 2**30:.2f} GiB; "
             f"wall time {time.perf_counter() - t_start:.0f} s",
+            f"load average at start {_load()}, at end {_load(os.getloadavg())} "
+            "(1/5/15 min; other processes on the machine distort timings)",
         ],
     }
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -1361,6 +1373,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(markdown(report))
     print(f"wrote {cfg.out}/throughput.json, throughput.md, throughput.png", flush=True)
     return 0
+
+
+def _load(values=None) -> str:
+    if values is None:
+        values = globals().get("_LOAD_AT_START") or os.getloadavg()
+    return "/".join(f"{v:.1f}" for v in values)
 
 
 def _ru_maxrss() -> int:
