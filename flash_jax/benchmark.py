@@ -1212,7 +1212,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="flash-vpr bench",
         description="Throughput study: Flash vs numpy, FAISS IndexBinaryFlat and a dense matmul "
         "(same data, same process, indices checked before timing).",
-        epilog="Example: python experiments/throughput.py --quick",
+        epilog="Example: flash-vpr bench --quick   (or: python experiments/throughput.py --quick)",
     )
     p.add_argument("--quick", action="store_true",
                    help="N=1e4,1e5; B=1,64; density 170 (~1 min)")  # fmt: skip

@@ -439,7 +439,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
+    rest = [a for a in argv if a != "--debug"]
+    if rest[:1] == ["bench"] and any(h in rest[1:] for h in ("-h", "--help")):
+        # the benchmark has its own options: show them, not the wrapper's
+        from .benchmark import main as bench_main
+
+        return bench_main(rest[1:])
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
