@@ -72,6 +72,9 @@ from .search import prepare_refs as prepare_refs
 from .sharding import ShardedRefs as ShardedRefs
 from .sharding import shard_refs as shard_refs
 from .sharding import sharded_match as sharded_match
+from .transposed import TransposedIndex as TransposedIndex
+from .transposed import build_transposed_index as build_transposed_index
+from .transposed import transposed_match as transposed_match
 from .traverse import Positions as Positions
 from .traverse import Traverse as Traverse
 from .windows import WindowGrid as WindowGrid
