@@ -66,12 +66,12 @@ import numpy as np
 from jax import lax
 
 from .search import _better, _compare
+from .search import _check_packed as _check_packed_dense
 
 __all__ = ["TransposedIndex", "build_transposed_index", "transposed_match"]
 
 _TRACE_COUNT = {"match": 0}
 _SMALL_PRODUCTS = 46340  # n_pixels up to this: S1 * M2 fits int32
-_MAX_PIXELS = 1 << 17  # the 2-limb comparison of search._compare holds up to here
 _SLACK = 2.0**-20  # relative width of the float32 candidate filter
 _INVALID_INDEX = np.iinfo(np.int32).max
 _BUILD_BLOCK = 8192  # references transposed per numpy step while building
@@ -116,22 +116,8 @@ class TransposedIndex:
 
 
 def _check_packed(name: str, arr) -> np.ndarray:
-    arr = np.asarray(arr)
-    if arr.dtype != np.uint32:
-        raise TypeError(
-            f"{name} must be packed uint32 frames (see flash_jax.pack_frames), "
-            f"got dtype {arr.dtype}"
-        )
-    if arr.ndim != 2:
-        raise ValueError(f"{name} must have shape (n, n_words), got {tuple(arr.shape)}")
-    if arr.shape[1] == 0:
-        raise ValueError(f"{name} has zero words per frame")
-    if arr.shape[1] * 32 > _MAX_PIXELS:
-        raise ValueError(
-            f"{name} has {arr.shape[1]} words ({arr.shape[1] * 32} bits); at most "
-            f"{_MAX_PIXELS} pixels per frame are supported"
-        )
-    return arr
+    """The dense kernel's validation (dtype, shape, frame width), as a numpy array."""
+    return np.asarray(_check_packed_dense(name, arr))
 
 
 def _unpack(packed: np.ndarray) -> np.ndarray:
