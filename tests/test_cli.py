@@ -161,7 +161,17 @@ def test_eval_on_synthetic_writes_table_and_plots(tmp_path, sim_cache, capsys, m
     # 16x8 frames instead of 86x65: the same code path, a much cheaper kernel compile
     monkeypatch.setitem(evaluation.evaluate.__kwdefaults__, "frame_size", FRAME)
     out = tmp_path / "out"
-    argv = ["eval", "--duration", "1", "--margin", "0", "--windows", "5ms", "--methods", "flash,sad"]
+    argv = [
+        "eval",
+        "--duration",
+        "1",
+        "--margin",
+        "0",
+        "--windows",
+        "5ms",
+        "--methods",
+        "flash,sad",
+    ]
     argv += ["--blocks", "2", "--block-size", "3", "--cache", str(sim_cache), "--out", str(out)]
     assert main(argv) == 0
     printed = capsys.readouterr().out
