@@ -15,9 +15,32 @@ __all__ = ["n_words", "pack_frames", "popcount", "unpack_frames"]
 
 
 def n_words(frame_size) -> int:
-    """Words per packed frame of ``frame_size = (width, height)``."""
-    width, height = (int(v) for v in frame_size)
+    """Words per packed frame of ``frame_size = (width, height)``.
+
+    Raises:
+      TypeError / ValueError: not a pair of positive integers.
+    """
+    width, height = _frame_size(frame_size)
     return -(-(width * height) // 32)
+
+
+def _frame_size(frame_size) -> tuple[int, int]:
+    try:
+        width, height = frame_size
+        if (
+            isinstance(width, bool)
+            or isinstance(height, bool)
+            or int(width) != width
+            or int(height) != height
+        ):
+            raise TypeError
+    except (TypeError, ValueError):
+        raise TypeError(
+            f"frame_size must be a pair (width, height) of integers, got {frame_size!r}"
+        ) from None
+    if width <= 0 or height <= 0:
+        raise ValueError(f"frame_size must be positive, got {(width, height)}")
+    return int(width), int(height)
 
 
 def pack_frames(frames) -> np.ndarray:
@@ -61,7 +84,7 @@ def unpack_frames(packed, frame_size) -> np.ndarray:
         bits are set.
     """
     arr = _check_packed(packed)
-    width, height = (int(v) for v in frame_size)
+    width, height = _frame_size(frame_size)
     words = n_words((width, height))
     if arr.shape[1] != words:
         raise ValueError(

@@ -30,7 +30,7 @@ import csv
 import json
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -183,7 +183,18 @@ def pooled_tcm_cdf_at(correct, runs, window_us, *, horizon_ms=1.0) -> float:
     ``sum over runs of #{TCM <= horizon}`` divided by all queries: each run
     is an independent traverse segment (``t_0`` = its first window).
     """
-    correct = np.asarray(correct, dtype=bool)
+    correct = np.asarray(correct)
+    if correct.dtype != bool or correct.ndim != 1:
+        raise TypeError(f"correct must be a 1-D bool array, got {correct.dtype} {correct.shape}")
+    runs = [(int(b), int(e)) for b, e in runs]
+    previous = 0
+    for begin, end in runs:
+        if not (previous <= begin <= end <= len(correct)):
+            raise ValueError(
+                f"runs must be ordered, non-overlapping (begin, end) slices of the {len(correct)} "
+                f"queries, got {runs}"
+            )
+        previous = end
     total = 0.0
     for begin, end in runs:
         if end > begin:
@@ -339,6 +350,8 @@ def evaluate(
 def save_table(rows: Sequence[dict], path) -> Path:
     """Write a tidy table as CSV (``.csv``) or JSON (anything else), atomically."""
     path = Path(path)
+    if any(not isinstance(r, Mapping) for r in rows):
+        raise TypeError("a table is a sequence of dicts (one per row)")
     rows = [dict(r) for r in rows]
     with atomic_path(path) as tmp:
         if path.suffix.lower() == ".csv":

@@ -213,7 +213,23 @@ def events_between(events: np.ndarray, t0, t1) -> np.ndarray:
 
     Returns:
       A view of ``events``; O(log n), no mask over the stream.
+
+    Raises:
+      TypeError: ``events`` is not an event stream, or a bound is not a number.
     """
+    names = getattr(getattr(events, "dtype", None), "names", None)
+    if names is None or "t" not in names:
+        raise TypeError(
+            "events must be an event stream (structured array with a 't' field, see "
+            f"flash_jax.make_events), got {type(events).__name__}"
+        )
+    for name, bound in (("t0", t0), ("t1", t1)):
+        if bound is not None and (
+            isinstance(bound, bool)
+            or not np.isscalar(bound)
+            or not np.issubdtype(np.asarray(bound).dtype, np.number)
+        ):
+            raise TypeError(f"{name} must be a number of microseconds or None, got {bound!r}")
     t = events["t"]
     lo = 0 if t0 is None else int(np.searchsorted(t, t0, side="left"))
     hi = len(t) if t1 is None else int(np.searchsorted(t, t1, side="left"))

@@ -160,6 +160,8 @@ def window_grid(events_t: np.ndarray, window_us, *, t_start=None, t_end=None) ->
         if t.size == 0:
             raise ValueError("t_end must be given for an empty event stream")
         t_end = int(t[-1]) + 1
+    if t.size > 1 and t[-1] < t[0]:
+        raise ValueError("event timestamps are not sorted (the last is before the first)")
     t_start = _as_int_time("t_start", t_start)
     t_end = _as_int_time("t_end", t_end)
     if t_end < t_start:

@@ -240,3 +240,9 @@ def test_unpack_rejects_padding_bits(bit):
     packed[1, 174] |= np.uint32(1 << bit)
     with pytest.raises(ValueError, match="padding"):
         unpack_frames(packed, (86, 65))
+
+
+@pytest.mark.parametrize("bad", [(-1, 5), (0, 3), 5, (1.5, 2), (True, 3)])
+def test_n_words_rejects_bad_frame_sizes(bad):
+    with pytest.raises((TypeError, ValueError), match="frame_size"):
+        n_words(bad)

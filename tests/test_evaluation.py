@@ -521,3 +521,17 @@ def test_margin_leaves_out_both_ends():
     assert "0.5 s left out at each end" in QuerySubset(margin_s=0.5).describe(1)
     with pytest.raises(ValueError, match="margin_s"):
         QuerySubset(margin_s=-1)
+
+
+def test_pooled_tcm_and_save_table_reject_bad_input(tmp_path):
+    from flash_jax.evaluation import pooled_tcm_cdf_at
+
+    correct = np.array([True, False, True])
+    for runs in ([(0, 5)], [(2, 3), (0, 1)], [(0, 2), (1, 3)]):
+        with pytest.raises(ValueError, match="runs must be ordered"):
+            pooled_tcm_cdf_at(correct, runs, 125)
+    with pytest.raises(TypeError, match="bool"):
+        pooled_tcm_cdf_at(np.array([0.5, 1.0]), [(0, 2)], 125)
+    with pytest.raises(TypeError, match="dicts"):
+        save_table([1, 2], tmp_path / "t.json")
+    assert list(tmp_path.iterdir()) == []

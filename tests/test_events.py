@@ -356,3 +356,11 @@ def test_events_between_edge_cases():
     empty = make_events([], [], [], [])
     assert events_between(empty, 0, 10).shape == (0,)
     assert events_between(empty, None, None).dtype == EVENT_DTYPE
+
+
+def test_events_between_rejects_non_streams_and_bad_bounds():
+    ev = make_events([1, 2], [0, 0], [0, 0], [1, 0])
+    with pytest.raises(TypeError, match="event stream"):
+        events_between([1, 2, 3], 0, 1)
+    with pytest.raises(TypeError, match="t0"):
+        events_between(ev, "a", 1)

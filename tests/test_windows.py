@@ -241,3 +241,8 @@ def test_15_625_us_boundaries_every_8_windows_are_whole_microseconds():
     assert (grid.index_of(boundaries - 1) == ks - 1).all()
     assert (grid.starts_us()[ks] == boundaries.astype(np.float64)).all()
     assert grid.starts_us()[N_DRIFT] == 15_625_000.0
+
+
+def test_window_grid_names_unsorted_timestamps():
+    with pytest.raises(ValueError, match="not sorted"):
+        window_grid(np.array([3, 1]), "1ms")
