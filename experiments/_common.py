@@ -147,6 +147,27 @@ def load_pair(args) -> tuple[fj.Traverse, fj.Traverse]:
     return load_one(args, args.reference, "ref"), load_one(args, args.query, "query")
 
 
+def evaluate(args, ref: fj.Traverse, qry: fj.Traverse, *, windows, label: str, **options):
+    """:func:`flash_jax.evaluate` with the parsed tolerance and query subset, behind a bar.
+
+    Returns:
+      ``(result, tolerance)``.
+    """
+    tol = tolerance(args, ref)
+    with progress_bar(len(windows) * len(args.methods), label) as step:
+        result = fj.evaluate(
+            ref,
+            qry,
+            windows=windows,
+            methods=args.methods,
+            tolerance=tol,
+            query_subset=query_subset(args, qry),
+            progress=step,
+            **options,
+        )
+    return result, tol
+
+
 def tolerance(args, ref: fj.Traverse) -> float:
     """``--tolerance`` or the default of the positions' kind."""
     return args.tolerance if args.tolerance is not None else DEFAULT_TOLERANCE[ref.positions.kind]

@@ -21,7 +21,6 @@ from __future__ import annotations
 import _common as common  # experiments/ is on sys.path when run as a script
 import numpy as np
 
-import flash_jax as fj
 from flash_jax.plots import plot_recall_vs_window
 
 NAME = "rac_ablation"
@@ -68,18 +67,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = common.out_dir(args, NAME)
     ref, qry = common.load_pair(args)
-    tol = common.tolerance(args, ref)
-    with common.progress_bar(len(args.windows) * len(args.methods), "RAC ablation") as step:
-        result = fj.evaluate(
-            ref,
-            qry,
-            windows=args.windows,
-            methods=args.methods,
-            tolerance=tol,
-            query_subset=common.query_subset(args, qry),
-            top_n=1,
-            progress=step,
-        )
+    result, tol = common.evaluate(
+        args, ref, qry, windows=args.windows, label="RAC ablation", top_n=1
+    )
     rows = [dict(r, reference=ref.name, query=qry.name) for r in result.rows]
     table = ablation_rows(rows)
     print(f"{ref.name} vs {qry.name}, tolerance {tol:g} ({ref.positions.kind})")

@@ -80,18 +80,9 @@ def main(argv=None) -> int:
     windows = args.windows or list(PAPER_WINDOWS if args.paper else DEFAULT_WINDOWS)
     out = common.out_dir(args, NAME)
     ref, qry = common.load_pair(args)
-    tol = common.tolerance(args, ref)
-    with common.progress_bar(len(windows) * len(args.methods), "recall vs window") as step:
-        result = fj.evaluate(
-            ref,
-            qry,
-            windows=windows,
-            methods=args.methods,
-            tolerance=tol,
-            query_subset=common.query_subset(args, qry),
-            top_n=args.top_n,
-            progress=step,
-        )
+    result, tol = common.evaluate(
+        args, ref, qry, windows=windows, label="recall vs window", top_n=args.top_n
+    )
     rows = [dict(r, reference=ref.name, query=qry.name) for r in result.rows]
     summary = summarise(rows)
     print(f"{ref.name} vs {qry.name}, tolerance {tol:g} ({ref.positions.kind})")

@@ -62,20 +62,10 @@ def main(argv=None) -> int:
     common.windows_arg(args.window)
     out = common.out_dir(args, NAME)
     ref, qry = common.load_pair(args)
-    tol = common.tolerance(args, ref)
     subset = common.query_subset(args, qry)
-    with common.progress_bar(len(args.methods), "TCM") as step:
-        result = fj.evaluate(
-            ref,
-            qry,
-            windows=[args.window],
-            methods=args.methods,
-            tolerance=tol,
-            query_subset=subset,
-            top_n=1,
-            horizon_ms=args.horizon_ms,
-            progress=step,
-        )
+    result, tol = common.evaluate(
+        args, ref, qry, windows=[args.window], label="TCM", top_n=1, horizon_ms=args.horizon_ms
+    )
     w_us = result.rows[0]["window_us"] * result.rows[0]["query_step"]
     sequences, rows = {}, []
     for r in result.rows:

@@ -48,20 +48,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = common.out_dir(args, NAME)
     ref, qry = common.load_pair(args)
-    tol = common.tolerance(args, ref)
     kind = ref.positions.kind
     subset = common.query_subset(args, qry)
-    with common.progress_bar(len(args.windows) * len(args.methods), "ultra-short") as step:
-        result = fj.evaluate(
-            ref,
-            qry,
-            windows=args.windows,
-            methods=args.methods,
-            tolerance=tol,
-            query_subset=subset,
-            top_n=1,
-            progress=step,
-        )
+    result, tol = common.evaluate(
+        args, ref, qry, windows=args.windows, label="ultra-short", top_n=1
+    )
     rows = []
     for w in args.windows:
         w_us = float(fj.as_window_us(w))
