@@ -43,6 +43,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._chunks import check_chunk, next_pow2
+
 __all__ = [
     "COUNT_DTYPES",
     "PreparedCounts",
@@ -111,10 +113,6 @@ def check_count_frames(name: str, frames) -> np.ndarray:
     return np.asarray(frames)
 
 
-def _next_pow2(n: int) -> int:
-    return 1 << max(0, int(n - 1).bit_length())
-
-
 def prepare_counts(
     refs,
     *,
@@ -147,10 +145,7 @@ def prepare_counts(
     n_refs, h, w = refs.shape
     if n_refs == 0:
         raise ValueError("the reference database is empty")
-    if isinstance(ref_chunk, bool) or not isinstance(ref_chunk, int | np.integer):
-        raise ValueError(f"ref_chunk must be a positive power of two, got {ref_chunk!r}")
-    if ref_chunk < 1 or ref_chunk & (ref_chunk - 1):
-        raise ValueError(f"ref_chunk must be a positive power of two, got {ref_chunk!r}")
+    ref_chunk = check_chunk(ref_chunk)
     clip = _check_clip(clip)
     if pixel_index is not None:
         pixel_index = np.asarray(pixel_index)
@@ -161,7 +156,7 @@ def prepare_counts(
         if pixel_index.min() < 0 or pixel_index.max() >= h * w:
             raise ValueError(f"pixel_index must lie in [0, {h * w}) for {w}x{h} frames")
         pixel_index = pixel_index.astype(np.int64)
-    chunk = int(min(ref_chunk, _next_pow2(n_refs)))
+    chunk = int(min(ref_chunk, next_pow2(n_refs)))
     n_chunks = -(-n_refs // chunk)
     n_sel = h * w if pixel_index is None else pixel_index.size
     flat = refs.reshape(n_refs, h * w)

@@ -62,6 +62,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._chunks import check_chunk, next_pow2
+
 __all__ = [
     "PreparedRefs",
     "flash_match",
@@ -151,22 +153,11 @@ def prepare_refs(refs, *, ref_chunk: int = 512) -> PreparedRefs:
     refs = _check_packed("refs", refs)
     if refs.shape[0] == 0:
         raise ValueError("the reference database is empty")
-    if (
-        isinstance(ref_chunk, bool)
-        or not isinstance(ref_chunk, int | np.integer)
-        or ref_chunk < 1
-        or ref_chunk & (ref_chunk - 1)
-    ):
-        raise ValueError(f"ref_chunk must be a positive power of two, got {ref_chunk!r}")
-    ref_chunk = int(min(ref_chunk, _next_pow2(refs.shape[0])))
+    ref_chunk = min(check_chunk(ref_chunk), next_pow2(refs.shape[0]))
     n_refs, n_words = refs.shape
     n_chunks = -(-n_refs // ref_chunk)
     words, pops = _layout(jnp.asarray(refs), n_chunks=n_chunks, chunk=ref_chunk)
     return PreparedRefs(words=words, popcounts=pops, n_refs=int(n_refs), frame_words=int(n_words))
-
-
-def _next_pow2(n: int) -> int:
-    return 1 << max(0, int(n - 1).bit_length())
 
 
 @functools.partial(jax.jit, static_argnames=("n_chunks", "chunk"))
@@ -242,7 +233,7 @@ def _top_k(cand, k: int, *, wide: bool):
 
 def _pad_pow2(cand):
     n = cand[0].shape[-1]
-    extra = _next_pow2(n) - n
+    extra = next_pow2(n) - n
     if extra == 0:
         return cand
     fill = (-1, 1, _INVALID_INDEX)

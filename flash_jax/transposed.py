@@ -65,6 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._chunks import check_chunk, next_pow2
 from .search import _better, _compare
 from .search import _check_packed as _check_packed_dense
 
@@ -126,10 +127,6 @@ def _unpack(packed: np.ndarray) -> np.ndarray:
     return np.unpackbits(little.view(np.uint8), axis=1, bitorder="little")
 
 
-def _next_pow2(n: int) -> int:
-    return 1 << max(0, int(n - 1).bit_length())
-
-
 def build_transposed_index(
     packed_refs, *, frame_size=None, ref_chunk: int = 65536
 ) -> TransposedIndex:
@@ -155,13 +152,7 @@ def build_transposed_index(
     n_refs, n_words = refs.shape
     if n_refs == 0:
         raise ValueError("the reference database is empty")
-    if (
-        isinstance(ref_chunk, bool)
-        or not isinstance(ref_chunk, int | np.integer)
-        or ref_chunk < 32
-        or ref_chunk & (ref_chunk - 1)
-    ):
-        raise ValueError(f"ref_chunk must be a power of two >= 32, got {ref_chunk!r}")
+    ref_chunk = check_chunk(ref_chunk, minimum=32)
     if frame_size is None:
         n_pixels = 32 * n_words
     else:
@@ -172,7 +163,7 @@ def build_transposed_index(
                 f"packed_refs have {n_words} words per frame, but {width}x{height} frames "
                 f"need {-(-n_pixels // 32)}"
             )
-    chunk = int(min(ref_chunk, max(32, _next_pow2(n_refs))))
+    chunk = int(min(ref_chunk, max(32, next_pow2(n_refs))))
     n_chunks = -(-n_refs // chunk)
     total_words = n_chunks * chunk // 32
     rows = np.zeros((n_pixels + 1, total_words), np.uint32)
@@ -223,7 +214,7 @@ def _bucket(k: int) -> int:
     for g in _GROUP_BUCKETS:
         if groups <= g:
             return g * _NIBBLE_ROWS
-    return _next_pow2(groups) * _NIBBLE_ROWS
+    return next_pow2(groups) * _NIBBLE_ROWS
 
 
 def _nibble_counts(rows, ids, start, *, cw: int):
@@ -473,7 +464,7 @@ def transposed_match(
         ids = ids[members]
         for start in range(0, len(members), query_batch):
             block = members[start : start + query_batch]
-            size = min(query_batch, _next_pow2(len(block)))
+            size = min(query_batch, next_pow2(len(block)))
             blk_ids, blk_pop = ids[start : start + query_batch], q_pop[block]
             if len(block) < size:
                 fill = size - len(block)

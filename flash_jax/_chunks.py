@@ -1,0 +1,23 @@
+"""Chunk sizes of the scan kernels (search, distances, transposed): shared checks."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def next_pow2(n: int) -> int:
+    """The smallest power of two >= ``n`` (1 for ``n <= 1``)."""
+    return 1 << max(0, int(n - 1).bit_length())
+
+
+def check_chunk(ref_chunk, *, minimum: int = 1) -> int:
+    """``ref_chunk`` as an int, or ValueError unless it is a power of two >= ``minimum``."""
+    if (
+        isinstance(ref_chunk, bool)
+        or not isinstance(ref_chunk, int | np.integer)
+        or ref_chunk < minimum
+        or ref_chunk & (ref_chunk - 1)
+    ):
+        need = "a positive power of two" if minimum <= 1 else f"a power of two >= {minimum}"
+        raise ValueError(f"ref_chunk must be {need}, got {ref_chunk!r}")
+    return int(ref_chunk)
