@@ -10,8 +10,8 @@ def next_pow2(n: int) -> int:
     return 1 << max(0, int(n - 1).bit_length())
 
 
-def check_chunk(ref_chunk, *, minimum: int = 1) -> int:
-    """``ref_chunk`` as an int, or ValueError unless it is a power of two >= ``minimum``."""
+def check_chunk(ref_chunk, *, minimum: int = 1, name: str = "ref_chunk") -> int:
+    """``ref_chunk`` as an int; ValueError naming ``name`` unless a power of two >= ``minimum``."""
     if (
         isinstance(ref_chunk, bool)
         or not isinstance(ref_chunk, int | np.integer)
@@ -19,5 +19,5 @@ def check_chunk(ref_chunk, *, minimum: int = 1) -> int:
         or ref_chunk & (ref_chunk - 1)
     ):
         need = "a positive power of two" if minimum <= 1 else f"a power of two >= {minimum}"
-        raise ValueError(f"ref_chunk must be {need}, got {ref_chunk!r}")
+        raise ValueError(f"{name} must be {need}, got {ref_chunk!r}")
     return int(ref_chunk)

@@ -405,7 +405,7 @@ class Peer:
 
 def _flash_setup(refs, options):
     prepared = prepare_refs(jnp.asarray(refs), ref_chunk=options["ref_chunk"])
-    jax.block_until_ready(prepared.words)
+    jax.block_until_ready(prepared.blocks)
     return prepared
 
 

@@ -29,27 +29,35 @@ into the running best with the same exact comparison. The returned *score* is
 ``S_w`` rounded to float32 (``S`` without RAC, exact).
 
 Layout and loops (see ``docs/perf-notes.md``): the database is laid out once
-as ``(n_chunks, chunk // 16, n_words, 16)`` uint32 (:func:`prepare_refs`):
-each row of 16 consecutive references is one 512-bit vector per word, and a
-row's words sit within 11 KB, so the vectorised loop touches few pages. Two
-compute layouts share it:
+(:func:`prepare_refs`) in equal *blocks* of at most 65,536 references, one
+device array each, and every block as ``(chunks, chunk // 16, n_words, 16)``
+uint32: each row of 16 consecutive references is one 512-bit vector per word,
+and a row's words sit within 11 KB, so the vectorised loop touches few pages.
+A search is a Python loop over the blocks (one compiled call per block, the
+running best carried from block to block; dispatch costs ~50 us a block).
+Two compute layouts share the blocks:
 
-* *references in lanes* (query blocks of fewer than 8 queries): per query, an
-  unrolled chain of ``popcount(q[w] & row[w])`` adds over the words, 16
-  references per vector (vmapped over the queries of the block);
+* *references in lanes* (query blocks of fewer than 8 queries, the
+  single-query case): per query, an unrolled chain of ``popcount(q[w] &
+  row[w])`` adds over the words, 16 references per vector, over the whole
+  block in one program of its own; XLA:CPU splits such a loop over the cores
+  and it streams the database at the memory bandwidth (inside a scan it ran
+  on one thread at ~40 %). A second program reduces the block's overlaps
+  (O(query_batch x block) scratch, 256 KB per query);
 * *queries in lanes* (8 or more queries): the block is padded to a multiple of
-  16 and transposed to ``(n_blocks, n_words, 16)``; each database word is
+  16 and transposed to ``(query_blocks, n_words, 16)``; each database word is
   broadcast against 16 queries, so one database load serves 16 comparisons.
+  A ``lax.scan`` over the chunks of the block keeps each chunk in cache while
+  all queries see it. The scan is software-pipelined: step ``c`` computes the
+  overlaps of chunk ``c`` into the carry and reduces those of chunk ``c - 1``
+  (fusing the popcount chain into the reduction made XLA recompute it per
+  consumer). Scratch is O(query_batch x chunk).
 
-A ``lax.scan`` over the chunks is software-pipelined: step ``c`` computes the
-overlaps of chunk ``c`` into the carry and reduces those of chunk ``c - 1``
-(fusing the popcount chain into the reduction made XLA recompute it per
-consumer). Peak scratch is O(query_batch x chunk). One compilation per
-(query_batch, n_chunks, n_words, chunk, rac, top_k, layout); a short last
-query batch is padded and a database whose size is not a multiple of the
-chunk is masked, so repeated calls never recompile. On CPU the kernel is
-compiled with ``xla_cpu_prefer_vector_width=512`` (512-bit vectors where the
-CPU has them; a no-op elsewhere).
+One compilation per (query_batch, block shape, rac, top_k, layout); a short
+last query batch is padded and the blocks are equal (a partial last block is
+masked), so repeated calls never recompile. On CPU the kernel is compiled
+with ``xla_cpu_prefer_vector_width=512`` (512-bit vectors where the CPU has
+them; a no-op elsewhere).
 """
 
 from __future__ import annotations
@@ -83,24 +91,31 @@ _CANDIDATE_SLACK = 2.0**-20  # relative width of the float32 candidate filter
 _CPU_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 _UNROLL_WORDS = 256  # frames up to this many words unroll the whole word sum
 _WORD_GROUP = 128  # wider frames: a fori_loop over groups of this many unrolled words
+_BLOCK_REFS = 1 << 16  # default references per block (one kernel call each)
 
 
 @dataclass(frozen=True)
 class PreparedRefs:
     """A reference database laid out for :func:`flash_match` (device arrays).
 
+    The database is cut into ``n_blocks`` blocks of ``block_refs`` references
+    (the last one zero-padded); each block is one device array, and one
+    kernel call searches one block.
+
     Attributes:
-      words: uint32 ``(n_chunks, chunk // row, padded_words, row)``, ``row =
-        min(16, chunk)`` consecutive references per row, word-major inside a
-        row, zero-padded past ``n_refs`` (and, for frames wider than 256 words,
-        past ``n_words`` to a multiple of 128 words).
-      popcounts: int32 ``(n_chunks, chunk)``, ``|R|`` per reference.
-      n_refs: number of real references (the rest of the last chunk is padding).
+      blocks: per block, uint32 ``(chunks_per_block, chunk // row,
+        padded_words, row)``: ``row = min(16, chunk)`` consecutive references
+        per row, word-major inside a row, zero-padded past ``n_refs`` (and, for
+        frames wider than 256 words, past ``n_words`` to a multiple of 128
+        words).
+      block_popcounts: per block, int32 ``(chunks_per_block, chunk)``, ``|R|``
+        per reference (0 for padding).
+      n_refs: number of real references.
       frame_words: words per packed frame (``n_words``).
     """
 
-    words: jax.Array
-    popcounts: jax.Array
+    blocks: tuple[jax.Array, ...]
+    block_popcounts: tuple[jax.Array, ...]
     n_refs: int
     frame_words: int
 
@@ -110,7 +125,24 @@ class PreparedRefs:
 
     @property
     def chunk(self) -> int:
-        return int(self.words.shape[1] * self.words.shape[3])
+        """References per scan step."""
+        shape = self.blocks[0].shape
+        return int(shape[1] * shape[3])
+
+    @property
+    def block_refs(self) -> int:
+        """References per block (a multiple of ``chunk``)."""
+        return int(self.blocks[0].shape[0]) * self.chunk
+
+    @property
+    def n_blocks(self) -> int:
+        return len(self.blocks)
+
+    @property
+    def popcounts(self) -> np.ndarray:
+        """int32 ``(n_refs,)``: ``|R|`` per reference (a host copy)."""
+        flat = [np.asarray(p).reshape(-1) for p in self.block_popcounts]
+        return np.concatenate(flat)[: self.n_refs]
 
 
 def _check_packed(name: str, arr) -> jax.Array | np.ndarray:
@@ -133,31 +165,48 @@ def _check_packed(name: str, arr) -> jax.Array | np.ndarray:
     return arr
 
 
-def prepare_refs(refs, *, ref_chunk: int = 512) -> PreparedRefs:
+def prepare_refs(refs, *, ref_chunk: int = 512, ref_block: int = _BLOCK_REFS) -> PreparedRefs:
     """Lay a packed database out for :func:`flash_match` (once; reuse it).
 
     Args:
-      refs: uint32 ``(n_ref, n_words)`` packed reference frames.
-      ref_chunk: references per scan step, a power of two (default 512, the best
-        measured on CPU for 175-word frames; it is
+      refs: uint32 ``(n_ref, n_words)`` packed reference frames (numpy or a
+        JAX array; a numpy database is copied to the device block by block).
+      ref_chunk: references per scan step of the batched kernel, a power of
+        two (default 512, the best measured on CPU for 175-word frames; it is
         capped at the database size rounded up to a power of two; memory per
         step is ``query_batch * ref_chunk * 4`` bytes).
+      ref_block: at most this many references per block, a power of two
+        (default 65,536 = 46 MB of 175-word frames). One kernel call searches
+        one block; the blocks are made equal (a whole number of chunks each),
+        so all calls share one compilation. Queries in blocks of fewer than 8
+        need ``query_batch * ref_block * 4`` bytes of scratch.
 
     Returns:
       A :class:`PreparedRefs` on the default device.
 
     Raises:
       TypeError: non-uint32 input.
-      ValueError: wrong shape, empty database, invalid ``ref_chunk``.
+      ValueError: wrong shape, empty database, invalid ``ref_chunk`` or
+        ``ref_block``.
     """
     refs = _check_packed("refs", refs)
     if refs.shape[0] == 0:
         raise ValueError("the reference database is empty")
     ref_chunk = min(check_chunk(ref_chunk), next_pow2(refs.shape[0]))
-    n_refs, n_words = refs.shape
+    ref_block = check_chunk(ref_block, name="ref_block")
+    n_refs, n_words = (int(x) for x in refs.shape)
     n_chunks = -(-n_refs // ref_chunk)
-    words, pops = _layout(jnp.asarray(refs), n_chunks=n_chunks, chunk=ref_chunk)
-    return PreparedRefs(words=words, popcounts=pops, n_refs=int(n_refs), frame_words=int(n_words))
+    most = max(1, ref_block // ref_chunk)  # chunks per block at most
+    per_block = -(-n_chunks // -(-n_chunks // most))  # equal blocks, each <= most chunks
+    size = per_block * ref_chunk
+    blocks, pops = [], []
+    for lo in range(0, n_refs, size):
+        words, pop = _layout(jnp.asarray(refs[lo : lo + size]), n_chunks=per_block, chunk=ref_chunk)
+        blocks.append(words)
+        pops.append(pop)
+    return PreparedRefs(
+        blocks=tuple(blocks), block_popcounts=tuple(pops), n_refs=n_refs, frame_words=n_words
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("n_chunks", "chunk"))
@@ -376,85 +425,65 @@ def _chunk_best(s, m, *, axis: int, rac: bool, wide: bool):
 # --------------------------------------------------------------------------- the kernel
 
 
-def _search_impl(queries, ref_words, ref_pops, n_refs, *, rac, top_k, wide, lanes):
-    """Running best of a query block over all chunks: ``(idx, score)``, ``(n_q,)`` or ``(n_q, k)``.
+def _query_pops(queries):
+    return jnp.sum(lax.population_count(queries), axis=1, dtype=jnp.int32)
 
-    ``lanes`` selects the compute layout (module docstring). The scan is
-    software-pipelined: step ``c`` computes the overlaps of chunk ``c`` into the
-    carry and reduces those of chunk ``c - 1``.
-    """
-    _TRACE_COUNT["search"] += 1  # runs at trace time only: counts compilations
-    n_q, n_words = queries.shape
-    if ref_words.shape[2] > n_words:  # frames wider than _UNROLL_WORDS: zero word padding
-        queries = jnp.pad(queries, ((0, 0), (0, ref_words.shape[2] - n_words)))
-        n_words = ref_words.shape[2]
-    chunk = ref_words.shape[1] * ref_words.shape[3]
-    q_pop = jnp.sum(lax.population_count(queries), axis=1, dtype=jnp.int32)  # (n_q,)
-    lane = jnp.arange(chunk, dtype=jnp.int32)
-    if lanes:
-        # scores laid out [ref, query]: reduce over axis 0, queries stay in vector lanes
-        q_t = queries.reshape(n_q // _LANES, _LANES, n_words).transpose(0, 2, 1)
-        overlaps = lambda rows: _word_groups(_overlaps_queries_in_lanes, q_t, rows, q_axis=1)  # noqa: E731
-        axis, q_shape, r_shape = 0, (1, n_q), (chunk, 1)
-    else:
-        # scores laid out [query, ref]
-        def overlaps(rows):
-            one = functools.partial(_word_groups, _overlaps_refs_in_lanes, q_axis=0)
-            return jax.vmap(one, (0, None))(queries, rows)
 
-        axis, q_shape, r_shape = 1, (n_q, 1), (1, chunk)
+def _pad_words(queries, width: int):
+    """Zero words up to ``width`` (frames wider than ``_UNROLL_WORDS`` are padded)."""
+    extra = width - queries.shape[1]
+    return jnp.pad(queries, ((0, 0), (0, extra))) if extra else queries
 
-    def denominators(pops):
-        if not rac:
-            return jnp.ones((1, 1), jnp.int32)
-        return jnp.maximum(jnp.maximum(pops.reshape(r_shape), q_pop.reshape(q_shape)), 1)
 
-    def reduce(best, acc, pops, base):
-        s = _flat_overlaps(acc, lanes=lanes)
-        idx = (base + lane).reshape(r_shape)
-        s = jnp.where(idx < n_refs, s, -1)
-        m = jnp.broadcast_to(denominators(pops), s.shape)
-        if top_k == 1:
-            s_c, m_c, i_c = (
-                x.reshape(n_q) for x in _chunk_best(s, m, axis=axis, rac=rac, wide=wide)
-            )
-            i_c = jnp.where(s_c >= 0, base + i_c, _INVALID_INDEX)
-            new = (s_c, m_c, i_c)
-            keep = _better(best, new, wide=wide)
-            return tuple(jnp.where(keep, x, y) for x, y in zip(best, new, strict=True))
-        if axis == 0:
-            s, m = s.T, m.T
-        idx = jnp.broadcast_to((base + lane)[None, :], s.shape)
-        merge = functools.partial(_merge_top_k, k=top_k, wide=wide)
-        return jax.vmap(merge)(best, (s, m, idx))
-
-    def step(carry, xs):
-        best, prev_s, prev_pops, prev_base = carry
-        rows, pops, c = xs
-        s = overlaps(rows)
-        best = reduce(best, prev_s, prev_pops, prev_base)
-        return (best, s, pops, c * chunk), None
-
+def _initial_best(n_q: int, top_k: int):
+    """The running best before any reference: score -1, index past every reference."""
     shape = (n_q,) if top_k == 1 else (n_q, top_k)
-    best0 = (
+    return (
         jnp.full(shape, -1, jnp.int32),
         jnp.ones(shape, jnp.int32),
         jnp.full(shape, _INVALID_INDEX, jnp.int32),
     )
-    if lanes:
-        acc_shape = (chunk, n_q // _LANES, _LANES)
+
+
+def _reduce(best, acc, pops, base, n_refs, q_pop, *, lanes, rac, top_k, wide):
+    """Merge the overlaps ``acc`` of references ``base ..`` into the running ``best``.
+
+    ``acc`` is raw (see :func:`_flat_overlaps`), ``pops`` int32 ``(n,)`` their
+    ``|R|``; references at or past ``n_refs`` (padding) are masked out.
+    """
+    s = _flat_overlaps(acc, lanes=lanes)
+    n, n_q = pops.shape[0], q_pop.shape[0]
+    axis, q_shape, r_shape = (0, (1, n_q), (n, 1)) if lanes else (1, (n_q, 1), (1, n))
+    lane = jnp.arange(n, dtype=jnp.int32)
+    s = jnp.where((base + lane).reshape(r_shape) < n_refs, s, -1)
+    if rac:
+        m = jnp.maximum(jnp.maximum(pops.reshape(r_shape), q_pop.reshape(q_shape)), 1)
     else:
-        acc_shape = (n_q, ref_words.shape[1], ref_words.shape[3])
-    # chunk "-1": all padding (index past n_refs), so the first reduction is a no-op.
-    init = (
-        best0,
-        jnp.zeros(acc_shape, jnp.uint32),
-        jnp.zeros((chunk,), jnp.int32),
-        jnp.int32(_INVALID_INDEX - chunk),
-    )
-    xs = (ref_words, ref_pops, jnp.arange(ref_words.shape[0], dtype=jnp.int32))
-    (best, last_s, last_pops, last_base), _ = lax.scan(step, init, xs)
-    s, m, idx = reduce(best, last_s, last_pops, last_base)
+        m = jnp.ones((1, 1), jnp.int32)
+    m = jnp.broadcast_to(m, s.shape)
+    if top_k == 1:
+        s_c, m_c, i_c = (x.reshape(n_q) for x in _chunk_best(s, m, axis=axis, rac=rac, wide=wide))
+        i_c = jnp.where(s_c >= 0, base + i_c, _INVALID_INDEX)
+        new = (s_c, m_c, i_c)
+        keep = _better(best, new, wide=wide)
+        return tuple(jnp.where(keep, x, y) for x, y in zip(best, new, strict=True))
+    if axis == 0:
+        s, m = s.T, m.T
+    idx = jnp.broadcast_to((base + lane)[None, :], s.shape)
+    merge = functools.partial(_merge_top_k, k=top_k, wide=wide)
+    return jax.vmap(merge)(best, (s, m, idx))
+
+
+def _merge_top_k(best, cand, *, k: int, wide: bool):
+    """One query's running top-k ``best`` (each ``(k,)``) merged with a chunk's candidates."""
+    new = _top_k(_pad_pow2(cand), k, wide=wide)
+    merged = _pad_pow2(tuple(jnp.concatenate([x, y]) for x, y in zip(best, new, strict=True)))
+    return _top_k(merged, k, wide=wide)
+
+
+def _finish(best, q_pop, *, rac, top_k):
+    """``(idx, score)`` of the running best: the score is ``S_w`` (``S`` without RAC)."""
+    s, m, idx = best
     score = s.astype(jnp.float32)
     if rac:
         q_f = q_pop.astype(jnp.float32)
@@ -462,22 +491,130 @@ def _search_impl(queries, ref_words, ref_pops, n_refs, *, rac, top_k, wide, lane
     return idx, score
 
 
-def _merge_top_k(best, cand, *, k: int, wide: bool):
-    """One query's running top-k ``best`` (each ``(k,)``) merged with a chunk's candidates."""
-    new = _top_k(cand, k, wide=wide)
-    merged = _pad_pow2(tuple(jnp.concatenate([x, y]) for x, y in zip(best, new, strict=True)))
-    return _top_k(merged, k, wide=wide)
+def _scan_block(queries, ref_words, ref_pops, start, n_refs, best, *, rac, top_k, wide, lanes):
+    """The running ``best`` of a query block merged with one block of references.
+
+    ``ref_words``/``ref_pops`` are one block of the :class:`PreparedRefs`
+    layout, whose first reference has global index ``start``. ``lanes``
+    selects the compute layout (module docstring). The scan is
+    software-pipelined: step ``c`` computes the overlaps of chunk ``c`` into
+    the carry and reduces those of chunk ``c - 1``.
+    """
+    n_q = queries.shape[0]
+    queries = _pad_words(queries, ref_words.shape[2])
+    n_words = queries.shape[1]
+    chunk = ref_words.shape[1] * ref_words.shape[3]
+    q_pop = _query_pops(queries)
+    if lanes:
+        # scores laid out [ref, query]: reduce over axis 0, queries stay in vector lanes
+        q_t = queries.reshape(n_q // _LANES, _LANES, n_words).transpose(0, 2, 1)
+        overlaps = lambda rows: _word_groups(_overlaps_queries_in_lanes, q_t, rows, q_axis=1)  # noqa: E731
+        acc_shape = (chunk, n_q // _LANES, _LANES)
+    else:
+        one = functools.partial(_word_groups, _overlaps_refs_in_lanes, q_axis=0)
+        overlaps = lambda rows: jax.vmap(one, (0, None))(queries, rows)  # noqa: E731
+        acc_shape = (n_q, ref_words.shape[1], ref_words.shape[3])
+    reduce = functools.partial(
+        _reduce, n_refs=n_refs, q_pop=q_pop, lanes=lanes, rac=rac, top_k=top_k, wide=wide
+    )
+
+    def step(carry, xs):
+        best, prev_acc, prev_pops, prev_base = carry
+        rows, pops, c = xs
+        acc = overlaps(rows)
+        best = reduce(best, prev_acc, prev_pops, prev_base)
+        return (best, acc, pops, start + c * chunk), None
+
+    # chunk "-1": all padding (index past n_refs), so the first reduction is a no-op.
+    init = (
+        best,
+        jnp.zeros(acc_shape, jnp.uint32),
+        jnp.zeros((chunk,), jnp.int32),
+        jnp.int32(_INVALID_INDEX - chunk),
+    )
+    xs = (ref_words, ref_pops, jnp.arange(ref_words.shape[0], dtype=jnp.int32))
+    (best, last_acc, last_pops, last_base), _ = lax.scan(step, init, xs)
+    return reduce(best, last_acc, last_pops, last_base)
 
 
-_STATIC = ("rac", "top_k", "wide", "lanes")
-_search_cpu = jax.jit(_search_impl, static_argnames=_STATIC, compiler_options=_CPU_OPTIONS)
-_search_any = jax.jit(_search_impl, static_argnames=_STATIC)
+def _search_impl(queries, ref_words, ref_pops, n_refs, *, rac, top_k, wide, lanes):
+    """``(idx, score)`` of a query block over one laid-out block (the sharded kernel's shard)."""
+    _TRACE_COUNT["search"] += 1  # runs at trace time only: counts compilations
+    best = _initial_best(queries.shape[0], top_k)
+    best = _scan_block(
+        queries, ref_words, ref_pops, 0, n_refs, best, rac=rac, top_k=top_k, wide=wide, lanes=lanes
+    )
+    return _finish(best, _query_pops(queries), rac=rac, top_k=top_k)
 
 
-def _search(queries, ref_words, ref_pops, n_refs, **options):
-    platforms = {d.platform for d in ref_words.devices()}
-    kernel = _search_cpu if platforms == {"cpu"} else _search_any
-    return kernel(queries, ref_words, ref_pops, n_refs, **options)
+def _scan_step(queries, ref_words, ref_pops, start, n_refs, best, **options):
+    _TRACE_COUNT["search"] += 1  # runs at trace time only: counts compilations
+    return _scan_block(queries, ref_words, ref_pops, start, n_refs, best, lanes=True, **options)
+
+
+def _block_overlaps(queries, ref_words):
+    """uint32 ``(n_q, n_rows, row)`` overlaps of few queries with a whole block, in one loop.
+
+    A separate computation on purpose: as the only operation of its program,
+    XLA:CPU splits this loop over the cores and it runs at the memory
+    bandwidth (~2.5x the same loop inside a scan, which runs on one thread).
+    """
+    _TRACE_COUNT["search"] += 1  # runs at trace time only: counts compilations
+    n_chunks, per_chunk, width, row = ref_words.shape
+    rows = ref_words.reshape(n_chunks * per_chunk, width, row)
+    queries = _pad_words(queries, width)
+    one = functools.partial(_word_groups, _overlaps_refs_in_lanes, q_axis=0)
+    return jax.vmap(one, (0, None))(queries, rows)
+
+
+def _block_reduce(best, acc, ref_pops, start, n_refs, queries, *, rac, top_k, wide):
+    _TRACE_COUNT["search"] += 1  # runs at trace time only: counts compilations
+    pops = ref_pops.reshape(-1)
+    n_q = queries.shape[0]
+    acc = acc.reshape(n_q, pops.shape[0] // acc.shape[2], acc.shape[2])
+    return _reduce(
+        best, acc, pops, start, n_refs, _query_pops(queries),
+        lanes=False, rac=rac, top_k=top_k, wide=wide,
+    )  # fmt: skip
+
+
+def _block_finish(best, queries, *, rac, top_k):
+    return _finish(best, _query_pops(queries), rac=rac, top_k=top_k)
+
+
+class _Compiled:
+    """One function jitted twice: with the CPU compiler options, and plain for other backends."""
+
+    def __init__(self, fn, static=()):
+        self.cpu = jax.jit(fn, static_argnames=static, compiler_options=_CPU_OPTIONS)
+        self.other = jax.jit(fn, static_argnames=static)
+
+    def __call__(self, *args, on_cpu: bool, **kwargs):
+        return (self.cpu if on_cpu else self.other)(*args, **kwargs)
+
+
+_OPTIONS = ("rac", "top_k", "wide")
+_scan_kernel = _Compiled(_scan_step, _OPTIONS)
+_overlaps_kernel = _Compiled(_block_overlaps)
+_reduce_kernel = _Compiled(_block_reduce, _OPTIONS)
+_finish_kernel = _Compiled(_block_finish, ("rac", "top_k"))
+_initial_kernel = jax.jit(_initial_best, static_argnums=(0, 1))
+
+
+def _search(block, prepared: PreparedRefs, *, rac: bool, top_k: int, wide: bool, lanes: bool):
+    """``(idx, score)`` of one padded query block over every block of ``prepared``."""
+    on_cpu = {d.platform for d in prepared.blocks[0].devices()} == {"cpu"}
+    options = {"rac": rac, "top_k": top_k, "wide": wide}
+    n_refs = np.int32(prepared.n_refs)
+    best = _initial_kernel(block.shape[0], top_k)
+    for b, (words, pops) in enumerate(zip(prepared.blocks, prepared.block_popcounts, strict=True)):
+        start = np.int32(b * prepared.block_refs)
+        if lanes:
+            best = _scan_kernel(block, words, pops, start, n_refs, best, on_cpu=on_cpu, **options)
+        else:
+            acc = _overlaps_kernel(block, words, on_cpu=on_cpu)
+            best = _reduce_kernel(best, acc, pops, start, n_refs, block, on_cpu=on_cpu, **options)
+    return _finish_kernel(best, block, rac=rac, top_k=top_k, on_cpu=on_cpu)
 
 
 def flash_match(
@@ -543,23 +680,13 @@ def flash_match(
     if lanes:
         batch = -(-batch // _LANES) * _LANES
     wide = prepared.n_words * 32 > _SMALL_PRODUCTS
-    n_refs = jnp.int32(prepared.n_refs)
     indices, scores = [], []
     for start in range(0, n_query, batch):
         block = jnp.asarray(queries[start : start + batch])
         valid = block.shape[0]
         if valid < batch:
             block = jnp.concatenate([block, jnp.zeros((batch - valid, block.shape[1]), jnp.uint32)])
-        idx, score = _search(
-            block,
-            prepared.words,
-            prepared.popcounts,
-            n_refs,
-            rac=rac,
-            top_k=int(k),
-            wide=wide,
-            lanes=lanes,
-        )
+        idx, score = _search(block, prepared, rac=rac, top_k=int(k), wide=wide, lanes=lanes)
         indices.append(idx[:valid])
         scores.append(score[:valid])
     indices = jnp.concatenate(indices).reshape(out_shape)

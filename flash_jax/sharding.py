@@ -71,6 +71,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from . import search as _search_mod
+from ._chunks import next_pow2
 from .search import (
     _INVALID_INDEX,
     _LANES,
@@ -172,10 +173,14 @@ def shard_refs(packed_refs, *, devices: Sequence[jax.Device] | None = None, ref_
             continue
         block = np.zeros((shard_len, n_words), np.uint32)
         block[: sizes[d]] = np.asarray(refs[starts[d] : starts[d] + sizes[d]])
-        prepared = prepare_refs(jax.device_put(block, dev), ref_chunk=ref_chunk)
-        local_words.append(jax.device_put(prepared.words[None], dev))
-        local_pops.append(jax.device_put(prepared.popcounts[None], dev))
-        shapes = (prepared.words.shape, prepared.popcounts.shape)
+        # one block per shard: the shard is searched by one scan (inside shard_map)
+        prepared = prepare_refs(
+            jax.device_put(block, dev), ref_chunk=ref_chunk, ref_block=next_pow2(shard_len)
+        )
+        (words,), (pops,) = prepared.blocks, prepared.block_popcounts
+        local_words.append(jax.device_put(words[None], dev))
+        local_pops.append(jax.device_put(pops[None], dev))
+        shapes = (words.shape, pops.shape)
     if shapes is None:
         raise ValueError("none of the given devices belongs to this process")
     words = jax.make_array_from_single_device_arrays((n_dev, *shapes[0]), sharding, local_words)

@@ -183,6 +183,28 @@ def test_database_not_a_multiple_of_the_chunk(n_refs, chunk):
     assert int(np.asarray(idx)[0]) <= n_refs - 1
 
 
+@pytest.mark.parametrize(
+    "n_refs,chunk,block", [(200, 16, 64), (130, 8, 32), (97, 32, 32), (50, 4, 1)]
+)
+def test_database_in_several_blocks(n_refs, chunk, block):
+    rng = np.random.default_rng(n_refs + block)
+    refs = random_frames(rng, n_refs, SMALL, 0.1)
+    # the same frame in the last two blocks and at the very end: ties across blocks
+    refs[n_refs // 2] = refs[-1] = refs[3 * n_refs // 4]
+    prepared = prepare_refs(refs, ref_chunk=chunk, ref_block=block)
+    size = prepared.block_refs
+    assert size % chunk == 0 and size <= max(block, chunk)
+    assert (prepared.n_blocks - 1) * size < n_refs <= prepared.n_blocks * size
+    assert prepared.n_blocks * size - n_refs < prepared.n_blocks * chunk  # little padding
+    assert prepared.n_blocks > 1
+    np.testing.assert_array_equal(prepared.popcounts, np.bitwise_count(refs).sum(1))
+    queries = np.concatenate([random_frames(rng, 8, SMALL, 0.1), refs[-1:], refs[:1]])
+    for n_query in (3, 10):  # refs in lanes, queries in lanes
+        for rac in (True, False):
+            assert_matches(queries[-n_query:], refs, prepared=prepared, rac=rac)
+            assert_matches(queries[-n_query:], refs, prepared=prepared, rac=rac, k=5)
+
+
 @pytest.mark.parametrize("n_query", [4, 19], ids=["refs-in-lanes", "queries-in-lanes"])
 @pytest.mark.parametrize("rac", [True, False], ids=["rac", "norac"])
 def test_top_k(n_query, rac):
@@ -244,9 +266,8 @@ def test_prepared_refs_layout():
     prepared = prepare_refs(refs, ref_chunk=32)
     assert isinstance(prepared, PreparedRefs)
     assert (prepared.n_refs, prepared.n_words, prepared.chunk) == (70, refs.shape[1], 32)
-    np.testing.assert_array_equal(
-        np.asarray(prepared.popcounts).reshape(-1)[:70], np.bitwise_count(refs).sum(1)
-    )
+    np.testing.assert_array_equal(prepared.popcounts, np.bitwise_count(refs).sum(1))
+    assert (prepared.n_blocks, prepared.block_refs) == (1, 96)  # 3 chunks, the last padded
 
 
 def test_validation_errors():
@@ -264,6 +285,8 @@ def test_validation_errors():
         prepare_refs(refs, ref_chunk=48)
     with pytest.raises(ValueError, match="power of two"):
         prepare_refs(refs, ref_chunk=0)
+    with pytest.raises(ValueError, match="ref_block must be a positive power of two"):
+        prepare_refs(refs, ref_block=1000)
     with pytest.raises(ValueError, match="exceeds the database size"):
         flash_match(refs, refs, top_k=11)
     with pytest.raises(ValueError, match="top_k"):
