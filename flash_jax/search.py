@@ -682,16 +682,21 @@ def flash_match(
     wide = prepared.n_words * 32 > _SMALL_PRODUCTS
     indices, scores = [], []
     for start in range(0, n_query, batch):
-        block = jnp.asarray(queries[start : start + batch])
+        block = queries[start : start + batch]
         valid = block.shape[0]
         if valid < batch:
-            block = jnp.concatenate([block, jnp.zeros((batch - valid, block.shape[1]), jnp.uint32)])
-        idx, score = _search(block, prepared, rac=rac, top_k=int(k), wide=wide, lanes=lanes)
-        indices.append(idx[:valid])
-        scores.append(score[:valid])
-    indices = jnp.concatenate(indices).reshape(out_shape)
-    scores = jnp.concatenate(scores).reshape(out_shape)
-    return indices, scores
+            pad = np.pad if isinstance(block, np.ndarray) else jnp.pad
+            block = pad(block, ((0, batch - valid), (0, 0)))
+        idx, score = _search(
+            jnp.asarray(block), prepared, rac=rac, top_k=int(k), wide=wide, lanes=lanes
+        )
+        if valid < batch:
+            idx, score = idx[:valid], score[:valid]
+        indices.append(idx)
+        scores.append(score)
+    if len(indices) == 1:  # the common case: no copy
+        return indices[0], scores[0]
+    return jnp.concatenate(indices), jnp.concatenate(scores)
 
 
 # --------------------------------------------------------------------------- small problems
