@@ -695,8 +695,12 @@ def flash_match(
         indices.append(idx)
         scores.append(score)
     if len(indices) == 1:  # the common case: no copy
-        return indices[0], scores[0]
-    return jnp.concatenate(indices), jnp.concatenate(scores)
+        indices, scores = indices[0], scores[0]
+    else:
+        indices, scores = jnp.concatenate(indices), jnp.concatenate(scores)
+    if indices.shape != out_shape:  # top_k=1 given explicitly: (n_query, 1)
+        indices, scores = indices.reshape(out_shape), scores.reshape(out_shape)
+    return indices, scores
 
 
 # --------------------------------------------------------------------------- small problems
