@@ -1,58 +1,72 @@
 """An exact transposed (bit-sliced) index for sparse, sub-millisecond queries.
 
 Layout. The dense kernel (:mod:`flash_jax.search`) stores one packed frame per
-reference. Here the database is transposed to **one bit-row per pixel**:
-``rows[p, w]`` is a uint32 word whose bit ``j`` (LSB = bit 0) is set when
-reference ``32 * w + j`` has pixel ``p`` active. Pixels are numbered as in
-:mod:`flash_jax.bits` (pixel ``(y, x)`` is ``p = y * W + x``, i.e. bit
-``p % 32`` of word ``p // 32`` of a packed frame). One extra all-zero row
-(``rows[n_pixels]``) pads queries to a bucket size. References are padded with
-zero columns to a whole number of chunks.
+reference. Here the database is transposed to **one bit-row per pixel**: bit
+``j`` of word ``w`` of row ``p`` is set when reference ``32 * w + j`` has pixel
+``p`` active. Pixels are numbered as in :mod:`flash_jax.bits` (pixel ``(y, x)``
+is ``p = y * W + x``, i.e. bit ``p % 32`` of word ``p // 32`` of a packed
+frame). One extra all-zero row (row ``n_pixels``) pads queries to a bucket
+size. The references are cut into equal *blocks* (a power of two, at least 512
+references, default 2**21); each block is one device array ``(n_pixels + 1,
+J, 16)`` uint32 (``J = block / 512``: 16 words = one 512-bit vector per row
+segment), zero-padded past the last reference.
 
-Algorithm (per query, chunk by chunk over the references):
+Algorithm, per query and block (a few separate XLA programs per block; as the
+only loop of its program each elementwise pass is split over the CPU cores):
 
 1. the query's ``k`` active pixels are found on the host and padded with the
-   zero row to a bucket size (15, 30, 45, 60, 90, 120, 180, 240 rows, then 480, 960, ...)
-   so that a new ``k`` in the same bucket never recompiles;
-2. the ``k`` bit-rows of a chunk are read (one dynamic slice per row, fused)
-   and counted *vertically* with SWAR counters: groups of 15 rows are summed
-   into 4-bit counters (``(x >> s) & 0x11111111``, ``s = 0..3``: 3 ops per row
-   per lane word, 8 references per op), the groups' even and odd nibbles are
-   then added into 8-bit counters (up to 240 rows; larger buckets add blocks
-   of 120 rows in int32). This gives ``S = |Q AND R|`` per reference, in a
-   fixed permuted *position order* (position ``32 w + 4 s + b`` = reference
-   ``32 w + 8 b + s``; popcounts are stored in that order);
-   a carry-save (bit-plane) adder tree was tried first: XLA:CPU computes each
-   output bit-plane in its own fusion and recomputes the shared tree per plane
-   and per decoded reference (measured 3-10x slower than the SWAR counters);
-3. without RAC: max of ``S`` and the lowest reference index attaining it;
-4. with RAC, ranking by ``S / max(|R|, |Q|, 1)`` exactly, as in
-   :func:`flash_jax.flash_match`: a float32 filter ``fl(S * fl(1 / max(|R|,
-   |Q|, 1)))`` (at most ~2 ulp from the exact fraction, so every exact
-   maximiser lies within the filter's relative slack of ``2**-20`` of the
-   maximum), then integer cross-multiplication among the candidates
-   (:func:`flash_jax.search._compare`) when there are several. Chunk winners
-   merge into the running best with the same exact comparison; ties go to the
-   lowest reference index, also across chunks. Padding references have
-   ``S = 0`` and a higher index than every real one, so they never win.
+   zero row to a bucket size (15, 30, 45, 60, 90, 120, 180, 240 rows, then 480,
+   960, ...) so that a new ``k`` in the same bucket never recompiles;
+2. *counting*: the ``k`` bit-rows are counted vertically with SWAR counters.
+   Groups of 15 rows are summed into 4-bit counters (``(x >> s) & 0x11111111``,
+   ``s = 0..3``: 3 ops per row per word, 8 references per op); the groups' even
+   and odd nibbles are then added into 8-bit counters (buckets up to 240
+   rows; larger buckets sum blocks of 240 rows in int32). This gives ``S = |Q
+   AND R|`` for every reference as 32 *slices* of shape ``(J, 16)``, slice
+   ``q = 16 h + 4 y + s`` holding reference ``32 (16 j + l) + 4 (2 y + h) +
+   s`` at ``[j, l]`` (the *position order*; popcounts are stored in it).
+   A carry-save (bit-plane) adder tree was tried first: XLA:CPU computed each
+   output bit-plane in its own fusion and recomputed the shared tree per plane
+   (3-10x slower than the SWAR counters);
+3. *ranking*, all in elementwise chains over the 32 slices (XLA:CPU's own
+   reductions run at a fraction of the speed of its elementwise loops):
+
+   * without RAC: ``S_max`` by a chain of maxima, then the lowest reference
+     index with ``S == S_max`` by a chain of minima;
+   * with RAC, ranking by ``S / max(|R|, |Q|, 1)`` exactly, as in
+     :func:`flash_jax.flash_match`: a float filter ``key = S * min(fl16(1024 /
+     max(|R|, 1)), 1024 / max(|Q|, 1))`` (relative error below ``2**-10``, so
+     every exact maximiser has ``key >= k_max (1 - 2**-8)``); the maxima of
+     the filter per 512 references (one ``j``) select the candidate segments;
+     when at most 16 segments qualify (the usual case: one) their 512
+     references each are gathered and the lowest-index exact maximiser is found
+     by integer cross-multiplication (:func:`flash_jax.search._compare`) in a
+     tree; otherwise a second program runs the same exact tree over the whole
+     block (exact either way, only slower). ``k_max = 0`` (no overlap
+     anywhere) ties every reference: the block's first reference wins.
+
+   Block winners merge into the running best with the same exact comparison;
+   ties go to the lowest reference index, also across blocks. Padding
+   references have ``S = 0`` and a higher index than every real one, so they
+   never win.
 
 The returned score is ``S_w = |Q| * S / max(|R|, |Q|)`` as float32 (``S``
 without RAC), bit for bit what :func:`flash_jax.flash_match` returns, and the
 indices are identical. An empty query scores 0 everywhere and gets index 0.
 
-Cost. A query reads ``k`` rows of ``ceil(N / 32)`` words: O(k * N / 32) words
-and ~12 ops per word per row (8 references per op), plus O(N) for the
-ranking; the dense kernel reads O(n_words * N) words (175 words per 86x65
-frame). The transposed index wins for sparse queries (sub-ms windows: tens of
-active pixels); the dense kernel wins for dense queries and for large batches
-(where its queries-in-lanes layout shares each database load between queries).
-``experiments/transposed_vs_dense.py`` measures the crossover. Queries with
-many active pixels still work here (bigger buckets, exact), only slower; the
-index does not fall back to the dense kernel on its own (it does not hold the
-dense layout: callers who need both build both, and pick per batch).
+Cost. A query reads ``k`` rows of ``N / 32`` words (O(k N / 32) words, ~12 ops
+per word per row, 8 references per op) plus ~3 bytes per reference for the
+ranking (the counts and the fp16 inverse popcounts); the dense kernel reads
+700 bytes per 86x65 reference. The transposed index wins for sparse queries
+(sub-ms windows: tens of active pixels); the dense kernel wins for dense
+queries and large batches (its queries-in-lanes layout shares each database
+load between queries); ``experiments/transposed_vs_dense.py`` measures the
+crossover.
 
-Memory: the rows take ``(n_pixels + 1) * ceil(N / 32) * 4`` bytes, the same as
-the packed database; peak scratch per query is O(k * chunk / 32) words.
+Memory: the rows take ``(n_pixels + 1) * N / 8`` bytes (the packed database's
+size), plus 6 bytes per reference for the popcounts (int32) and inverse
+popcounts (fp16); scratch per query and block is ~1 byte per reference (4 for
+buckets above 240 rows).
 """
 
 from __future__ import annotations
@@ -66,54 +80,73 @@ import numpy as np
 from jax import lax
 
 from ._chunks import check_chunk, next_pow2
-from .search import _better, _compare
+from .search import _better, _chunk_best, _compare
 from .search import _check_packed as _check_packed_dense
 
 __all__ = ["TransposedIndex", "build_transposed_index", "transposed_match"]
 
 _TRACE_COUNT = {"match": 0}
 _SMALL_PRODUCTS = 46340  # n_pixels up to this: S1 * M2 fits int32
-_SLACK = 2.0**-20  # relative width of the float32 candidate filter
+_SLACK = 2.0**-8  # relative width of the fp16 candidate filter (errors are < 2**-10)
+_INV_SCALE = 1024.0  # fp16 inverse popcounts are scaled: 1024 / |R| stays a normal fp16
 _INVALID_INDEX = np.iinfo(np.int32).max
-_BUILD_BLOCK = 8192  # references transposed per numpy step while building
+_BUILD_BLOCK = 65536  # references transposed per call while building
+_MIN_BLOCK = 512  # 16 words of 32 references: one 512-bit vector per row segment
+_CAND_SEGMENTS = 16  # candidate segments of 512 references resolved exactly on the fast path
 _CPU_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 
 
 @dataclass(frozen=True)
 class TransposedIndex:
-    """A reference database as one bit-row per pixel (device arrays).
+    """A reference database as one bit-row per pixel, in blocks (device arrays).
 
     Attributes:
-      rows: uint32 ``(n_pixels + 1, n_chunks * chunk // 32)``; bit ``j`` of
-        ``rows[p, w]`` is pixel ``p`` of reference ``32 * w + j``; the last row
-        is all zero (bucket padding), so are the columns past ``n_refs``.
-      popcounts: int32 ``(n_chunks * chunk,)``, ``|R|`` per reference (0 past
-        ``n_refs``), in the kernel's position order (module docstring).
-      inverse: float32 ``(n_chunks * chunk,)``, ``fl(1 / max(|R|, 1))``, same
-        order (the RAC filter; exactness does not depend on it).
+      blocks: per block, uint32 ``(n_pixels + 1, J, 16)``: word ``16 j + l`` of
+        row ``p`` has bit ``i`` set when reference ``block_start + 32 (16 j +
+        l) + i`` has pixel ``p``; the last row is all zero (bucket padding), so
+        are the columns past ``n_refs``.
+      block_popcounts: per block, int32 ``(32, J, 16)``, ``|R|`` per reference
+        in position order (module docstring); 0 for padding.
+      block_inverse: per block, float16 ``(32, J, 16)``, ``fl16(1024 / max(|R|,
+        1))`` in position order (the RAC filter; exactness does not depend on
+        it).
       n_refs: number of real references.
       frame_words: words per packed frame.
       n_pixels: pixels per frame (``W * H`` when built with ``frame_size``,
         else ``32 * frame_words``).
-      chunk: references per scan step (a power of two, at least 32).
+      chunk: references per block (a multiple of 512).
     """
 
-    rows: jax.Array
-    popcounts: jax.Array
-    inverse: jax.Array
+    blocks: tuple[jax.Array, ...]
+    block_popcounts: tuple[jax.Array, ...]
+    block_inverse: tuple[jax.Array, ...]
     n_refs: int
     frame_words: int
     n_pixels: int
     chunk: int
 
     @classmethod
-    def build(cls, packed_refs, *, frame_size=None, ref_chunk: int = 65536) -> TransposedIndex:
+    def build(cls, packed_refs, *, frame_size=None, ref_chunk: int = 1 << 21) -> TransposedIndex:
         """Same as :func:`build_transposed_index`."""
         return build_transposed_index(packed_refs, frame_size=frame_size, ref_chunk=ref_chunk)
 
     @property
     def n_words(self) -> int:
         return int(self.frame_words)
+
+    @property
+    def rows(self) -> np.ndarray:
+        """uint32 ``(n_pixels + 1, n_blocks * chunk // 32)``: all bit-rows (a host copy)."""
+        return np.concatenate([np.asarray(b).reshape(b.shape[0], -1) for b in self.blocks], 1)
+
+    @property
+    def popcounts(self) -> np.ndarray:
+        """int32 ``(n_refs,)``: ``|R|`` per reference in reference order (a host copy)."""
+        pos = _position_refs(self.chunk // _MIN_BLOCK)
+        out = np.zeros(len(self.blocks) * self.chunk, np.int32)
+        for b, pops in enumerate(self.block_popcounts):
+            out[b * self.chunk + pos.reshape(-1)] = np.asarray(pops).reshape(-1)
+        return out[: self.n_refs]
 
 
 def _check_packed(name: str, arr) -> np.ndarray:
@@ -127,8 +160,35 @@ def _unpack(packed: np.ndarray) -> np.ndarray:
     return np.unpackbits(little.view(np.uint8), axis=1, bitorder="little")
 
 
+def _position_refs(n_segments: int, xp=np):
+    """Local reference index at each position ``[q, j, l]``: int32 ``(32, n_segments, 16)``."""
+    q = xp.arange(32, dtype=np.int32)[:, None, None]
+    j = xp.arange(n_segments, dtype=np.int32)[None, :, None]
+    lane = xp.arange(16, dtype=np.int32)[None, None, :]
+    h, y, s = q >> 4, (q >> 2) & 3, q & 3
+    return 32 * (16 * j + lane) + 4 * (2 * y + h) + s
+
+
+@functools.partial(jax.jit, compiler_options=_CPU_OPTIONS)
+def _transpose_bits(refs):
+    """uint32 ``(32 M, n_words)`` frames -> ``(32 n_words, M)`` bit-rows.
+
+    Bit ``j`` of ``out[p, m]`` is pixel ``p`` of frame ``32 m + j`` (a 32-term
+    OR chain per output word, vectorised along ``m``; ~6x the numpy
+    unpack/transpose/pack it replaced).
+    """
+    n, n_words = refs.shape
+    x = refs.reshape(n // 32, 32, n_words).transpose(2, 1, 0)  # (n_words, 32, M)
+    bit = jnp.arange(32, dtype=jnp.uint32)[None, :, None]
+    out = None
+    for j in range(32):
+        t = ((x[:, j, None, :] >> bit) & jnp.uint32(1)) << jnp.uint32(j)
+        out = t if out is None else out | t
+    return out.reshape(n_words * 32, n // 32)
+
+
 def build_transposed_index(
-    packed_refs, *, frame_size=None, ref_chunk: int = 65536
+    packed_refs, *, frame_size=None, ref_chunk: int = 1 << 21
 ) -> TransposedIndex:
     """Transpose a packed database into a :class:`TransposedIndex` (once; reuse it).
 
@@ -137,8 +197,11 @@ def build_transposed_index(
       frame_size: optional ``(width, height)``; then only the ``W * H`` real
         pixels get a row, and padding bits must be zero. Without it every bit
         of a frame gets a row (``32 * n_words``), which is also exact.
-      ref_chunk: references per scan step, a power of two >= 32 (default
-        65536; capped at the database size rounded up to a power of two).
+      ref_chunk: at most this many references per block, a power of two >=
+        512 (default 2**21). The blocks are made equal (a multiple of 512
+        references each, so the padding is below 512 per block); one block is
+        searched per kernel call, scratch is ~1 byte per block reference and
+        query.
 
     Returns:
       A :class:`TransposedIndex` on the default device.
@@ -152,7 +215,7 @@ def build_transposed_index(
     n_refs, n_words = refs.shape
     if n_refs == 0:
         raise ValueError("the reference database is empty")
-    ref_chunk = check_chunk(ref_chunk, minimum=32)
+    ref_chunk = check_chunk(ref_chunk, minimum=_MIN_BLOCK)
     if frame_size is None:
         n_pixels = 32 * n_words
     else:
@@ -163,34 +226,40 @@ def build_transposed_index(
                 f"packed_refs have {n_words} words per frame, but {width}x{height} frames "
                 f"need {-(-n_pixels // 32)}"
             )
-    chunk = int(min(ref_chunk, max(32, next_pow2(n_refs))))
-    n_chunks = -(-n_refs // chunk)
-    total_words = n_chunks * chunk // 32
-    rows = np.zeros((n_pixels + 1, total_words), np.uint32)
-    pops = np.zeros(total_words * 32, np.int32)
-    for start in range(0, n_refs, _BUILD_BLOCK):
-        block = refs[start : start + _BUILD_BLOCK]
-        pad = -len(block) % 32
-        if pad:
-            block = np.concatenate([block, np.zeros((pad, n_words), np.uint32)])
-        bits = _unpack(block)
-        if bits[:, n_pixels:].any():
-            raise ValueError(
-                f"packed_refs have padding bits set past pixel {n_pixels} "
-                f"(frame_size={frame_size}; corrupt data?)"
-            )
-        pops[start : start + len(block)] = bits.sum(axis=1, dtype=np.int32)
-        planes = np.packbits(np.ascontiguousarray(bits[:, :n_pixels].T), axis=1, bitorder="little")
-        w0 = start // 32
-        rows[:n_pixels, w0 : w0 + len(block) // 32] = planes.view("<u4")
-    # position order of the kernel: position 32 w + 4 s + b holds reference 32 w + 8 b + s
-    pos = np.arange(len(pops))
-    pops = pops[(pos & ~31) | ((pos & 3) << 3) | ((pos >> 2) & 7)]
-    inverse = np.float32(1.0) / np.maximum(pops, 1).astype(np.float32)
+    n_blocks = -(-n_refs // ref_chunk)
+    segments = -(-n_refs // (n_blocks * _MIN_BLOCK))  # equal blocks, each <= ref_chunk
+    chunk = segments * _MIN_BLOCK
+    spare = 32 * n_words - n_pixels  # padding bits of the last word must be zero
+    if spare and np.any(refs[:, -1] >> np.uint32(32 - spare)):
+        raise ValueError(
+            f"packed_refs have padding bits set past pixel {n_pixels} "
+            f"(frame_size={frame_size}; corrupt data?)"
+        )
+    pos = _position_refs(segments)
+    step = min(_BUILD_BLOCK, next_pow2(chunk))  # references transposed per call
+    blocks, pops_out, inv_out = [], [], []
+    for b0 in range(0, n_refs, chunk):
+        rows = np.zeros((n_pixels + 1, chunk // 32), np.uint32)
+        pops = np.zeros(chunk, np.int32)
+        stop = min(b0 + chunk, n_refs)
+        for start in range(b0, stop, step):
+            part = refs[start : min(start + step, stop)]
+            local = start - b0
+            pops[local : local + len(part)] = np.bitwise_count(part).sum(axis=1, dtype=np.int32)
+            if len(part) < step:
+                part = np.concatenate([part, np.zeros((step - len(part), n_words), np.uint32)])
+            planes = np.asarray(_transpose_bits(jnp.asarray(part)))  # (32 * n_words, step // 32)
+            width = min(step, chunk - local) // 32
+            rows[:n_pixels, local // 32 : local // 32 + width] = planes[:n_pixels, :width]
+        pops_pos = pops[pos]
+        inverse = (np.float32(_INV_SCALE) / np.maximum(pops_pos, 1)).astype(np.float16)
+        blocks.append(jnp.asarray(rows.reshape(n_pixels + 1, segments, 16)))
+        pops_out.append(jnp.asarray(pops_pos))
+        inv_out.append(jnp.asarray(inverse))
     return TransposedIndex(
-        rows=jnp.asarray(rows),
-        popcounts=jnp.asarray(pops),
-        inverse=jnp.asarray(inverse),
+        blocks=tuple(blocks),
+        block_popcounts=tuple(pops_out),
+        block_inverse=tuple(inv_out),
         n_refs=int(n_refs),
         frame_words=int(n_words),
         n_pixels=int(n_pixels),
@@ -202,7 +271,6 @@ def build_transposed_index(
 
 _NIBBLE_ROWS = 15  # rows per 4-bit counter group (15 is the largest count a nibble holds)
 _BYTE_GROUPS = 16  # nibble groups per byte counter (16 * 15 = 240 <= 255)
-_LOOP_GROUPS = 8  # nibble groups per loop step for buckets above 240 rows
 _GROUP_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16)  # then 32, 64, ... groups
 _NIBBLE = 0x11111111
 _LOW_NIBBLES = 0x0F0F0F0F
@@ -217,169 +285,306 @@ def _bucket(k: int) -> int:
     return next_pow2(groups) * _NIBBLE_ROWS
 
 
-def _nibble_counts(rows, ids, start, *, cw: int):
-    """4-bit counters of up to 15 rows: uint32 ``(cw, 4)``.
+def _nibble_group(rows, ids):
+    """4-bit counters of up to 15 rows: uint32 ``(J, 4, 16)``.
 
-    Element ``[w, s]`` holds, in nibble ``t``, how many of the rows ``ids`` have
-    bit ``4 t + s`` of word ``start + w`` set (3 ops per row per element).
+    Element ``[j, s, l]`` holds, in nibble ``t``, how many of the rows ``ids``
+    have bit ``4 t + s`` of word ``16 j + l`` set (3 ops per row per element).
     """
-    shifts = jnp.arange(4, dtype=jnp.uint32)
+    shifts = jnp.arange(4, dtype=jnp.uint32).reshape(1, 4, 1)
     acc = None
     for i in range(ids.shape[0]):
-        x = lax.dynamic_slice(rows, (ids[i], start), (1, cw))[0]
-        t = (x[:, None] >> shifts[None, :]) & jnp.uint32(_NIBBLE)
+        x = lax.dynamic_index_in_dim(rows, ids[i], 0, keepdims=False)  # (J, 16)
+        t = (x[:, None, :] >> shifts) & jnp.uint32(_NIBBLE)
         acc = t if acc is None else acc + t
     return acc
 
 
-def _byte_counts(rows, ids, start, *, cw: int):
-    """8-bit counters of up to 240 rows: uint8 ``(cw, 8, 4)``, ``[w, s, b]`` = ref bit ``8 b + s``.
+def _byte_counts(rows, ids):
+    """8-bit counters of up to 240 rows: uint32 ``(2, J, 4, 16)`` (even, odd nibbles).
 
-    Each group of 15 rows is counted in nibbles (one fusion per group, stacked
-    and materialised: letting XLA fuse them into the byte stage duplicates the
-    nibble sums per consumer), then even and odd nibbles are added into bytes.
+    Byte ``y`` of ``[h, j, s, l]`` counts bit ``4 (2 y + h) + s`` of word ``16 j
+    + l``. Each group of 15 rows is counted in nibbles (materialised first:
+    letting XLA fuse them into the byte stage recomputes them per consumer).
     """
     groups = ids.shape[0] // _NIBBLE_ROWS
-    nibbles = jnp.stack(
-        [
-            _nibble_counts(rows, ids[g * _NIBBLE_ROWS : (g + 1) * _NIBBLE_ROWS], start, cw=cw)
-            for g in range(groups)
-        ]
+    nibbles = [
+        _nibble_group(rows, ids[g * _NIBBLE_ROWS : (g + 1) * _NIBBLE_ROWS]) for g in range(groups)
+    ]
+    nibbles = lax.optimization_barrier(jnp.stack(nibbles))  # (groups, J, 4, 16)
+    low = nibbles[0] & jnp.uint32(_LOW_NIBBLES)
+    high = (nibbles[0] >> 4) & jnp.uint32(_LOW_NIBBLES)
+    for g in range(1, groups):
+        low = low + (nibbles[g] & jnp.uint32(_LOW_NIBBLES))
+        high = high + ((nibbles[g] >> 4) & jnp.uint32(_LOW_NIBBLES))
+    return jnp.stack([low, high])
+
+
+def _slices(counts):
+    """``S`` as 32 int32 slices ``(J, 16)`` in position order, from either count layout.
+
+    ``counts`` is ``(2, J, 4, 16)`` packed byte counters (:func:`_byte_counts`)
+    or int32 ``(32, J, 16)`` (buckets above 240 rows).
+    """
+    if counts.ndim == 3:
+        return [counts[q] for q in range(32)]
+    out = []
+    for h in range(2):
+        for y in range(4):
+            for s in range(4):
+                out.append(((counts[h, :, s, :] >> (8 * y)) & 0xFF).astype(jnp.int32))
+    return out
+
+
+def _counts(rows, ids):
+    """The query's overlap counts with one block (see :func:`_slices` for the layouts)."""
+    if ids.shape[0] <= _BYTE_GROUPS * _NIBBLE_ROWS:
+        return _byte_counts(rows, ids)
+    # more than 240 rows: blocks of 240 rows, byte counts widened to int32 and summed
+    block = _BYTE_GROUPS * _NIBBLE_ROWS
+
+    def body(i, acc):
+        part = _byte_counts(rows, lax.dynamic_slice_in_dim(ids, i * block, block))
+        return acc + jnp.stack(_slices(part))
+
+    first = jnp.stack(_slices(_byte_counts(rows, ids[:block])))
+    return lax.fori_loop(1, ids.shape[0] // block, body, first)
+
+
+def _count_impl(rows, ids):
+    """Counts for a block of queries: ``ids (n_q, bucket)`` -> ``(n_q, ...)`` counts."""
+    _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
+    return jax.vmap(_counts, (None, 0))(rows, ids)
+
+
+# --------------------------------------------------------------------------- exact ranking
+
+
+def _chain(op, xs):
+    """``op`` folded over equal-shape arrays: one elementwise loop, materialised.
+
+    The barrier keeps XLA from fusing the loop into the reduction that
+    consumes it (a fused reduction runs several times slower on CPU).
+    """
+    out = xs[0]
+    for x in xs[1:]:
+        out = op(out, x)
+    return lax.optimization_barrier(out)
+
+
+def _keys(s_list, inv, q_pop):
+    inv_q = jnp.float32(_INV_SCALE) / jnp.maximum(q_pop, 1).astype(jnp.float32)
+    return [
+        s.astype(jnp.float32) * jnp.minimum(inv[q].astype(jnp.float32), inv_q)
+        for q, s in enumerate(s_list)
+    ]
+
+
+def _cells_one(counts, inv, q_pop, *, rac: bool):
+    """The filter key's maxima: float32 ``(J,)`` per segment of 512 references.
+
+    Elementwise chains only (over the 32 slices, then over the 16 lanes), in a
+    program of their own: fused into a reduction, XLA:CPU ran these loops
+    scalar (~5x slower).
+    """
+    s_list = _slices(counts)
+    keys = _keys(s_list, inv, q_pop) if rac else [s.astype(jnp.float32) for s in s_list]
+    cell = _chain(jnp.maximum, keys)  # (J, 16)
+    return _chain(jnp.maximum, [cell[:, lane] for lane in range(cell.shape[1])])
+
+
+def _in_ref_order(x):
+    """``(32, C, 16)`` positions of C segments -> ``(C * 512,)`` in reference order.
+
+    Position ``[q, c, l]``, ``q = 16 h + 4 y + s``, holds local reference ``32
+    (16 j_c + l) + 4 (2 y + h) + s``: reference order is ``(c, l, y, h, s)``.
+    """
+    n = x.shape[1]
+    return x.reshape(2, 4, 4, n, 16).transpose(3, 4, 1, 0, 2).reshape(-1)
+
+
+def _resolve_one(seg_max, counts, pops, inv, q_pop, *, rac: bool, wide: bool):
+    """Best ``(s, m, local index, exact)`` of one query in one block, from its segment maxima.
+
+    ``exact`` is False when more than ``_CAND_SEGMENTS`` segments may hold
+    candidates; the caller then reruns the block with :func:`_rank_full_one`.
+    Without RAC the key is ``S`` itself (exact in float32) and the candidates
+    are its ties. The candidate segments are gathered in ascending order and
+    put in reference order, so the lowest position is the lowest index
+    (``lax.top_k`` instead of ``nonzero`` was 2x slower on CPU).
+    """
+    n_seg = seg_max.shape[0]
+    k_max = jnp.max(seg_max)
+    thr = k_max - k_max * jnp.float32(_SLACK if rac else 0.0)
+    cand = seg_max >= thr
+    size = min(_CAND_SEGMENTS, n_seg)
+    complete = jnp.sum(cand.astype(jnp.int32)) <= size
+    (sel,) = jnp.nonzero(cand, size=size, fill_value=n_seg - 1)  # ascending
+    s_sub = jnp.stack(_slices(counts[:, sel]))  # (32, size, 16); both layouts: segments on axis 1
+    if rac:
+        m_sub = jnp.maximum(jnp.maximum(pops[:, sel], q_pop), 1)
+        key_sub = jnp.stack(_keys(list(s_sub), inv[:, sel], q_pop))
+    else:
+        m_sub = jnp.ones_like(s_sub)
+        key_sub = s_sub.astype(jnp.float32)
+    s_sub = jnp.where(key_sub >= thr, s_sub, -1)
+    refs = _in_ref_order(_position_refs(n_seg, jnp)[:, sel])
+    s_c, m_c, i_c = _chunk_best(
+        _in_ref_order(s_sub)[None], _in_ref_order(m_sub)[None], axis=1, rac=rac, wide=wide
     )
-    nibbles = lax.optimization_barrier(nibbles)  # (groups, cw, 4)
-    low = jnp.sum(nibbles & jnp.uint32(_LOW_NIBBLES), axis=0, dtype=jnp.uint32)
-    high = jnp.sum((nibbles >> 4) & jnp.uint32(_LOW_NIBBLES), axis=0, dtype=jnp.uint32)
-    words = jnp.concatenate([low, high], axis=1)  # (cw, 8): lane s holds ref bits 8 b + s
-    return lax.bitcast_convert_type(words, jnp.uint8)  # (cw, 8, 4), little-endian bytes
+    s_c, m_c, r_c = s_c[0, 0], m_c[0, 0], refs[i_c[0, 0]]
+    zero = k_max <= 0  # no overlap anywhere: every reference ties, the first one wins
+    s_c = jnp.where(zero, 0, s_c)
+    m_c = jnp.where(zero, 1, m_c)
+    r_c = jnp.where(zero, 0, r_c)
+    return s_c, m_c, r_c, zero | complete
 
 
-def _chunk_overlaps(rows, idx, start, *, cw: int):
-    """Overlaps ``S`` of one query over one chunk, int32 ``(cw * 32,)`` in *position order*.
+def _lowest(masks, refs):
+    """Lowest local reference index set in any of the 32 slice masks (else ``_INVALID_INDEX``)."""
+    hits = [jnp.where(mask, refs[q], _INVALID_INDEX) for q, mask in enumerate(masks)]
+    cell = _chain(jnp.minimum, hits)  # (J, 16)
+    return jnp.min(_chain(jnp.minimum, [cell[:, lane] for lane in range(cell.shape[1])]))
 
-    Position ``p = 32 w + 4 s + b`` holds reference ``32 w + 8 b + s`` of the
-    chunk (see :func:`_position_to_ref`).
+
+def _position_of(r):
+    """Local reference index -> its position ``(q, j, l)`` (inverse of :func:`_position_refs`)."""
+    t, s = (r >> 2) & 7, r & 3
+    return 16 * (t & 1) + 4 * (t >> 1) + s, r >> 9, (r >> 5) & 15
+
+
+def _rank_full_one(counts, pops, inv, q_pop, *, rac: bool, wide: bool):
+    """Exact best ``(s, m, local index)`` over a whole block (slow path of :func:`_resolve_one`).
+
+    As in :func:`flash_jax.search._chunk_best`: start from the lowest-index
+    candidate of the float filter and, while some candidate is strictly better
+    (integer cross-multiplication), move to the lowest-index strictly better
+    one; every pass is an elementwise chain over the block. Ends on the
+    lowest-index exact maximiser, usually after one or two passes.
     """
-    if idx.shape[0] <= _BYTE_GROUPS * _NIBBLE_ROWS:
-        return _byte_counts(rows, idx, start, cw=cw).astype(jnp.int32).reshape(-1)
-    # more than 240 rows: blocks of 120 rows (smaller unrolled bodies compile faster),
-    # byte counts of each block widened to int32 and summed
-    block = _LOOP_GROUPS * _NIBBLE_ROWS
+    s_list = _slices(counts)
+    refs = _position_refs(s_list[0].shape[0], jnp)
+    if rac:
+        keys = _keys(s_list, inv, q_pop)
+        m_list = [jnp.maximum(jnp.maximum(pops[q], q_pop), 1) for q in range(32)]
+    else:
+        keys = [s.astype(jnp.float32) for s in s_list]
+        m_list = [jnp.ones_like(s) for s in s_list]
+    cell = _chain(jnp.maximum, keys)
+    k_max = jnp.max(_chain(jnp.maximum, [cell[:, lane] for lane in range(cell.shape[1])]))
+    thr = k_max - k_max * jnp.float32(_SLACK if rac else 0.0)
+    cand = [k >= thr for k in keys]
+    s_all, m_all = jnp.stack(s_list), jnp.stack(m_list)
 
-    def body(j, acc):
-        ids = lax.dynamic_slice_in_dim(idx, j * block, block)
-        return acc + _byte_counts(rows, ids, start, cw=cw).astype(jnp.int32).reshape(-1)
+    def value(r):
+        q, j, lane = _position_of(r)
+        return s_all[q, j, lane], m_all[q, j, lane]
 
-    first = _byte_counts(rows, idx[:block], start, cw=cw).astype(jnp.int32).reshape(-1)
-    return lax.fori_loop(1, idx.shape[0] // block, body, first)
-
-
-def _position_to_ref(p):
-    """Chunk position ``32 w + 4 s + b`` -> local reference ``32 w + 8 b + s``."""
-    return (p & ~31) | ((p & 3) << 3) | ((p >> 2) & 7)
-
-
-def _ref_to_position(r):
-    """Inverse of :func:`_position_to_ref`."""
-    return (r & ~31) | ((r & 7) << 2) | ((r >> 3) & 3)
-
-
-def _lanes_max(x):
-    """``max(x)``: a column reduction over 16 lanes first (vectorises on CPU)."""
-    return jnp.max(jnp.max(x.reshape(-1, 16), axis=0))
-
-
-def _lanes_min(x):
-    return jnp.min(jnp.min(x.reshape(-1, 16), axis=0))
-
-
-def _exact_best(s, m, key, refs, *, wide: bool):
-    """Lowest-index exact maximiser of ``s / m`` among the float32-filtered candidates.
-
-    ``s, m, key`` are in position order, ``refs`` their local reference indices.
-    Returns ``(s, m, local reference index)``.
-    """
-    n = s.shape[0]
-    k_max = _lanes_max(key)
-    cand = key >= k_max - k_max * jnp.float32(_SLACK)
-
-    def pick(mask):
-        r = jnp.minimum(_lanes_min(jnp.where(mask, refs, n)), n - 1)
-        p = _ref_to_position(r)
-        return r, s[p], m[p]
-
-    def better_mask(s_c, m_c):
-        gt, _ = _compare(s, m, s_c, m_c, wide=wide)
-        return cand & gt
+    def better(s_c, m_c):
+        masks = [
+            c & _compare(s, m, s_c, m_c, wide=wide)[0]
+            for c, s, m in zip(cand, s_list, m_list, strict=True)
+        ]
+        return _lowest(masks, refs)
 
     def body(state):
-        r, s_c, m_c = pick(state[3])
-        return r, s_c, m_c, better_mask(s_c, m_c)
+        r, _, _, nxt = state
+        s_c, m_c = value(nxt)
+        return nxt, s_c, m_c, better(s_c, m_c)
 
-    r0, s0, m0 = pick(cand)
-
-    def resolve(_):
-        r, s_c, m_c, _ = lax.while_loop(
-            lambda st: jnp.any(st[3]), body, (r0, s0, m0, better_mask(s0, m0))
-        )
-        return r, s_c, m_c
-
-    # one candidate (the common case): it is the exact maximiser, skip the exact pass
-    several = jnp.sum(cand.reshape(-1, 16).astype(jnp.int32), axis=0).sum() > 1
-    r, s_c, m_c = lax.cond(several, resolve, lambda _: (r0, s0, m0), None)
+    r0 = _lowest(cand, refs)
+    s0, m0 = value(r0)
+    r, s_c, m_c, _ = lax.while_loop(
+        lambda st: st[3] != _INVALID_INDEX, body, (r0, s0, m0, better(s0, m0))
+    )
     return s_c, m_c, r
 
 
-def _one_query(idx, q_pop, rows, pops, inverse, *, cw: int, rac: bool, wide: bool):
-    """Best ``(s, m, index)`` of one query: ``idx (bucket,)`` row ids, ``q_pop = |Q|``.
-
-    ``pops`` and ``inverse`` are in position order (see :func:`_chunk_overlaps`).
-    """
-    chunk = cw * 32
-    n_chunks = rows.shape[1] // cw
-    q_m = jnp.maximum(q_pop, 1)
-    inv_q = jnp.float32(1.0) / q_m.astype(jnp.float32)
-    refs = _position_to_ref(jnp.arange(chunk, dtype=jnp.int32))
-
-    def step(c, best):
-        s = _chunk_overlaps(rows, idx, c * cw, cw=cw)
-        base = c * chunk
-        if rac:
-            r_pop = lax.dynamic_slice_in_dim(pops, base, chunk)
-            inv = jnp.minimum(lax.dynamic_slice_in_dim(inverse, base, chunk), inv_q)
-            key = s.astype(jnp.float32) * inv
-            m = jnp.maximum(r_pop, q_m)
-            s_c, m_c, r_c = _exact_best(s, m, key, refs, wide=wide)
-        else:
-            s_c = _lanes_max(s)
-            r_c = _lanes_min(jnp.where(s == s_c, refs, chunk))
-            m_c = jnp.int32(1)
-        new = (s_c, m_c, base + r_c)
-        keep = _better(best, new, wide=wide)
-        return tuple(jnp.where(keep, x, y) for x, y in zip(best, new, strict=True))
-
-    best0 = (jnp.int32(-1), jnp.int32(1), jnp.int32(_INVALID_INDEX))
-    return lax.fori_loop(0, n_chunks, step, best0)
+def _merge(best, new, start, *, wide: bool):
+    s, m, r = new
+    new = (s, m, jnp.where(s >= 0, start + r, _INVALID_INDEX))
+    keep = _better(best, new, wide=wide)
+    return tuple(jnp.where(keep, x, y) for x, y in zip(best, new, strict=True))
 
 
-def _match_impl(idx, q_pop, rows, pops, inverse, *, cw: int, rac: bool, wide: bool):
-    """A block of queries: ``idx (n_q, bucket)``, ``q_pop (n_q,)`` -> ``(indices, scores)``."""
+def _cells_impl(counts, inv, q_pop, *, rac: bool):
     _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
-    one = functools.partial(_one_query, cw=cw, rac=rac, wide=wide)
-    s, m, i = jax.vmap(one, (0, 0, None, None, None))(idx, q_pop, rows, pops, inverse)
+    return jax.vmap(functools.partial(_cells_one, rac=rac), (0, None, 0))(counts, inv, q_pop)
+
+
+def _resolve_impl(best, seg_max, counts, pops, inv, q_pop, start, *, rac: bool, wide: bool):
+    _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
+    one = functools.partial(_resolve_one, rac=rac, wide=wide)
+    s, m, r, exact = jax.vmap(one, (0, 0, None, None, 0))(seg_max, counts, pops, inv, q_pop)
+    best = _merge(best, (s, m, r), start, wide=wide)
+    return best, jnp.all(exact), _finish(best, q_pop, rac=rac)
+
+
+def _rank_full_impl(best, counts, pops, inv, q_pop, start, *, rac: bool, wide: bool):
+    _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
+    one = functools.partial(_rank_full_one, rac=rac, wide=wide)
+    new = jax.vmap(one, (0, None, None, 0))(counts, pops, inv, q_pop)
+    best = _merge(best, new, start, wide=wide)
+    return best, _finish(best, q_pop, rac=rac)
+
+
+def _finish(best, q_pop, *, rac: bool):
+    """``(idx, score)`` of the running best: the score is ``S_w`` (``S`` without RAC)."""
+    s, m, idx = best
     score = s.astype(jnp.float32)
     if rac:
         score = q_pop.astype(jnp.float32) * score / m.astype(jnp.float32)
-    return i, score
+    return idx, score
 
 
-_STATIC = ("cw", "rac", "wide")
-_match_cpu = jax.jit(_match_impl, static_argnames=_STATIC, compiler_options=_CPU_OPTIONS)
-_match_any = jax.jit(_match_impl, static_argnames=_STATIC)
+class _Compiled:
+    """One function jitted twice: with the CPU compiler options, and plain for other backends."""
+
+    def __init__(self, fn, static=()):
+        self.cpu = jax.jit(fn, static_argnames=static, compiler_options=_CPU_OPTIONS)
+        self.other = jax.jit(fn, static_argnames=static)
+
+    def __call__(self, *args, on_cpu: bool, **kwargs):
+        return (self.cpu if on_cpu else self.other)(*args, **kwargs)
 
 
-def _kernel(index: TransposedIndex):
-    platforms = {d.platform for d in index.rows.devices()}
-    return _match_cpu if platforms == {"cpu"} else _match_any
+_count_kernel = _Compiled(_count_impl)
+_cells_kernel = _Compiled(_cells_impl, ("rac",))
+_resolve_kernel = _Compiled(_resolve_impl, ("rac", "wide"))
+_rank_full_kernel = _Compiled(_rank_full_impl, ("rac", "wide"))
+
+
+@functools.lru_cache(maxsize=32)
+def _initial_best(n_q: int):
+    """The running best before any block (immutable device arrays, so cached)."""
+    return (
+        jnp.full((n_q,), -1, jnp.int32),
+        jnp.ones((n_q,), jnp.int32),
+        jnp.full((n_q,), _INVALID_INDEX, jnp.int32),
+    )
+
+
+def _search(ids, q_pop, index: TransposedIndex, *, rac: bool):
+    """``(idx, score)`` of a padded query block ``ids (n_q, bucket)`` over every block."""
+    on_cpu = index.blocks[0].devices().pop().platform == "cpu"
+    wide = index.n_pixels > _SMALL_PRODUCTS
+    best = _initial_best(ids.shape[0])
+    device = index.blocks[0].devices().pop()
+    ids, q_pop = jax.device_put((ids, q_pop), device)  # once, not once per program
+    blocks = zip(index.blocks, index.block_popcounts, index.block_inverse, strict=True)
+    for b, (rows, pops, inv) in enumerate(blocks):
+        start = np.int32(b * index.chunk)
+        counts = _count_kernel(rows, ids, on_cpu=on_cpu)
+        seg_max = _cells_kernel(counts, inv, q_pop, rac=rac, on_cpu=on_cpu)
+        new, exact, result = _resolve_kernel(
+            best, seg_max, counts, pops, inv, q_pop, start, rac=rac, wide=wide, on_cpu=on_cpu
+        )
+        if not bool(exact):  # rare: candidates (ties) in many segments
+            new, result = _rank_full_kernel(
+                best, counts, pops, inv, q_pop, start, rac=rac, wide=wide, on_cpu=on_cpu
+            )
+        best = new
+    return result
 
 
 # --------------------------------------------------------------------------- public entry
@@ -451,8 +656,6 @@ def transposed_match(
     q_pop = np.bitwise_count(queries).sum(axis=1, dtype=np.int32)
     q_rows, pixels = np.nonzero(_unpack(queries))
     buckets = np.array([_bucket(int(k)) for k in q_pop])
-    kernel = _kernel(index)
-    options = dict(cw=index.chunk // 32, rac=bool(rac), wide=index.n_pixels > _SMALL_PRODUCTS)
     # position of each active pixel within its query's list
     rank = np.arange(len(q_rows)) - np.searchsorted(q_rows, np.arange(n_query))[q_rows]
     pending = []
@@ -470,18 +673,11 @@ def transposed_match(
                 fill = size - len(block)
                 blk_ids = np.concatenate([blk_ids, np.full((fill, bucket), index.n_pixels)])
                 blk_pop = np.concatenate([blk_pop, np.zeros(fill, np.int32)])
-            res = kernel(
-                blk_ids.astype(np.int32),
-                blk_pop,
-                index.rows,
-                index.popcounts,
-                index.inverse,
-                **options,
-            )
+            res = _search(blk_ids.astype(np.int32), blk_pop, index, rac=bool(rac))
             pending.append((block, res))
     if len(pending) == 1 and len(pending[0][0]) == n_query:  # one block, queries in order
         i, s = pending[0][1]
-        return i[:n_query], s[:n_query]
+        return (i, s) if i.shape[0] == n_query else (i[:n_query], s[:n_query])
     out_idx = np.zeros(n_query, np.int32)
     out_score = np.zeros(n_query, np.float32)
     for block, (i, s) in pending:

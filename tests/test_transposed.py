@@ -71,9 +71,10 @@ def check(queries, refs, index, *, rac, dense=True):
 def test_matches_reference_and_flash_match(density, shape):
     # 50 % of 960 px: ~480 active pixels, the > 240-row loop path
     rng = np.random.default_rng(int(density * 1e5))
-    refs = random_frames(rng, 203, density, shape)  # not a multiple of 32 nor of the chunk
-    index = build_transposed_index(refs, frame_size=shape[::-1], ref_chunk=64)
-    queries = np.concatenate([random_frames(rng, 6, density, shape), refs[[5, 200]]])
+    refs = random_frames(rng, 1100, density, shape)  # 3 blocks of 512, the last one padded
+    index = build_transposed_index(refs, frame_size=shape[::-1], ref_chunk=512)
+    assert len(index.blocks) == 3 and index.chunk == 512
+    queries = np.concatenate([random_frames(rng, 6, density, shape), refs[[5, 1099]]])
     for rac in (True, False):
         check(queries, refs, index, rac=rac)
 
@@ -81,14 +82,42 @@ def test_matches_reference_and_flash_match(density, shape):
 def test_ties_go_to_lowest_index():
     rng = np.random.default_rng(1)
     base = random_frames(rng, 1, 0.01)
-    other = random_frames(rng, 40, 0.01)
-    refs = np.concatenate([other[:17], base, other[17:30], base, base, other[30:]])
-    index = build_transposed_index(refs, ref_chunk=32)  # several chunks: ties across chunks
-    # a query equal to `base` ties at indices 17, 31, 32; S=0 ties everywhere for a far query
+    refs = random_frames(rng, 1300, 0.01)
+    refs[[600, 1030, 1031, 1299]] = base  # the same frame in two blocks (of 512)
+    index = build_transposed_index(refs, ref_chunk=512)
+    assert len(index.blocks) == 3
+    # a query equal to `base` ties at 600, 1030, 1031, 1299; S=0 ties everywhere for a far query
     queries = np.concatenate([base, np.zeros((1, refs.shape[1]), np.uint32)])
     for rac in (True, False):
         check(queries, refs, index, rac=rac)
-        assert int(np.asarray(transposed_match(base, index, rac=rac)[0])[0]) == 17
+        assert int(np.asarray(transposed_match(base, index, rac=rac)[0])[0]) == 600
+
+
+@pytest.mark.parametrize("segments", [1, 2], ids=["1-candidate-segment", "2-candidate-segments"])
+def test_ties_in_more_segments_than_the_fast_path_resolves(monkeypatch, segments):
+    # the fast path gathers at most _CAND_SEGMENTS segments of 512 references; with
+    # ties in more segments the whole-block exact pass must give the same answer
+    monkeypatch.setattr(transposed, "_CAND_SEGMENTS", segments)
+    full_passes = []
+    slow = transposed._rank_full_kernel
+
+    def counted(*args, **kwargs):
+        full_passes.append(1)
+        return slow(*args, **kwargs)
+
+    monkeypatch.setattr(transposed, "_rank_full_kernel", counted)
+    rng = np.random.default_rng(11)
+    refs = random_frames(rng, 2048, 0.002)
+    query = random_frames(rng, 1, 0.002)
+    twin = query | random_frames(rng, 1, 0.002)  # contains the query: S = |Q|
+    refs[[100, 700, 1500, 2000]] = twin  # 4 segments (0, 1, 2, 3) of one block
+    refs[[1200, 1800]] = query  # S = |Q| with a smaller |R|: the RAC winner
+    index = build_transposed_index(refs, ref_chunk=4096)
+    assert len(index.blocks) == 1
+    queries = np.concatenate([query, twin, random_frames(rng, 3, 0.002)])
+    for rac in (True, False):
+        check(queries, refs, index, rac=rac, dense=False)
+    assert full_passes  # the slow path ran (twin ties in 4 segments without RAC)
 
 
 def test_rac_ties_between_different_fractions():
@@ -155,25 +184,30 @@ def test_frames_of_every_bit_without_frame_size():
 
 def test_transposition_round_trip():
     rng = np.random.default_rng(4)
-    refs = random_frames(rng, 70, 0.05)
-    index = build_transposed_index(refs, frame_size=FRAME_SIZE, ref_chunk=32)
+    refs = random_frames(rng, 700, 0.05)
+    index = build_transposed_index(refs, frame_size=FRAME_SIZE, ref_chunk=512)
     n_pixels = SHAPE[0] * SHAPE[1]
     rows = np.asarray(index.rows)
-    assert rows.dtype == np.uint32 and rows.shape == (n_pixels + 1, 3)  # 96 refs padded
+    assert rows.dtype == np.uint32 and rows.shape == (n_pixels + 1, 32)  # 2 blocks of 512
     bits = unpack(refs)[:, :n_pixels]  # (n_ref, n_pixels)
-    want = np.zeros((n_pixels + 1, 3), np.uint64)
-    for r in range(70):
+    want = np.zeros((n_pixels + 1, 32), np.uint64)
+    for r in range(700):
         for p in np.flatnonzero(bits[r]):
             want[p, r // 32] |= np.uint64(1) << np.uint64(r % 32)
     np.testing.assert_array_equal(rows, want.astype(np.uint32))
     assert not rows[n_pixels].any()
-    # popcounts are stored in the kernel's position order: decode them back
-    pos = np.arange(96)
-    ref_of_pos = (pos & ~31) | ((pos & 3) << 3) | ((pos >> 2) & 7)
-    pops = np.zeros(96, np.int64)
-    pops[ref_of_pos] = np.asarray(index.popcounts)
-    np.testing.assert_array_equal(pops[:70], bits.sum(1))
-    assert not pops[70:].any()
+    np.testing.assert_array_equal(index.popcounts, bits.sum(1))
+    # per block, popcounts are stored in position order: [q, j, l] with q = 16 h + 4 y + s
+    # holds reference 32 (16 j + l) + 4 (2 y + h) + s of the block
+    for b, block_pops in enumerate(index.block_popcounts):
+        block_pops = np.asarray(block_pops)
+        assert block_pops.shape == (32, 1, 16)
+        for q in range(32):
+            h, y, s = q // 16, (q // 4) % 4, q % 4
+            for lane in range(16):
+                r = 512 * b + 32 * lane + 4 * (2 * y + h) + s
+                want_pop = bits[r].sum() if r < 700 else 0
+                assert block_pops[q, 0, lane] == want_pop
 
 
 def test_no_recompilation_in_the_same_bucket():
@@ -204,6 +238,8 @@ def test_validation_errors():
         build_transposed_index(refs, frame_size=(86, 45 + 1))
     with pytest.raises(ValueError, match="ref_chunk"):
         build_transposed_index(refs, ref_chunk=48)
+    with pytest.raises(ValueError, match="ref_chunk must be a power of two >= 512"):
+        build_transposed_index(refs, ref_chunk=256)
     bad = refs.copy()
     bad[0, -1] |= np.uint32(1 << 31)  # 3,870 px: bits past 3,870 of word 120 are padding
     with pytest.raises(ValueError, match="padding bits"):
