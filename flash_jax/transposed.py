@@ -11,8 +11,9 @@ references, default 2**21); each block is one device array ``(n_pixels + 1,
 J, 16)`` uint32 (``J = block / 512``: 16 words = one 512-bit vector per row
 segment), zero-padded past the last reference.
 
-Algorithm, per query and block (a few separate XLA programs per block; as the
-only loop of its program each elementwise pass is split over the CPU cores):
+Algorithm, per query and block: two XLA programs per block (counting with
+the filter's segment maxima, then the exact ranking); their elementwise
+passes are split over the CPU cores:
 
 1. the query's ``k`` active pixels are found on the host and padded with the
    zero row to a bucket size (15, 30, 45, 60, 90, 120, 180, 240 rows, then 480,
@@ -351,10 +352,16 @@ def _counts(rows, ids):
     return lax.fori_loop(1, ids.shape[0] // block, body, first)
 
 
-def _count_impl(rows, ids):
-    """Counts for a block of queries: ``ids (n_q, bucket)`` -> ``(n_q, ...)`` counts."""
+def _count_impl(rows, ids, inv, q_pop, *, rac: bool):
+    """Counts and segment maxima of a block of queries: ``ids (n_q, bucket)``, ``q_pop (n_q,)``.
+
+    Returns the counts ``(n_q, ...)`` (see :func:`_slices`) and the filter's
+    maxima float32 ``(n_q, J)`` (:func:`_cells_one`).
+    """
     _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
-    return jax.vmap(_counts, (None, 0))(rows, ids)
+    counts = jax.vmap(_counts, (None, 0))(rows, ids)
+    seg_max = jax.vmap(functools.partial(_cells_one, rac=rac), (0, None, 0))(counts, inv, q_pop)
+    return counts, seg_max
 
 
 # --------------------------------------------------------------------------- exact ranking
@@ -383,9 +390,9 @@ def _keys(s_list, inv, q_pop):
 def _cells_one(counts, inv, q_pop, *, rac: bool):
     """The filter key's maxima: float32 ``(J,)`` per segment of 512 references.
 
-    Elementwise chains only (over the 32 slices, then over the 16 lanes), in a
-    program of their own: fused into a reduction, XLA:CPU ran these loops
-    scalar (~5x slower).
+    Elementwise chains only (over the 32 slices, then over the 16 lanes); the
+    reductions over them run in the next program: fused into a reduction,
+    XLA:CPU ran these loops scalar (~5x slower).
     """
     s_list = _slices(counts)
     keys = _keys(s_list, inv, q_pop) if rac else [s.astype(jnp.float32) for s in s_list]
@@ -507,11 +514,6 @@ def _merge(best, new, start, *, wide: bool):
     return tuple(jnp.where(keep, x, y) for x, y in zip(best, new, strict=True))
 
 
-def _cells_impl(counts, inv, q_pop, *, rac: bool):
-    _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
-    return jax.vmap(functools.partial(_cells_one, rac=rac), (0, None, 0))(counts, inv, q_pop)
-
-
 def _resolve_impl(best, seg_max, counts, pops, inv, q_pop, start, *, rac: bool, wide: bool):
     _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
     one = functools.partial(_resolve_one, rac=rac, wide=wide)
@@ -548,8 +550,7 @@ class _Compiled:
         return (self.cpu if on_cpu else self.other)(*args, **kwargs)
 
 
-_count_kernel = _Compiled(_count_impl)
-_cells_kernel = _Compiled(_cells_impl, ("rac",))
+_count_kernel = _Compiled(_count_impl, ("rac",))
 _resolve_kernel = _Compiled(_resolve_impl, ("rac", "wide"))
 _rank_full_kernel = _Compiled(_rank_full_impl, ("rac", "wide"))
 
@@ -569,13 +570,10 @@ def _search(ids, q_pop, index: TransposedIndex, *, rac: bool):
     on_cpu = index.blocks[0].devices().pop().platform == "cpu"
     wide = index.n_pixels > _SMALL_PRODUCTS
     best = _initial_best(ids.shape[0])
-    device = index.blocks[0].devices().pop()
-    ids, q_pop = jax.device_put((ids, q_pop), device)  # once, not once per program
     blocks = zip(index.blocks, index.block_popcounts, index.block_inverse, strict=True)
     for b, (rows, pops, inv) in enumerate(blocks):
         start = np.int32(b * index.chunk)
-        counts = _count_kernel(rows, ids, on_cpu=on_cpu)
-        seg_max = _cells_kernel(counts, inv, q_pop, rac=rac, on_cpu=on_cpu)
+        counts, seg_max = _count_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=on_cpu)
         new, exact, result = _resolve_kernel(
             best, seg_max, counts, pops, inv, q_pop, start, rac=rac, wide=wide, on_cpu=on_cpu
         )
