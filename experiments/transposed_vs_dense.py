@@ -1,12 +1,18 @@
-"""Time transposed_match against flash_match on sparse synthetic frames (not a test).
+"""Latency of the transposed index against the dense kernel vs query sparsity (not a test).
 
-N = 10^5 and 10^6 references of 86x65 px (175 words), queries with k = 27 and 90
-active pixels (the 0.125 ms statistics of QCR and Brisbane), B = 1 and 64 queries;
-median of 5 runs after a warm-up (compile) run. Both layouts must return identical
-indices and scores before anything is timed. Writes
-results/transposed/transposed_vs_dense.json (atomically).
+Issue 7, section 3: reference databases of 86x65 frames (175 words) with the
+0.125 ms indoor density (`flash_jax.benchmark.generate_frames`, ~27 active
+pixels per frame), N = 1.3x10^6 by default (QCR scale at 0.125 ms windows);
+queries with exactly k active pixels, k = 3 .. 500; batches B = 1, 16, 64.
+For each (k, B): the p50 (median) and p90 latency of `transposed_match` and of
+`flash_match` over `--runs` timed calls after a warm-up (compile) call, with
+and without RAC at B = 1. Both layouts must return identical indices and
+scores before anything is timed. Prints a table and writes
+results/transposed/transposed_vs_dense.{json,md} (atomically); the rule of
+`flash_jax.prefer_transposed` is checked against the measured winner.
 
-    python experiments/transposed_vs_dense.py [--sizes 100000 1000000]
+    python experiments/transposed_vs_dense.py               # ~3 minutes on 2 cores
+    python experiments/transposed_vs_dense.py --sizes 100000 1300000 --ks 3 27 90
 """
 
 from __future__ import annotations
@@ -22,92 +28,137 @@ import jax
 import numpy as np
 
 from flash_jax.atomic import atomic_path
+from flash_jax.benchmark import generate_frames
+from flash_jax.hybrid import prefer_transposed
 from flash_jax.search import flash_match, prepare_refs
 from flash_jax.transposed import build_transposed_index, transposed_match
 
 FRAME = (86, 65)
+N_PIXELS = FRAME[0] * FRAME[1]
 N_WORDS = 175
+RESULTS = Path(__file__).resolve().parent.parent / "results" / "transposed"
 
 
-def random_packed(rng, n, k, n_pixels=FRAME[0] * FRAME[1]):
-    """``n`` packed frames with ``k`` active pixels each (without replacement)."""
+def queries_with_k(rng, n, k):
+    """``n`` packed frames with exactly ``k`` active pixels each (without replacement)."""
     out = np.zeros((n, N_WORDS), np.uint32)
-    for start in range(0, n, 100_000):
-        m = min(100_000, n - start)
-        pix = np.argsort(rng.random((m, n_pixels), dtype=np.float32), axis=1)[:, :k]
-        rows = np.repeat(np.arange(m), k)
-        np.bitwise_or.at(
-            out[start : start + m],
-            (rows, pix.ravel() // 32),
-            (np.uint32(1) << (pix.ravel() % 32).astype(np.uint32)),
-        )
+    for row in out:
+        pix = rng.choice(N_PIXELS, size=k, replace=False)
+        np.bitwise_or.at(row, pix // 32, np.uint32(1) << (pix % 32).astype(np.uint32))
     return out
 
 
-def median_time(fn, runs=5):
-    jax.block_until_ready(fn())  # warm-up (compile)
+def latencies(fn, runs):
+    """Seconds of ``runs`` timed calls after one warm-up (compile) call."""
+    jax.block_until_ready(fn())
     times = []
     for _ in range(runs):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return np.asarray(times)
+
+
+def markdown(meta, rows):
+    lines = [
+        "# Transposed index vs dense kernel: latency vs active pixels per query",
+        "",
+        f"Machine: {meta['machine']}, {meta['cpus']} CPUs, jax {meta['jax']}; "
+        f"86x65 frames (175 words); references: {meta['references']}. {meta['note']}",
+        "",
+        "| N | k | B | RAC | transposed p50 ms | p90 ms | dense p50 ms | dense / transposed "
+        "| rule picks | faster |",
+        "|---:|---:|---:|---|---:|---:|---:|---:|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['n_refs']:,} | {r['k']} | {r['batch']} | {'yes' if r['rac'] else 'no'} "
+            f"| {r['transposed_p50_s'] * 1e3:.3f} | {r['transposed_p90_s'] * 1e3:.3f} "
+            f"| {r['dense_p50_s'] * 1e3:.2f} | {r['speedup']:.1f} "
+            f"| {'transposed' if r['rule_transposed'] else 'dense'} "
+            f"| {'transposed' if r['speedup'] > 1 else 'dense'} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
-    parser.add_argument("--out", default="results/transposed/transposed_vs_dense.json")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1_300_000])
+    parser.add_argument("--ks", type=int, nargs="+", default=[3, 9, 27, 60, 90, 170, 300, 500])
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64])
+    parser.add_argument("--runs", type=int, default=21, help="timed calls at B=1 (fewer above)")
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(1)
     rows = []
     for n in args.sizes:
-        for k in (27, 90):
-            refs = random_packed(rng, n, k)
-            queries = random_packed(rng, 64, k)
-            t0 = time.perf_counter()
-            index = build_transposed_index(refs, frame_size=FRAME)
-            build_s = time.perf_counter() - t0
-            prepared = prepare_refs(refs)
-            del refs
-            for b in (1, 64):
+        refs, _ = generate_frames(n, 27, seed=0)
+        t0 = time.perf_counter()
+        index = build_transposed_index(refs, frame_size=FRAME)
+        build_s = time.perf_counter() - t0
+        prepared = prepare_refs(refs)
+        del refs
+        print(f"N={n:,}: transposed index built in {build_s:.1f} s", flush=True)
+        dense_cache = {}
+        for k in args.ks:
+            queries = queries_with_k(rng, max(args.batches), k)
+            for b in args.batches:
                 q = queries[:b]
-                for rac in (True, False):
+                for rac in (True, False) if b == 1 else (True,):
                     t_idx, t_sc = transposed_match(q, index, rac=rac)
                     d_idx, d_sc = flash_match(q, prepared, rac=rac)
-                    assert np.array_equal(np.asarray(t_idx), np.asarray(d_idx))
-                    assert np.array_equal(np.asarray(t_sc), np.asarray(d_sc))
-                    dense = median_time(lambda: flash_match(q, prepared, rac=rac))  # noqa: B023
-                    trans = median_time(lambda: transposed_match(q, index, rac=rac))  # noqa: B023
+                    assert np.array_equal(np.asarray(t_idx), np.asarray(d_idx)), (n, k, b, rac)
+                    assert np.array_equal(np.asarray(t_sc), np.asarray(d_sc)), (n, k, b, rac)
+                    runs = args.runs if b == 1 else max(3, args.runs // 4)
+                    trans = latencies(lambda: transposed_match(q, index, rac=rac), runs)  # noqa: B023
+                    if (b, rac) not in dense_cache:  # the dense kernel does not depend on k
+                        dense_cache[b, rac] = latencies(
+                            lambda: flash_match(q, prepared, rac=rac),  # noqa: B023
+                            max(3, runs // 4),
+                        )
+                    dense = dense_cache[b, rac]
                     row = dict(
                         n_refs=n,
                         k=k,
                         batch=b,
                         rac=rac,
-                        dense_s=dense,
-                        transposed_s=trans,
-                        speedup=dense / trans,
+                        transposed_p50_s=float(np.median(trans)),
+                        transposed_p90_s=float(np.percentile(trans, 90)),
+                        dense_p50_s=float(np.median(dense)),
+                        speedup=float(np.median(dense) / np.median(trans)),
+                        rule_transposed=bool(prefer_transposed(b, k)),
                         build_s=build_s,
+                        runs=len(trans),
                     )
                     rows.append(row)
                     print(
-                        f"N={n:>8} k={k:>3} B={b:>2} rac={rac!s:5} dense {dense * 1e3:9.3f} ms"
-                        f"  transposed {trans * 1e3:9.3f} ms  speedup {dense / trans:6.1f}x",
+                        f"N={n:>9,} k={k:>3} B={b:>2} rac={rac!s:5} "
+                        f"transposed p50 {row['transposed_p50_s'] * 1e3:8.3f} ms "
+                        f"p90 {row['transposed_p90_s'] * 1e3:8.3f} ms  "
+                        f"dense {row['dense_p50_s'] * 1e3:8.2f} ms  x{row['speedup']:6.1f}  "
+                        f"rule: {'transposed' if row['rule_transposed'] else 'dense'}",
                         flush=True,
                     )
-            index = prepared = None  # free before the next size
+        index = prepared = None  # free before the next size
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
     meta = dict(
         machine=platform.processor() or platform.machine(),
         cpus=os.cpu_count(),
         jax=jax.__version__,
-        note="median of 5 after warm-up; shared noisy machine; ratios measured in one process",
+        references="flash_jax.benchmark.generate_frames(N, 27, seed=0): 14..40 active pixels",
+        note=(
+            "p50/p90 over the timed calls after a warm-up; the dense time is measured once per "
+            f"(B, RAC); shared noisy machine (load at end {load}); ratios from one process"
+        ),
         frame=FRAME,
     )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out) as tmp:
+    args.out.mkdir(parents=True, exist_ok=True)
+    with atomic_path(args.out / "transposed_vs_dense.json") as tmp:
         tmp.write_text(json.dumps(dict(meta=meta, rows=rows), indent=2))
-    print(f"wrote {out}")
+    with atomic_path(args.out / "transposed_vs_dense.md") as tmp:
+        tmp.write_text(markdown(meta, rows))
+    print(markdown(meta, rows))
+    print(f"wrote {args.out}/transposed_vs_dense.json, .md")
 
 
 if __name__ == "__main__":

@@ -75,6 +75,8 @@ from .sharding import sharded_match as sharded_match
 from .transposed import TransposedIndex as TransposedIndex
 from .transposed import build_transposed_index as build_transposed_index
 from .transposed import transposed_match as transposed_match
+from .hybrid import HybridIndex as HybridIndex
+from .hybrid import prefer_transposed as prefer_transposed
 from .traverse import Positions as Positions
 from .traverse import Traverse as Traverse
 from .windows import WindowGrid as WindowGrid

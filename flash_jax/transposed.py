@@ -410,20 +410,29 @@ def _in_ref_order(x):
     return x.reshape(2, 4, 4, n, 16).transpose(3, 4, 1, 0, 2).reshape(-1)
 
 
-def _resolve_one(seg_max, counts, pops, inv, q_pop, *, rac: bool, wide: bool):
-    """Best ``(s, m, local index, exact)`` of one query in one block, from its segment maxima.
+def _resolve_one(seg_max, eligible, floor, counts, pops, inv, q_pop, *, rac: bool, wide: bool):
+    """Exact best candidate ``(s, m, local index)`` of one query in the first candidate segments.
 
-    ``exact`` is False when more than ``_CAND_SEGMENTS`` segments may hold
-    candidates; the caller then reruns the block with :func:`_rank_full_one`.
-    Without RAC the key is ``S`` itself (exact in float32) and the candidates
-    are its ties. The candidate segments are gathered in ascending order and
-    put in reference order, so the lowest position is the lowest index
-    (``lax.top_k`` instead of ``nonzero`` was 2x slower on CPU).
+    Candidates pass the float filter (``key >= thr``, ``thr`` from the block's
+    maximum ``k_max``) and, when ``floor = (s, m)`` is given, rank strictly
+    above it; only segments with ``eligible`` set (all when None) are looked
+    at. The first ``_CAND_SEGMENTS`` candidate segments (ascending) are
+    gathered in reference order, so the lowest position is the lowest index,
+    and the exact winner among them is found by integer cross-multiplication
+    (:func:`flash_jax.search._chunk_best`). ``complete`` is False when more
+    segments held candidates: a later segment can then still hold a
+    *strictly* better reference (a tie there has a higher index), which
+    :func:`_better_segments` finds. Without RAC the key is ``S`` itself (exact
+    in float32). ``lax.top_k`` instead of ``nonzero`` was 2x slower on CPU.
+
+    Returns ``((s, m, r), complete, thr)``.
     """
     n_seg = seg_max.shape[0]
     k_max = jnp.max(seg_max)
     thr = k_max - k_max * jnp.float32(_SLACK if rac else 0.0)
     cand = seg_max >= thr
+    if eligible is not None:
+        cand = cand & eligible
     size = min(_CAND_SEGMENTS, n_seg)
     complete = jnp.sum(cand.astype(jnp.int32)) <= size
     (sel,) = jnp.nonzero(cand, size=size, fill_value=n_seg - 1)  # ascending
@@ -434,77 +443,44 @@ def _resolve_one(seg_max, counts, pops, inv, q_pop, *, rac: bool, wide: bool):
     else:
         m_sub = jnp.ones_like(s_sub)
         key_sub = s_sub.astype(jnp.float32)
-    s_sub = jnp.where(key_sub >= thr, s_sub, -1)
+    ok = key_sub >= thr
+    if floor is not None:
+        ok = ok & _compare(s_sub, m_sub, floor[0], floor[1], wide=wide)[0]
+    s_sub = jnp.where(ok, s_sub, -1)
     refs = _in_ref_order(_position_refs(n_seg, jnp)[:, sel])
     s_c, m_c, i_c = _chunk_best(
         _in_ref_order(s_sub)[None], _in_ref_order(m_sub)[None], axis=1, rac=rac, wide=wide
     )
     s_c, m_c, r_c = s_c[0, 0], m_c[0, 0], refs[i_c[0, 0]]
+    if floor is not None:  # nothing strictly better than the floor: it stays the best
+        none = s_c < 0
+        s_c, m_c, r_c = (jnp.where(none, f, x) for f, x in zip(floor, (s_c, m_c, r_c), strict=True))
     zero = k_max <= 0  # no overlap anywhere: every reference ties, the first one wins
     s_c = jnp.where(zero, 0, s_c)
     m_c = jnp.where(zero, 1, m_c)
     r_c = jnp.where(zero, 0, r_c)
-    return s_c, m_c, r_c, zero | complete
+    return (s_c, m_c, r_c), zero | complete, thr
 
 
-def _lowest(masks, refs):
-    """Lowest local reference index set in any of the 32 slice masks (else ``_INVALID_INDEX``)."""
-    hits = [jnp.where(mask, refs[q], _INVALID_INDEX) for q, mask in enumerate(masks)]
-    cell = _chain(jnp.minimum, hits)  # (J, 16)
-    return jnp.min(_chain(jnp.minimum, [cell[:, lane] for lane in range(cell.shape[1])]))
+def _better_segments(counts, pops, inv, q_pop, thr, cand, *, rac: bool, wide: bool):
+    """bool ``(J,)``: segments holding a filter candidate strictly better than ``cand``.
 
-
-def _position_of(r):
-    """Local reference index -> its position ``(q, j, l)`` (inverse of :func:`_position_refs`)."""
-    t, s = (r >> 2) & 7, r & 3
-    return 16 * (t & 1) + 4 * (t >> 1) + s, r >> 9, (r >> 5) & 15
-
-
-def _rank_full_one(counts, pops, inv, q_pop, *, rac: bool, wide: bool):
-    """Exact best ``(s, m, local index)`` over a whole block (slow path of :func:`_resolve_one`).
-
-    As in :func:`flash_jax.search._chunk_best`: start from the lowest-index
-    candidate of the float filter and, while some candidate is strictly better
-    (integer cross-multiplication), move to the lowest-index strictly better
-    one; every pass is an elementwise chain over the block. Ends on the
-    lowest-index exact maximiser, usually after one or two passes.
+    Elementwise chains only (one pass over the block, split over the cores).
     """
     s_list = _slices(counts)
-    refs = _position_refs(s_list[0].shape[0], jnp)
     if rac:
         keys = _keys(s_list, inv, q_pop)
         m_list = [jnp.maximum(jnp.maximum(pops[q], q_pop), 1) for q in range(32)]
     else:
         keys = [s.astype(jnp.float32) for s in s_list]
         m_list = [jnp.ones_like(s) for s in s_list]
-    cell = _chain(jnp.maximum, keys)
-    k_max = jnp.max(_chain(jnp.maximum, [cell[:, lane] for lane in range(cell.shape[1])]))
-    thr = k_max - k_max * jnp.float32(_SLACK if rac else 0.0)
-    cand = [k >= thr for k in keys]
-    s_all, m_all = jnp.stack(s_list), jnp.stack(m_list)
-
-    def value(r):
-        q, j, lane = _position_of(r)
-        return s_all[q, j, lane], m_all[q, j, lane]
-
-    def better(s_c, m_c):
-        masks = [
-            c & _compare(s, m, s_c, m_c, wide=wide)[0]
-            for c, s, m in zip(cand, s_list, m_list, strict=True)
-        ]
-        return _lowest(masks, refs)
-
-    def body(state):
-        r, _, _, nxt = state
-        s_c, m_c = value(nxt)
-        return nxt, s_c, m_c, better(s_c, m_c)
-
-    r0 = _lowest(cand, refs)
-    s0, m0 = value(r0)
-    r, s_c, m_c, _ = lax.while_loop(
-        lambda st: st[3] != _INVALID_INDEX, body, (r0, s0, m0, better(s0, m0))
-    )
-    return s_c, m_c, r
+    s_c, m_c, _ = cand
+    hits = [
+        (k >= thr) & _compare(s, m, s_c, m_c, wide=wide)[0]
+        for k, s, m in zip(keys, s_list, m_list, strict=True)
+    ]
+    cell = _chain(jnp.logical_or, hits)  # (J, 16)
+    return _chain(jnp.logical_or, [cell[:, lane] for lane in range(cell.shape[1])])
 
 
 def _merge(best, new, start, *, wide: bool):
@@ -514,20 +490,25 @@ def _merge(best, new, start, *, wide: bool):
     return tuple(jnp.where(keep, x, y) for x, y in zip(best, new, strict=True))
 
 
-def _resolve_impl(best, seg_max, counts, pops, inv, q_pop, start, *, rac: bool, wide: bool):
+def _resolve_impl(
+    best, seg_max, eligible, floor, counts, pops, inv, q_pop, start, *, rac: bool, wide: bool
+):
+    """A block's candidates for a query block, merged into ``best``: see :func:`_resolve_one`.
+
+    Returns ``(cand, all complete, thr, merged best, (idx, score))``.
+    """
     _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
     one = functools.partial(_resolve_one, rac=rac, wide=wide)
-    s, m, r, exact = jax.vmap(one, (0, 0, None, None, 0))(seg_max, counts, pops, inv, q_pop)
-    best = _merge(best, (s, m, r), start, wide=wide)
-    return best, jnp.all(exact), _finish(best, q_pop, rac=rac)
+    axes = (0, None if eligible is None else 0, None if floor is None else 0, 0, None, None, 0)
+    cand, complete, thr = jax.vmap(one, axes)(seg_max, eligible, floor, counts, pops, inv, q_pop)
+    merged = _merge(best, cand, start, wide=wide)
+    return cand, jnp.all(complete), thr, merged, _finish(merged, q_pop, rac=rac)
 
 
-def _rank_full_impl(best, counts, pops, inv, q_pop, start, *, rac: bool, wide: bool):
+def _better_impl(counts, pops, inv, q_pop, thr, cand, *, rac: bool, wide: bool):
     _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
-    one = functools.partial(_rank_full_one, rac=rac, wide=wide)
-    new = jax.vmap(one, (0, None, None, 0))(counts, pops, inv, q_pop)
-    best = _merge(best, new, start, wide=wide)
-    return best, _finish(best, q_pop, rac=rac)
+    one = functools.partial(_better_segments, rac=rac, wide=wide)
+    return jax.vmap(one, (0, None, None, 0, 0, 0))(counts, pops, inv, q_pop, thr, cand)
 
 
 def _finish(best, q_pop, *, rac: bool):
@@ -552,7 +533,7 @@ class _Compiled:
 
 _count_kernel = _Compiled(_count_impl, ("rac",))
 _resolve_kernel = _Compiled(_resolve_impl, ("rac", "wide"))
-_rank_full_kernel = _Compiled(_rank_full_impl, ("rac", "wide"))
+_better_kernel = _Compiled(_better_impl, ("rac", "wide"))
 
 
 @functools.lru_cache(maxsize=32)
@@ -574,14 +555,16 @@ def _search(ids, q_pop, index: TransposedIndex, *, rac: bool):
     for b, (rows, pops, inv) in enumerate(blocks):
         start = np.int32(b * index.chunk)
         counts, seg_max = _count_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=on_cpu)
-        new, exact, result = _resolve_kernel(
-            best, seg_max, counts, pops, inv, q_pop, start, rac=rac, wide=wide, on_cpu=on_cpu
+        data = (counts, pops, inv, q_pop)
+        cand, complete, thr, merged, result = _resolve_kernel(
+            best, seg_max, None, None, *data, start, rac=rac, wide=wide, on_cpu=on_cpu
         )
-        if not bool(exact):  # rare: candidates (ties) in many segments
-            new, result = _rank_full_kernel(
-                best, counts, pops, inv, q_pop, start, rac=rac, wide=wide, on_cpu=on_cpu
+        while not bool(complete):  # candidates in many segments: look for strictly better ones
+            eligible = _better_kernel(*data, thr, cand, rac=rac, wide=wide, on_cpu=on_cpu)
+            cand, complete, _, merged, result = _resolve_kernel(
+                best, seg_max, eligible, cand, *data, start, rac=rac, wide=wide, on_cpu=on_cpu
             )
-        best = new
+        best = merged
     return result
 
 

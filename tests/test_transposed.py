@@ -96,16 +96,16 @@ def test_ties_go_to_lowest_index():
 @pytest.mark.parametrize("segments", [1, 2], ids=["1-candidate-segment", "2-candidate-segments"])
 def test_ties_in_more_segments_than_the_fast_path_resolves(monkeypatch, segments):
     # the fast path gathers at most _CAND_SEGMENTS segments of 512 references; with
-    # ties in more segments the whole-block exact pass must give the same answer
+    # candidates in more segments, passes for strictly better ones must give the same answer
     monkeypatch.setattr(transposed, "_CAND_SEGMENTS", segments)
     full_passes = []
-    slow = transposed._rank_full_kernel
+    slow = transposed._better_kernel
 
     def counted(*args, **kwargs):
         full_passes.append(1)
         return slow(*args, **kwargs)
 
-    monkeypatch.setattr(transposed, "_rank_full_kernel", counted)
+    monkeypatch.setattr(transposed, "_better_kernel", counted)
     rng = np.random.default_rng(11)
     refs = random_frames(rng, 2048, 0.002)
     query = random_frames(rng, 1, 0.002)
@@ -117,7 +117,7 @@ def test_ties_in_more_segments_than_the_fast_path_resolves(monkeypatch, segments
     queries = np.concatenate([query, twin, random_frames(rng, 3, 0.002)])
     for rac in (True, False):
         check(queries, refs, index, rac=rac, dense=False)
-    assert full_passes  # the slow path ran (twin ties in 4 segments without RAC)
+    assert full_passes  # the extra passes ran (twin ties in 4 segments without RAC)
 
 
 def test_rac_ties_between_different_fractions():

@@ -1,0 +1,179 @@
+"""Both layouts of one database, and the rule that picks one per query batch.
+
+The dense kernel (:func:`flash_jax.flash_match`) reads every reference's 175
+words once per query batch; the transposed index
+(:func:`flash_jax.transposed_match`) reads only the bit-rows of each query's
+active pixels, once per query. Sparse, small batches (sub-millisecond windows,
+online localisation) are much faster transposed; dense or large batches
+(offline evaluation) on the dense kernel, whose queries-in-lanes layout shares
+each database load among 16 queries. Both return identical indices and scores
+(tested), so the choice is only about speed.
+
+The rule (:func:`prefer_transposed`) is a cost model fitted to
+``experiments/transposed_vs_dense.py`` on the 2-core development CPU (N =
+1.3x10^6, results committed under ``experiments/results/transposed/``). Both
+layouts cost time linear in N, so the model is in milliseconds per 10^6
+references, with ``rows`` = a query's active pixels padded to its bucket (15,
+30, 45, 60, 90, 120, 180, 240, 480, 960, ...):
+
+* transposed, per query: a single query ``0.62 + 0.0102 rows`` (``1.6 +
+  0.0152 rows`` above 240 rows); in a batch ``0.3 + 0.038 rows`` (``0.058
+  rows`` above 240);
+* dense, per batch of ``B``: ``34 B`` for ``B < 8`` (one pass per query),
+  ``96 + 6.1 B`` from 8 on (the queries-in-lanes layout).
+
+The transposed index is used when its summed cost is lower. In the measured
+grid it wins for every single query up to 500 active pixels (21 ms vs 45 ms
+at k = 500), and in batches of 16-64 up to ~170 active pixels per query; the
+rule picks the faster layout in every measured case but one near-tie (see the
+committed table). On another machine rerun the experiment and pass
+``layout=`` explicitly if the crossover moved.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .search import PreparedRefs, _check_packed, flash_match, prepare_refs
+from .transposed import TransposedIndex, _bucket, build_transposed_index, transposed_match
+
+__all__ = ["HybridIndex", "prefer_transposed"]
+
+# cost model, milliseconds per 10^6 references (fitted, see the module docstring)
+_SINGLE = ((0.62, 0.0102), (1.6, 0.0152))  # (a, b): a + b rows, up to / above 240 rows
+_BATCHED = ((0.3, 0.038), (0.0, 0.058))
+_DENSE_PER_QUERY = 34.0  # B < 8
+_DENSE_BATCH = (96.0, 6.1)  # B >= 8: a + b B
+_LANES_FROM = 8
+_BYTE_ROWS = 240
+LAYOUTS = ("auto", "dense", "transposed")
+
+
+def _dense_cost(n_queries: int) -> float:
+    if n_queries < _LANES_FROM:
+        return _DENSE_PER_QUERY * n_queries
+    return _DENSE_BATCH[0] + _DENSE_BATCH[1] * n_queries
+
+
+def _transposed_cost(n_queries: int, rows: int) -> float:
+    """One query's cost in a batch of ``n_queries`` (ms per 10^6 references)."""
+    a, b = (_SINGLE if n_queries == 1 else _BATCHED)[rows > _BYTE_ROWS]
+    return a + b * rows
+
+
+def prefer_transposed(n_queries: int, active_pixels) -> bool:
+    """Whether the transposed index is expected to be faster for this query batch.
+
+    Args:
+      n_queries: queries in the batch.
+      active_pixels: active pixels per query: an int (every query) or a
+        sequence of ``n_queries`` ints.
+
+    Returns:
+      True when the cost model of the module docstring prefers the transposed
+      index (ties go to the dense kernel).
+    """
+    n_queries = int(n_queries)
+    if n_queries < 1:
+        raise ValueError(f"n_queries must be >= 1, got {n_queries}")
+    ks = np.broadcast_to(np.asarray(active_pixels, dtype=np.int64), (n_queries,))
+    if np.any(ks < 0):
+        raise ValueError("active_pixels must be >= 0")
+    cost = sum(_transposed_cost(n_queries, _bucket(int(k))) for k in ks)
+    return bool(cost < _dense_cost(n_queries))
+
+
+@dataclass(frozen=True)
+class HybridIndex:
+    """One reference database in both layouts; :meth:`match` picks one per query batch.
+
+    Memory: both layouts, i.e. about twice the packed database (each is about
+    its size), plus 6 bytes per reference.
+
+    Attributes:
+      dense: the :class:`flash_jax.PreparedRefs` of :func:`flash_jax.flash_match`.
+      transposed: the :class:`flash_jax.TransposedIndex`.
+    """
+
+    dense: PreparedRefs
+    transposed: TransposedIndex
+
+    @classmethod
+    def build(cls, packed_refs, *, frame_size=None, ref_chunk: int = 512) -> HybridIndex:
+        """Both layouts of ``packed_refs`` (uint32 ``(n_ref, n_words)``).
+
+        Args:
+          packed_refs: packed reference frames (see :func:`flash_jax.pack_frames`).
+          frame_size: optional ``(width, height)``, as for
+            :func:`flash_jax.build_transposed_index`.
+          ref_chunk: the dense kernel's scan chunk (:func:`flash_jax.prepare_refs`).
+        """
+        refs = np.asarray(_check_packed("packed_refs", packed_refs))
+        transposed = build_transposed_index(refs, frame_size=frame_size)
+        return cls(dense=prepare_refs(refs, ref_chunk=ref_chunk), transposed=transposed)
+
+    @property
+    def n_refs(self) -> int:
+        return self.dense.n_refs
+
+    def match(
+        self,
+        queries,
+        *,
+        rac: bool = True,
+        top_k: int | None = None,
+        query_batch: int = 64,
+        layout: str = "auto",
+    ) -> tuple[jax.Array, jax.Array]:
+        """Best reference for every query; same results as :func:`flash_jax.flash_match`.
+
+        Args:
+          queries: uint32 ``(n_query, n_words)`` packed query frames.
+          rac: apply Reference Activity Compensation.
+          top_k: None, or the number of best matches (the dense kernel only:
+            ``layout="auto"`` then always uses it).
+          query_batch: queries per decision (and per kernel call).
+          layout: ``"auto"`` (:func:`prefer_transposed` per batch),
+            ``"dense"`` or ``"transposed"``.
+
+        Returns:
+          ``(indices, scores)`` as :func:`flash_jax.flash_match` returns them.
+
+        Raises:
+          TypeError / ValueError: as the kernels raise them; ValueError for an
+          unknown ``layout`` or a bad ``query_batch``.
+        """
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+        if (
+            isinstance(query_batch, bool)
+            or not isinstance(query_batch, int | np.integer)
+            or query_batch < 1
+        ):
+            raise ValueError(f"query_batch must be a positive integer, got {query_batch!r}")
+        queries = np.asarray(_check_packed("queries", queries))
+        dense = lambda q: flash_match(q, self.dense, rac=rac, top_k=top_k, query_batch=query_batch)  # noqa: E731
+        if layout == "dense" or top_k is not None and layout == "auto":
+            return dense(queries)
+        trans = lambda q: transposed_match(q, self.transposed, rac=rac, top_k=top_k)  # noqa: E731
+        if layout == "transposed":
+            return trans(queries)
+        if queries.shape[1] != self.dense.n_words:  # the kernels' own message
+            return dense(queries)
+        active = np.bitwise_count(queries).sum(axis=1)
+        indices, scores = [], []
+        for start in range(0, max(len(queries), 1), query_batch):
+            block = queries[start : start + query_batch]
+            if len(block) and prefer_transposed(len(block), active[start : start + len(block)]):
+                idx, score = trans(block)
+            else:
+                idx, score = dense(block)
+            indices.append(idx)
+            scores.append(score)
+        if len(indices) == 1:
+            return indices[0], scores[0]
+        return jnp.concatenate(indices), jnp.concatenate(scores)
