@@ -81,7 +81,7 @@ import numpy as np
 from jax import lax
 
 from ._chunks import check_chunk, next_pow2
-from .search import _better, _chunk_best, _compare
+from .search import _better, _compare
 from .search import _check_packed as _check_packed_dense
 
 __all__ = ["TransposedIndex", "build_transposed_index", "transposed_match"]
@@ -400,14 +400,46 @@ def _cells_one(counts, inv, q_pop, *, rac: bool):
     return _chain(jnp.maximum, [cell[:, lane] for lane in range(cell.shape[1])])
 
 
-def _in_ref_order(x):
-    """``(32, C, 16)`` positions of C segments -> ``(C * 512,)`` in reference order.
+def _best_by_index(s, m, idx, *, wide: bool):
+    """Exact best ``(s, m, idx)`` of flat candidates (``s = -1``: none), ties -> lowest ``idx``.
 
-    Position ``[q, c, l]``, ``q = 16 h + 4 y + s``, holds local reference ``32
-    (16 j_c + l) + 4 (2 y + h) + s``: reference order is ``(c, l, y, h, s)``.
+    ``idx`` may repeat only with equal ``(s, m)``. Lowest-index candidate of
+    the maximal integer-exact key first, then, while a candidate is strictly
+    better (cross-multiplication), the lowest-index strictly better one; with
+    ``m = 1`` (no RAC) the first step is already exact.
     """
-    n = x.shape[1]
-    return x.reshape(2, 4, 4, n, 16).transpose(3, 4, 1, 0, 2).reshape(-1)
+    big = jnp.int32(_INVALID_INDEX)
+
+    def value(r):
+        hit = idx == r
+        return jnp.max(jnp.where(hit, s, -1)), jnp.max(jnp.where(hit, m, 1))
+
+    def better(s_c, m_c):
+        gt, _ = _compare(s, m, s_c, m_c, wide=wide)
+        return jnp.min(jnp.where(gt & (s >= 0), idx, big))
+
+    def body(state):
+        _, _, _, nxt = state
+        s_c, m_c = value(nxt)
+        return nxt, s_c, m_c, better(s_c, m_c)
+
+    key = s.astype(jnp.float32) / m.astype(jnp.float32)
+    k_max = jnp.max(key)
+    r0 = jnp.min(jnp.where(key >= k_max - jnp.abs(k_max) * jnp.float32(2.0**-20), idx, big))
+    s0, m0 = value(r0)
+    r, s_c, m_c, _ = lax.while_loop(lambda st: st[3] != big, body, (r0, s0, m0, better(s0, m0)))
+    return s_c, m_c, r
+
+
+def _first_true(mask, size: int):
+    """The first ``size`` indices where ``mask`` is set, ascending (padded with the last
+    index), and how many are set. A log-depth prefix sum and a scatter: ``jnp.nonzero``
+    (and ``lax.top_k``) took ~0.1 ms more on CPU for 2,540 segments."""
+    n = mask.shape[0]
+    rank = lax.associative_scan(jnp.add, mask.astype(jnp.int32)) - 1
+    slot = jnp.where(mask & (rank < size), rank, size)
+    sel = jnp.full((size + 1,), n - 1, jnp.int32).at[slot].set(jnp.arange(n, dtype=jnp.int32))
+    return sel[:size], rank[-1] + 1
 
 
 def _resolve_one(seg_max, eligible, floor, counts, pops, inv, q_pop, *, rac: bool, wide: bool):
@@ -417,13 +449,13 @@ def _resolve_one(seg_max, eligible, floor, counts, pops, inv, q_pop, *, rac: boo
     maximum ``k_max``) and, when ``floor = (s, m)`` is given, rank strictly
     above it; only segments with ``eligible`` set (all when None) are looked
     at. The first ``_CAND_SEGMENTS`` candidate segments (ascending) are
-    gathered in reference order, so the lowest position is the lowest index,
-    and the exact winner among them is found by integer cross-multiplication
-    (:func:`flash_jax.search._chunk_best`). ``complete`` is False when more
-    segments held candidates: a later segment can then still hold a
+    gathered with each position's reference index, and the exact winner among
+    them (ties -> lowest index) is found by integer cross-multiplication
+    (:func:`_best_by_index`). ``complete`` is False when more segments held
+    candidates: a later segment can then still hold a
     *strictly* better reference (a tie there has a higher index), which
     :func:`_better_segments` finds. Without RAC the key is ``S`` itself (exact
-    in float32). ``lax.top_k`` instead of ``nonzero`` was 2x slower on CPU.
+    in float32).
 
     Returns ``((s, m, r), complete, thr)``.
     """
@@ -434,24 +466,24 @@ def _resolve_one(seg_max, eligible, floor, counts, pops, inv, q_pop, *, rac: boo
     if eligible is not None:
         cand = cand & eligible
     size = min(_CAND_SEGMENTS, n_seg)
-    complete = jnp.sum(cand.astype(jnp.int32)) <= size
-    (sel,) = jnp.nonzero(cand, size=size, fill_value=n_seg - 1)  # ascending
-    s_sub = jnp.stack(_slices(counts[:, sel]))  # (32, size, 16); both layouts: segments on axis 1
+    sel, n_cand = _first_true(cand, size)
+    complete = n_cand <= size
+    # the candidate segments in position order, with each position's reference index
+    # (reordering these small arrays cost more in XLA:CPU's per-op overhead than the work)
+    s_sub = jnp.stack(_slices(counts[:, sel])).reshape(-1)
+    refs = (_MIN_BLOCK * sel[None, :, None] + _position_refs(1, jnp)).reshape(-1)
     if rac:
-        m_sub = jnp.maximum(jnp.maximum(pops[:, sel], q_pop), 1)
-        key_sub = jnp.stack(_keys(list(s_sub), inv[:, sel], q_pop))
+        m_sub = jnp.maximum(jnp.maximum(pops[:, sel].reshape(-1), q_pop), 1)
+        inv_q = jnp.float32(_INV_SCALE) / jnp.maximum(q_pop, 1).astype(jnp.float32)
+        inv_sub = jnp.minimum(inv[:, sel].reshape(-1).astype(jnp.float32), inv_q)
+        key_sub = s_sub.astype(jnp.float32) * inv_sub
     else:
         m_sub = jnp.ones_like(s_sub)
         key_sub = s_sub.astype(jnp.float32)
     ok = key_sub >= thr
     if floor is not None:
         ok = ok & _compare(s_sub, m_sub, floor[0], floor[1], wide=wide)[0]
-    s_sub = jnp.where(ok, s_sub, -1)
-    refs = _in_ref_order(_position_refs(n_seg, jnp)[:, sel])
-    s_c, m_c, i_c = _chunk_best(
-        _in_ref_order(s_sub)[None], _in_ref_order(m_sub)[None], axis=1, rac=rac, wide=wide
-    )
-    s_c, m_c, r_c = s_c[0, 0], m_c[0, 0], refs[i_c[0, 0]]
+    s_c, m_c, r_c = _best_by_index(jnp.where(ok, s_sub, -1), m_sub, refs, wide=wide)
     if floor is not None:  # nothing strictly better than the floor: it stays the best
         none = s_c < 0
         s_c, m_c, r_c = (jnp.where(none, f, x) for f, x in zip(floor, (s_c, m_c, r_c), strict=True))
