@@ -25,8 +25,8 @@ references, with ``rows`` = a query's active pixels padded to its bucket (15,
 The transposed index is used when its summed cost is lower. In the measured
 grid it wins for every single query up to 500 active pixels (21 ms vs 45 ms
 at k = 500), and in batches of 16-64 up to ~170 active pixels per query; the
-rule picks the faster layout in every measured case but one near-tie (see the
-committed table). On another machine rerun the experiment and pass
+rule picks the faster layout in all 32 measured cases (the committed table
+has both columns). On another machine rerun the experiment and pass
 ``layout=`` explicitly if the crossover moved.
 """
 

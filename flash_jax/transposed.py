@@ -29,22 +29,23 @@ passes are split over the CPU cores:
    A carry-save (bit-plane) adder tree was tried first: XLA:CPU computed each
    output bit-plane in its own fusion and recomputed the shared tree per plane
    (3-10x slower than the SWAR counters);
-3. *ranking*, all in elementwise chains over the 32 slices (XLA:CPU's own
-   reductions run at a fraction of the speed of its elementwise loops):
-
-   * without RAC: ``S_max`` by a chain of maxima, then the lowest reference
-     index with ``S == S_max`` by a chain of minima;
-   * with RAC, ranking by ``S / max(|R|, |Q|, 1)`` exactly, as in
-     :func:`flash_jax.flash_match`: a float filter ``key = S * min(fl16(1024 /
-     max(|R|, 1)), 1024 / max(|Q|, 1))`` (relative error below ``2**-10``, so
-     every exact maximiser has ``key >= k_max (1 - 2**-8)``); the maxima of
-     the filter per 512 references (one ``j``) select the candidate segments;
-     when at most 16 segments qualify (the usual case: one) their 512
-     references each are gathered and the lowest-index exact maximiser is found
-     by integer cross-multiplication (:func:`flash_jax.search._compare`) in a
-     tree; otherwise a second program runs the same exact tree over the whole
-     block (exact either way, only slower). ``k_max = 0`` (no overlap
-     anywhere) ties every reference: the block's first reference wins.
+3. *ranking*. The counting program also folds a float filter key into its
+   maximum per *segment* of 512 references (one ``j``), by elementwise chains
+   over the 32 slices and 16 lanes (XLA:CPU's own reductions, fused with such
+   loops, ran several times slower). The key is ``S`` without RAC (exact in
+   float32) and ``S * min(fl16(1024 / max(|R|, 1)), 1024 / max(|Q|, 1))``
+   with RAC (relative error below ``2**-10``, so every exact maximiser of ``S
+   / max(|R|, |Q|, 1)`` has ``key >= k_max (1 - 2**-8)``). The ranking program
+   then takes the first 16 candidate segments (ascending; the usual case is
+   one to a few), gathers their 512 references each and finds the exact
+   winner, ties to the lowest index, by integer cross-multiplication
+   (:func:`flash_jax.search._compare`). When more segments held candidates,
+   a pass over the block marks the segments holding a candidate *strictly*
+   better than that winner (a tie in a later segment has a higher index) and
+   the ranking reruns on them, until no segment is left: exact either way,
+   one or two extra passes where ties are spread out (e.g. a query denser
+   than every reference, where RAC ranks by ``S`` alone). ``k_max = 0`` (no
+   overlap anywhere) ties every reference: the block's first one wins.
 
    Block winners merge into the running best with the same exact comparison;
    ties go to the lowest reference index, also across blocks. Padding
