@@ -43,6 +43,8 @@ from .ground_truth import distance as distance
 from .ground_truth import has_true_match as has_true_match
 from .ground_truth import haversine_m as haversine_m
 from .ground_truth import match_is_correct as match_is_correct
+from .hybrid import HybridIndex as HybridIndex
+from .hybrid import prefer_transposed as prefer_transposed
 from .methods import METHODS as METHODS
 from .methods import CountMethod as CountMethod
 from .methods import FlashMethod as FlashMethod
@@ -75,8 +77,6 @@ from .sharding import sharded_match as sharded_match
 from .transposed import TransposedIndex as TransposedIndex
 from .transposed import build_transposed_index as build_transposed_index
 from .transposed import transposed_match as transposed_match
-from .hybrid import HybridIndex as HybridIndex
-from .hybrid import prefer_transposed as prefer_transposed
 from .traverse import Positions as Positions
 from .traverse import Traverse as Traverse
 from .windows import WindowGrid as WindowGrid

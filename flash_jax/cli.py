@@ -116,7 +116,7 @@ def cmd_query(args) -> int:
 
     db = ReferenceDatabase.load(args.database)
     ef = _load(args.events, args.sensor_size or db.config.sensor_size, args.format)
-    idx, score, starts = db.match_events(ef.events, rac=not args.no_rac)
+    idx, score, starts = db.match_events(ef.events, rac=not args.no_rac, layout=args.layout)
     if len(idx) == 0:
         raise CliError(f"{args.events} holds no complete query window")
     with atomic_path(args.out) as tmp, open(tmp, "w") as f:
@@ -384,6 +384,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("events", help="query event file")
     p.add_argument("--out", required=True, help="CSV of matches")
     p.add_argument("--no-rac", action="store_true", help="disable Reference Activity Compensation")
+    p.add_argument(
+        "--layout",
+        choices=("dense", "transposed", "auto"),
+        default="dense",
+        help="search layout: the dense kernel (default), the transposed index (fast for sparse, "
+        "sub-ms windows; built on the fly, ~10 s per 10^6 references) or auto (per batch); "
+        "all give the same matches",
+    )
     event_options(p)
 
     p = add(

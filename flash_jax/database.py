@@ -27,7 +27,9 @@ import numpy as np
 from .atomic import atomic_path
 from .bits import popcount
 from .frames import DEFAULT_FRAME_SIZE, FrameConfig, packed_frames
+from .hybrid import LAYOUTS, HybridIndex
 from .search import PreparedRefs, flash_match, prepare_refs
+from .transposed import TransposedIndex, build_transposed_index
 from .traverse import POSITION_KINDS, Positions, Traverse
 
 __all__ = ["DATABASE_FORMAT", "DATABASE_FORMAT_VERSION", "ReferenceDatabase"]
@@ -199,6 +201,17 @@ class ReferenceDatabase:
             self._prepared[ref_chunk] = prepare_refs(self.packed, **options)
         return self._prepared[ref_chunk]
 
+    def transposed(self) -> TransposedIndex:
+        """The bit-sliced layout for :func:`flash_jax.transposed_match` (built once, cached).
+
+        Building takes ~10 s per 10^6 references (86x65 frames) on 2 CPU cores.
+        """
+        if "transposed" not in self._prepared:
+            self._prepared["transposed"] = build_transposed_index(
+                self.packed, frame_size=self.config.frame_size
+            )
+        return self._prepared["transposed"]
+
     def check_compatible(self, config: FrameConfig, *, check_window: bool = False) -> None:
         """Raise ValueError if frames made with ``config`` cannot query this database."""
         mine = self.config
@@ -227,6 +240,7 @@ class ReferenceDatabase:
         top_k: int | None = None,
         query_batch: int = 256,
         ref_chunk: int | None = None,
+        layout: str = "dense",
     ):
         """Best reference(s) of packed query frames; see :func:`flash_jax.flash_match`.
 
@@ -234,6 +248,11 @@ class ReferenceDatabase:
           queries: uint32 ``(n_query, n_words)`` packed frames.
           frame_size: the queries' ``(width, height)``, checked against the
             database when given (recommended; the word count is always checked).
+          layout: ``"dense"`` (the Flash kernel, default), ``"transposed"``
+            (the bit-sliced index, for sparse queries; built on first use, see
+            :meth:`transposed`) or ``"auto"`` (per batch, by
+            :func:`flash_jax.prefer_transposed`; see :class:`flash_jax.HybridIndex`).
+            All give the same answer.
 
         Returns:
           ``(indices, scores)`` as numpy arrays (int32, float32).
@@ -253,9 +272,15 @@ class ReferenceDatabase:
                 f"{self.config.frame_size[0]}x{self.config.frame_size[1]} frames have "
                 f"{self.config.n_words}: they were built with another frame size"
             )
-        idx, score = flash_match(
-            q, self.prepared(ref_chunk=ref_chunk), rac=rac, top_k=top_k, query_batch=query_batch
-        )
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+        dense = self.prepared(ref_chunk=ref_chunk)
+        if layout == "dense":
+            idx, score = flash_match(q, dense, rac=rac, top_k=top_k, query_batch=query_batch)
+        else:
+            both = HybridIndex(dense=dense, transposed=self.transposed())
+            batch = min(query_batch, 64) if layout == "auto" else query_batch
+            idx, score = both.match(q, rac=rac, top_k=top_k, query_batch=batch, layout=layout)
         return np.asarray(idx), np.asarray(score)
 
     def query_frames(self, events, *, window_us=None, sensor_size=None, t_start=None, t_end=None):
@@ -279,14 +304,24 @@ class ReferenceDatabase:
             t_end=t_end,
         )
 
-    def match_events(self, events, *, rac: bool = True, top_k: int | None = None, **frame_options):
+    def match_events(
+        self,
+        events,
+        *,
+        rac: bool = True,
+        top_k: int | None = None,
+        layout: str = "dense",
+        **frame_options,
+    ):
         """Cut ``events`` into query windows with this database's config and match them.
+
+        ``layout`` as for :meth:`match`.
 
         Returns:
           ``(indices, scores, starts_us)``.
         """
         packed, starts = self.query_frames(events, **frame_options)
-        idx, score = self.match(packed, rac=rac, top_k=top_k)
+        idx, score = self.match(packed, rac=rac, top_k=top_k, layout=layout)
         return idx, score, starts
 
     # ------------------------------------------------------------------ files

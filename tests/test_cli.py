@@ -82,12 +82,13 @@ def _index(events_file, db):
 # --------------------------------------------------------------------------- index + query
 
 
+@pytest.mark.parametrize("layout", ["dense", "transposed", "auto"])
 @pytest.mark.parametrize("rac", [True, False], ids=["rac", "no-rac"])
-def test_index_query_round_trip(tmp_path, events_file, capsys, rac):
+def test_index_query_round_trip(tmp_path, events_file, capsys, rac, layout):
     db, matches = tmp_path / "db.h5", tmp_path / "matches.csv"
     assert _index(events_file, db) == 0
     assert "7 reference frames" in capsys.readouterr().out
-    argv = ["query", str(db), str(events_file), "--out", str(matches)]
+    argv = ["query", str(db), str(events_file), "--out", str(matches), "--layout", layout]
     assert main(argv + ([] if rac else ["--no-rac"])) == 0
     assert str(matches) in capsys.readouterr().out
     with open(matches, newline="") as f:

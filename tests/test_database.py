@@ -75,6 +75,24 @@ def test_match_finds_itself_and_equals_flash_scores(db):
     np.testing.assert_allclose(score, best.astype(np.float32))
 
 
+@pytest.mark.parametrize("layout", ["transposed", "auto"])
+def test_every_layout_matches_like_the_kernel(db, layout):
+    from flash_jax import flash_scores
+
+    queries = np.concatenate([db.packed[:20], db.packed[-5:] | db.packed[:5]])
+    for rac in (True, False):
+        idx, score = db.match(queries, rac=rac, layout=layout)
+        full = flash_scores(queries, db.packed, rac=rac)
+        best = full.max(axis=1)
+        np.testing.assert_array_equal(idx, np.argmax(full == best[:, None], axis=1))
+        want_idx, want_score = db.match(queries, rac=rac)
+        np.testing.assert_array_equal(idx, want_idx)
+        np.testing.assert_array_equal(score, want_score)
+    assert db.transposed() is db.transposed()  # built once
+    with pytest.raises(ValueError, match="layout"):
+        db.match(queries, layout="bitsliced")
+
+
 def test_match_events_uses_the_database_config(db):
     events = _random_events(seed=1)
     idx, score, starts = db.match_events(events)
