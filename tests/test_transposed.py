@@ -256,3 +256,17 @@ def test_validation_errors():
         transposed_match(refs, index, top_k=2)
     with pytest.raises(ValueError, match="query_batch"):
         transposed_match(refs, index, query_batch=0)
+
+
+def test_full_resolution_frames_use_the_two_limb_comparison():
+    # 346x260 = 89,960 pixels (2,812 words): S * M overflows int32, the 2-limb path ranks
+    shape = (260, 346)
+    rng = np.random.default_rng(12)
+    refs = random_frames(rng, 600, 0.0004, shape)  # ~36 active pixels, 2 blocks of 512
+    refs[[7, 550]] = refs[300]  # ties across blocks
+    index = build_transposed_index(refs, frame_size=shape[::-1], ref_chunk=512)
+    assert index.n_pixels > transposed._SMALL_PRODUCTS and len(index.blocks) == 2
+    queries = np.concatenate([random_frames(rng, 3, 0.0004, shape), refs[[300]]])
+    for rac in (True, False):
+        check(queries, refs, index, rac=rac, dense=False)
+    assert int(np.asarray(transposed_match(refs[[300]], index)[0])[0]) == 7
