@@ -71,6 +71,7 @@ import numpy as np
 from jax import lax
 
 from ._chunks import check_chunk, next_pow2
+from ._compile import Compiled, on_cpu
 
 __all__ = [
     "PreparedRefs",
@@ -88,7 +89,6 @@ _ROW = 16  # references per layout row (one 512-bit vector of uint32)
 _LANES = 16  # queries per lane block in the queries-in-lanes layout
 _LANES_FROM = 8  # query blocks at least this large use the queries-in-lanes layout
 _CANDIDATE_SLACK = 2.0**-20  # relative width of the float32 candidate filter
-_CPU_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 _UNROLL_WORDS = 256  # frames up to this many words unroll the whole word sum
 _WORD_GROUP = 128  # wider frames: a fori_loop over groups of this many unrolled words
 _BLOCK_REFS = 1 << 16  # default references per block (one kernel call each)
@@ -582,39 +582,28 @@ def _block_finish(best, queries, *, rac, top_k):
     return _finish(best, _query_pops(queries), rac=rac, top_k=top_k)
 
 
-class _Compiled:
-    """One function jitted twice: with the CPU compiler options, and plain for other backends."""
-
-    def __init__(self, fn, static=()):
-        self.cpu = jax.jit(fn, static_argnames=static, compiler_options=_CPU_OPTIONS)
-        self.other = jax.jit(fn, static_argnames=static)
-
-    def __call__(self, *args, on_cpu: bool, **kwargs):
-        return (self.cpu if on_cpu else self.other)(*args, **kwargs)
-
-
 _OPTIONS = ("rac", "top_k", "wide")
-_scan_kernel = _Compiled(_scan_step, _OPTIONS)
-_overlaps_kernel = _Compiled(_block_overlaps)
-_reduce_kernel = _Compiled(_block_reduce, _OPTIONS)
-_finish_kernel = _Compiled(_block_finish, ("rac", "top_k"))
+_scan_kernel = Compiled(_scan_step, _OPTIONS)
+_overlaps_kernel = Compiled(_block_overlaps)
+_reduce_kernel = Compiled(_block_reduce, _OPTIONS)
+_finish_kernel = Compiled(_block_finish, ("rac", "top_k"))
 _initial_kernel = jax.jit(_initial_best, static_argnums=(0, 1))
 
 
 def _search(block, prepared: PreparedRefs, *, rac: bool, top_k: int, wide: bool, lanes: bool):
     """``(idx, score)`` of one padded query block over every block of ``prepared``."""
-    on_cpu = {d.platform for d in prepared.blocks[0].devices()} == {"cpu"}
+    cpu = on_cpu(prepared.blocks[0])
     options = {"rac": rac, "top_k": top_k, "wide": wide}
     n_refs = np.int32(prepared.n_refs)
     best = _initial_kernel(block.shape[0], top_k)
     for b, (words, pops) in enumerate(zip(prepared.blocks, prepared.block_popcounts, strict=True)):
         start = np.int32(b * prepared.block_refs)
         if lanes:
-            best = _scan_kernel(block, words, pops, start, n_refs, best, on_cpu=on_cpu, **options)
+            best = _scan_kernel(block, words, pops, start, n_refs, best, on_cpu=cpu, **options)
         else:
-            acc = _overlaps_kernel(block, words, on_cpu=on_cpu)
-            best = _reduce_kernel(best, acc, pops, start, n_refs, block, on_cpu=on_cpu, **options)
-    return _finish_kernel(best, block, rac=rac, top_k=top_k, on_cpu=on_cpu)
+            acc = _overlaps_kernel(block, words, on_cpu=cpu)
+            best = _reduce_kernel(best, acc, pops, start, n_refs, block, on_cpu=cpu, **options)
+    return _finish_kernel(best, block, rac=rac, top_k=top_k, on_cpu=cpu)
 
 
 def flash_match(

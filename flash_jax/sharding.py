@@ -70,8 +70,8 @@ from jax import lax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from . import search as _search_mod
 from ._chunks import next_pow2
+from ._compile import CPU_OPTIONS
 from .search import (
     _INVALID_INDEX,
     _LANES,
@@ -86,7 +86,6 @@ from .search import (
 __all__ = ["ShardedRefs", "shard_refs", "sharded_match"]
 
 AXIS = "refs"  #: name of the mesh axis the references are sharded over
-_CPU_OPTIONS = getattr(_search_mod, "_CPU_OPTIONS", {})
 
 
 @dataclass(frozen=True)
@@ -290,7 +289,7 @@ def _sharded_impl(queries, words, pops, sizes, offsets, *, mesh, rac, top_k, wid
 
 
 _STATIC = ("mesh", "rac", "top_k", "wide", "lanes")
-_sharded_cpu = jax.jit(_sharded_impl, static_argnames=_STATIC, compiler_options=_CPU_OPTIONS)
+_sharded_cpu = jax.jit(_sharded_impl, static_argnames=_STATIC, compiler_options=CPU_OPTIONS)
 _sharded_any = jax.jit(_sharded_impl, static_argnames=_STATIC)
 
 

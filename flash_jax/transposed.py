@@ -82,6 +82,7 @@ import numpy as np
 from jax import lax
 
 from ._chunks import check_chunk, next_pow2
+from ._compile import CPU_OPTIONS, Compiled, on_cpu
 from .search import _better, _compare
 from .search import _check_packed as _check_packed_dense
 
@@ -95,7 +96,6 @@ _INVALID_INDEX = np.iinfo(np.int32).max
 _BUILD_BLOCK = 65536  # references transposed per call while building
 _MIN_BLOCK = 512  # 16 words of 32 references: one 512-bit vector per row segment
 _CAND_SEGMENTS = 16  # candidate segments of 512 references resolved exactly on the fast path
-_CPU_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 
 
 @dataclass(frozen=True)
@@ -171,7 +171,7 @@ def _position_refs(n_segments: int, xp=np):
     return 32 * (16 * j + lane) + 4 * (2 * y + h) + s
 
 
-@functools.partial(jax.jit, compiler_options=_CPU_OPTIONS)
+@functools.partial(jax.jit, compiler_options=CPU_OPTIONS)
 def _transpose_bits(refs):
     """uint32 ``(32 M, n_words)`` frames -> ``(32 n_words, M)`` bit-rows.
 
@@ -553,20 +553,9 @@ def _finish(best, q_pop, *, rac: bool):
     return idx, score
 
 
-class _Compiled:
-    """One function jitted twice: with the CPU compiler options, and plain for other backends."""
-
-    def __init__(self, fn, static=()):
-        self.cpu = jax.jit(fn, static_argnames=static, compiler_options=_CPU_OPTIONS)
-        self.other = jax.jit(fn, static_argnames=static)
-
-    def __call__(self, *args, on_cpu: bool, **kwargs):
-        return (self.cpu if on_cpu else self.other)(*args, **kwargs)
-
-
-_count_kernel = _Compiled(_count_impl, ("rac",))
-_resolve_kernel = _Compiled(_resolve_impl, ("rac", "wide"))
-_better_kernel = _Compiled(_better_impl, ("rac", "wide"))
+_count_kernel = Compiled(_count_impl, ("rac",))
+_resolve_kernel = Compiled(_resolve_impl, ("rac", "wide"))
+_better_kernel = Compiled(_better_impl, ("rac", "wide"))
 
 
 @functools.lru_cache(maxsize=32)
@@ -581,21 +570,21 @@ def _initial_best(n_q: int):
 
 def _search(ids, q_pop, index: TransposedIndex, *, rac: bool):
     """``(idx, score)`` of a padded query block ``ids (n_q, bucket)`` over every block."""
-    on_cpu = index.blocks[0].devices().pop().platform == "cpu"
+    cpu = on_cpu(index.blocks[0])
     wide = index.n_pixels > _SMALL_PRODUCTS
     best = _initial_best(ids.shape[0])
     blocks = zip(index.blocks, index.block_popcounts, index.block_inverse, strict=True)
     for b, (rows, pops, inv) in enumerate(blocks):
         start = np.int32(b * index.chunk)
-        counts, seg_max = _count_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=on_cpu)
+        counts, seg_max = _count_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=cpu)
         data = (counts, pops, inv, q_pop)
         cand, complete, thr, merged, result = _resolve_kernel(
-            best, seg_max, None, None, *data, start, rac=rac, wide=wide, on_cpu=on_cpu
+            best, seg_max, None, None, *data, start, rac=rac, wide=wide, on_cpu=cpu
         )
         while not bool(complete):  # candidates in many segments: look for strictly better ones
-            eligible = _better_kernel(*data, thr, cand, rac=rac, wide=wide, on_cpu=on_cpu)
+            eligible = _better_kernel(*data, thr, cand, rac=rac, wide=wide, on_cpu=cpu)
             cand, complete, _, merged, result = _resolve_kernel(
-                best, seg_max, eligible, cand, *data, start, rac=rac, wide=wide, on_cpu=on_cpu
+                best, seg_max, eligible, cand, *data, start, rac=rac, wide=wide, on_cpu=cpu
             )
         best = merged
     return result
