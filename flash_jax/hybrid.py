@@ -17,16 +17,16 @@ references, with ``rows`` = a query's active pixels padded to its bucket (15,
 30, 45, 60, 90, 120, 180, 240, 480, 960, ...):
 
 * transposed, per query: a single query ``0.62 + 0.0102 rows`` (``1.6 +
-  0.0152 rows`` above 240 rows); in a batch ``0.3 + 0.038 rows`` (``0.058
-  rows`` above 240);
-* dense, per batch of ``B``: ``34 B`` for ``B < 8`` (one pass per query),
-  ``96 + 6.1 B`` from 8 on (the queries-in-lanes layout).
+  0.0152 rows`` above 240 rows); in a batch ``0.2 + 0.042 rows`` (``15 +
+  0.0206 rows`` above 240);
+* dense, per batch of ``B``: ``32 B`` for ``B < 8`` (one pass per query),
+  ``97 + 6.0 B`` from 8 on (the queries-in-lanes layout).
 
 The transposed index is used when its summed cost is lower. In the measured
 grid it wins for every single query up to 500 active pixels (21 ms vs 45 ms
-at k = 500), and in batches of 16-64 up to ~170 active pixels per query; the
-rule picks the faster layout in all 32 measured cases (the committed table
-has both columns). On another machine rerun the experiment and pass
+at k = 500), and in batches of 16-64 up to ~90-170 active pixels per query
+(64 queries of 27 pixels: 70 ms vs 0.62 s); the committed table shows the
+rule's pick next to the measured winner. On another machine rerun the experiment and pass
 ``layout=`` explicitly if the crossover moved.
 """
 
@@ -45,9 +45,9 @@ __all__ = ["HybridIndex", "prefer_transposed"]
 
 # cost model, milliseconds per 10^6 references (fitted, see the module docstring)
 _SINGLE = ((0.62, 0.0102), (1.6, 0.0152))  # (a, b): a + b rows, up to / above 240 rows
-_BATCHED = ((0.3, 0.038), (0.0, 0.058))
-_DENSE_PER_QUERY = 34.0  # B < 8
-_DENSE_BATCH = (96.0, 6.1)  # B >= 8: a + b B
+_BATCHED = ((0.2, 0.042), (15.0, 0.0206))
+_DENSE_PER_QUERY = 32.0  # B < 8
+_DENSE_BATCH = (97.0, 6.0)  # B >= 8: a + b B
 _LANES_FROM = 8
 _BYTE_ROWS = 240
 LAYOUTS = ("auto", "dense", "transposed")

@@ -67,8 +67,9 @@ crossover.
 
 Memory: the rows take ``(n_pixels + 1) * N / 8`` bytes (the packed database's
 size), plus 6 bytes per reference for the popcounts (int32) and inverse
-popcounts (fp16); scratch per query and block is ~1 byte per reference (4 for
-buckets above 240 rows).
+popcounts (fp16). Scratch per query and block: ``groups / 2 + 1`` bytes per
+reference for a bucket of up to 240 rows (``groups = rows / 15``: 2 bytes at
+30 rows), 8 + 4 bytes above; queries run in calls of ``query_batch`` (4).
 """
 
 from __future__ import annotations
@@ -599,7 +600,7 @@ def transposed_match(
     *,
     rac: bool = True,
     top_k: int | None = None,
-    query_batch: int = 64,
+    query_batch: int = 4,
 ) -> tuple[jax.Array, jax.Array]:
     """Best reference for every query, via the transposed index (exact).
 
@@ -613,9 +614,11 @@ def transposed_match(
       rac: apply Reference Activity Compensation (default True).
       top_k: must be None (top-k is not implemented for this layout; use
         :func:`flash_jax.flash_match`).
-      query_batch: at most this many queries per compiled call. Queries are
-        grouped by bucket (padded active-pixel count); a group's last block is
-        padded to a power of two, so calls compile once per (bucket, block size).
+      query_batch: at most this many queries per compiled call (default 4:
+        measured at N = 1.3x10^6, 64 queries took 63-67 ms in calls of 1-4
+        queries and ~120 ms in calls of 8-64). Queries are grouped by bucket
+        (padded active-pixel count); a group's last block is padded to a power
+        of two, so calls compile once per (bucket, block size).
 
     Returns:
       ``(indices, scores)``: int32 and float32 ``(n_query,)``,

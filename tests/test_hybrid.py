@@ -80,10 +80,10 @@ def test_prefer_transposed_follows_the_cost_model():
     def transposed(b, rows):
         if b == 1:
             return 0.62 + 0.0102 * rows if rows <= 240 else 1.6 + 0.0152 * rows
-        return 0.3 + 0.038 * rows if rows <= 240 else 0.058 * rows
+        return 0.2 + 0.042 * rows if rows <= 240 else 15.0 + 0.0206 * rows
 
     def dense(b):
-        return 34.0 * b if b < 8 else 96.0 + 6.1 * b
+        return 32.0 * b if b < 8 else 97.0 + 6.0 * b
 
     buckets = {3: 15, 27: 30, 60: 60, 90: 90, 170: 180, 300: 480, 500: 960, 2000: 3840}
     for b in (1, 4, 16, 64):
@@ -93,6 +93,7 @@ def test_prefer_transposed_follows_the_cost_model():
     # the measured winners (experiments/results/transposed, N = 1.3e6)
     assert fj.prefer_transposed(1, 27) and fj.prefer_transposed(1, 500)
     assert fj.prefer_transposed(64, 90) and not fj.prefer_transposed(16, 300)
+    assert fj.prefer_transposed(16, 170) and not fj.prefer_transposed(64, 170)
     mixed = [5, 200, 1000]  # per-query active pixels: the costs add up
     want = transposed(3, 15) + transposed(3, 240) + transposed(3, 1920) < dense(3)
     assert fj.prefer_transposed(3, mixed) == want
