@@ -1,4 +1,4 @@
-"""Chunk sizes of the scan kernels (search, distances, transposed): shared checks."""
+"""Chunk and batch sizes of the kernels (search, distances, transposed, sharding): shared checks."""
 
 from __future__ import annotations
 
@@ -21,3 +21,10 @@ def check_chunk(ref_chunk, *, minimum: int = 1, name: str = "ref_chunk") -> int:
         need = "a positive power of two" if minimum <= 1 else f"a power of two >= {minimum}"
         raise ValueError(f"{name} must be {need}, got {ref_chunk!r}")
     return int(ref_chunk)
+
+
+def check_positive(name: str, value) -> int:
+    """``value`` as an int, or ValueError naming ``name`` unless it is an integer >= 1."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._chunks import check_chunk, next_pow2
+from ._chunks import check_chunk, check_positive, next_pow2
 
 __all__ = [
     "COUNT_DTYPES",
@@ -257,10 +257,7 @@ def count_match(
         raise ValueError(f"top_k must be a positive integer or None, got {top_k!r}")
     if k > prepared.n_refs:
         raise ValueError(f"top_k={k} exceeds the database size {prepared.n_refs}")
-    if isinstance(query_batch, bool) or not isinstance(query_batch, int | np.integer):
-        raise ValueError(f"query_batch must be a positive integer, got {query_batch!r}")
-    if query_batch < 1:
-        raise ValueError(f"query_batch must be a positive integer, got {query_batch!r}")
+    query_batch = check_positive("query_batch", query_batch)
     n_query = queries.shape[0]
     out_shape = (n_query,) if top_k is None else (n_query, int(k))
     if n_query == 0:

@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._chunks import check_positive
 from .search import PreparedRefs, _check_packed, flash_match, prepare_refs
 from .transposed import TransposedIndex, _bucket, build_transposed_index, transposed_match
 
@@ -149,12 +150,7 @@ class HybridIndex:
         """
         if layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
-        if (
-            isinstance(query_batch, bool)
-            or not isinstance(query_batch, int | np.integer)
-            or query_batch < 1
-        ):
-            raise ValueError(f"query_batch must be a positive integer, got {query_batch!r}")
+        query_batch = check_positive("query_batch", query_batch)
         queries = np.asarray(_check_packed("queries", queries))
         dense = lambda q: flash_match(q, self.dense, rac=rac, top_k=top_k, query_batch=query_batch)  # noqa: E731
         if layout == "dense" or top_k is not None and layout == "auto":

@@ -70,7 +70,7 @@ from jax import lax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ._chunks import next_pow2
+from ._chunks import check_positive, next_pow2
 from ._compile import CPU_OPTIONS
 from .search import (
     _INVALID_INDEX,
@@ -340,12 +340,7 @@ def sharded_match(
         raise ValueError(f"top_k must be a positive integer or None, got {top_k!r}")
     if k > sharded.n_refs:
         raise ValueError(f"top_k={k} exceeds the database size {sharded.n_refs}")
-    if (
-        isinstance(query_batch, bool)
-        or not isinstance(query_batch, int | np.integer)
-        or query_batch < 1
-    ):
-        raise ValueError(f"query_batch must be a positive integer, got {query_batch!r}")
+    query_batch = check_positive("query_batch", query_batch)
     n_query = int(queries.shape[0])
     out_shape = (n_query,) if top_k is None else (n_query, int(k))
     first = sharded.mesh.local_devices[0]

@@ -82,7 +82,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._chunks import check_chunk, next_pow2
+from ._chunks import check_chunk, check_positive, next_pow2
 from ._compile import CPU_OPTIONS, Compiled, on_cpu
 from .search import _better, _compare
 from .search import _check_packed as _check_packed_dense
@@ -645,12 +645,7 @@ def transposed_match(
             "transposed_match supports only the single best match (top_k=None); "
             "use flash_jax.flash_match for top-k"
         )
-    if (
-        isinstance(query_batch, bool)
-        or not isinstance(query_batch, int | np.integer)
-        or query_batch < 1
-    ):
-        raise ValueError(f"query_batch must be a positive integer, got {query_batch!r}")
+    query_batch = check_positive("query_batch", query_batch)
     n_query = queries.shape[0]
     if n_query == 0:
         return jnp.zeros(0, jnp.int32), jnp.zeros(0, jnp.float32)
