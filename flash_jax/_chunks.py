@@ -28,3 +28,22 @@ def check_positive(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
     return int(value)
+
+
+def check_top_k(top_k, n_refs: int) -> int:
+    """``top_k`` (None = 1) as an int, or ValueError unless ``1 <= top_k <= n_refs``."""
+    k = 1 if top_k is None else top_k
+    if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
+        raise ValueError(f"top_k must be a positive integer or None, got {top_k!r}")
+    if k > n_refs:
+        raise ValueError(f"top_k={k} exceeds the database size {n_refs}")
+    return int(k)
+
+
+def check_same_words(query_words: int, ref_words: int, refs: str = "the references have") -> None:
+    """ValueError unless queries and references have the same words per packed frame."""
+    if query_words != ref_words:
+        raise ValueError(
+            f"queries have {query_words} words per frame but {refs} {ref_words}: "
+            "they were built with different frame sizes"
+        )

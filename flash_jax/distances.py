@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._chunks import check_chunk, check_positive, next_pow2
+from ._chunks import check_chunk, check_positive, check_top_k, next_pow2
 
 __all__ = [
     "COUNT_DTYPES",
@@ -252,11 +252,7 @@ def count_match(
         raise ValueError(
             f"query frames are {qw}x{qh} (WxH) but the database was built for {w}x{h} frames"
         )
-    k = 1 if top_k is None else top_k
-    if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
-        raise ValueError(f"top_k must be a positive integer or None, got {top_k!r}")
-    if k > prepared.n_refs:
-        raise ValueError(f"top_k={k} exceeds the database size {prepared.n_refs}")
+    k = check_top_k(top_k, prepared.n_refs)
     query_batch = check_positive("query_batch", query_batch)
     n_query = queries.shape[0]
     out_shape = (n_query,) if top_k is None else (n_query, int(k))

@@ -70,7 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._chunks import check_chunk, check_positive, next_pow2
+from ._chunks import check_chunk, check_positive, check_same_words, check_top_k, next_pow2
 from ._compile import Compiled, on_cpu
 
 __all__ = [
@@ -644,16 +644,8 @@ def flash_match(
     """
     queries = _check_packed("queries", queries)
     prepared = refs if isinstance(refs, PreparedRefs) else prepare_refs(refs, ref_chunk=ref_chunk)
-    if queries.shape[1] != prepared.n_words:
-        raise ValueError(
-            f"queries have {queries.shape[1]} words per frame but the references have "
-            f"{prepared.n_words}: they were built with different frame sizes"
-        )
-    k = 1 if top_k is None else top_k
-    if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
-        raise ValueError(f"top_k must be a positive integer or None, got {top_k!r}")
-    if k > prepared.n_refs:
-        raise ValueError(f"top_k={k} exceeds the database size {prepared.n_refs}")
+    check_same_words(queries.shape[1], prepared.n_words, "the references have")
+    k = check_top_k(top_k, prepared.n_refs)
     query_batch = check_positive("query_batch", query_batch)
     n_query = queries.shape[0]
     out_shape = (n_query,) if top_k is None else (n_query, k)
@@ -701,11 +693,7 @@ def flash_overlaps(queries, refs) -> np.ndarray:
     """
     queries = np.asarray(_check_packed("queries", queries))
     refs = np.asarray(_check_packed("refs", refs))
-    if queries.shape[1] != refs.shape[1]:
-        raise ValueError(
-            f"queries have {queries.shape[1]} words per frame but the references have "
-            f"{refs.shape[1]}: they were built with different frame sizes"
-        )
+    check_same_words(queries.shape[1], refs.shape[1], "the references have")
     if queries.shape[0] * refs.shape[0] > _DENSE_LIMIT:
         raise ValueError(
             f"{queries.shape[0]} x {refs.shape[0]} scores is too large for a dense matrix; "

@@ -70,7 +70,7 @@ from jax import lax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ._chunks import check_positive, next_pow2
+from ._chunks import check_positive, check_same_words, check_top_k, next_pow2
 from ._compile import CPU_OPTIONS
 from .search import (
     _INVALID_INDEX,
@@ -330,16 +330,8 @@ def sharded_match(
             f"sharded must be a ShardedRefs from shard_refs, got {type(sharded).__name__}"
         )
     queries = _check_packed("queries", queries)
-    if queries.shape[1] != sharded.n_words:
-        raise ValueError(
-            f"queries have {queries.shape[1]} words per frame but the references have "
-            f"{sharded.n_words}: they were built with different frame sizes"
-        )
-    k = 1 if top_k is None else top_k
-    if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
-        raise ValueError(f"top_k must be a positive integer or None, got {top_k!r}")
-    if k > sharded.n_refs:
-        raise ValueError(f"top_k={k} exceeds the database size {sharded.n_refs}")
+    check_same_words(queries.shape[1], sharded.n_words, "the references have")
+    k = check_top_k(top_k, sharded.n_refs)
     query_batch = check_positive("query_batch", query_batch)
     n_query = int(queries.shape[0])
     out_shape = (n_query,) if top_k is None else (n_query, int(k))

@@ -82,7 +82,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._chunks import check_chunk, check_positive, next_pow2
+from ._chunks import check_chunk, check_positive, check_same_words, next_pow2
 from ._compile import CPU_OPTIONS, Compiled, on_cpu
 from .search import _better, _compare
 from .search import _check_packed as _check_packed_dense
@@ -635,11 +635,7 @@ def transposed_match(
             f"index must be a TransposedIndex (see build_transposed_index), got {type(index)}"
         )
     queries = _check_packed("queries_packed", queries_packed)
-    if queries.shape[1] != index.frame_words:
-        raise ValueError(
-            f"queries have {queries.shape[1]} words per frame but the index was built "
-            f"from frames of {index.frame_words} words: different frame sizes"
-        )
+    check_same_words(queries.shape[1], index.frame_words, "the index has")
     if top_k is not None:
         raise NotImplementedError(
             "transposed_match supports only the single best match (top_k=None); "
