@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from reference import reference_top1
 
 import flash_jax as fj
 from flash_jax import hybrid
@@ -9,28 +10,6 @@ from flash_jax.bits import pack_frames
 
 SHAPE = (45, 86)  # (H, W): 3,870 px, 121 words
 FRAME_SIZE = (86, 45)
-
-
-def unpack(packed):
-    little = np.ascontiguousarray(packed, dtype="<u4")
-    return np.unpackbits(little.view(np.uint8), axis=1, bitorder="little").astype(np.int64)
-
-
-def reference_top1(queries, refs, *, rac):
-    """Best index by exact integer cross-multiplication, ties -> lowest index."""
-    qb, rb = unpack(queries), unpack(refs)
-    overlaps = qb @ rb.T
-    q_pop, r_pop = qb.sum(1), rb.sum(1)
-    out = []
-    for qi in range(len(queries)):
-        best = 0
-        for ri in range(1, len(refs)):
-            m_best = max(r_pop[best], q_pop[qi], 1) if rac else 1
-            m_new = max(r_pop[ri], q_pop[qi], 1) if rac else 1
-            if overlaps[qi, ri] * m_best > overlaps[qi, best] * m_new:
-                best = ri
-        out.append(best)
-    return np.array(out)
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +27,7 @@ def test_every_layout_gives_the_reference_answer(data, layout, rac):
     refs, sparse, dense, index = data
     queries = np.concatenate([sparse, dense[:3], refs[[9]]])
     idx, score = index.match(queries, rac=rac, layout=layout, query_batch=4)
-    np.testing.assert_array_equal(np.asarray(idx), reference_top1(queries, refs, rac=rac))
+    np.testing.assert_array_equal(np.asarray(idx), reference_top1(queries, refs, rac=rac)[0])
     want_idx, want_score = fj.flash_match(queries, refs, rac=rac)
     np.testing.assert_array_equal(np.asarray(idx), np.asarray(want_idx))
     np.testing.assert_array_equal(np.asarray(score), np.asarray(want_score))

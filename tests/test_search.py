@@ -1,46 +1,19 @@
 """flash_jax.search against an independent numpy / Fraction reference (exact equality)."""
 
-from fractions import Fraction
-
 import numpy as np
 import pytest
+from reference import reference_match, unpack
 
 from flash_jax import search
 from flash_jax.bits import pack_frames
 from flash_jax.search import PreparedRefs, flash_match, flash_overlaps, flash_scores, prepare_refs
 
-# ----------------------------------------------------------------------------- reference
+# ------------------------------------------------ helpers (the reference: tests/reference.py)
 
 
 def random_frames(rng, n, shape, density):
     """Packed random binary frames ``(n, words)`` of the given density."""
     return pack_frames(rng.random((n, *shape)) < density)
-
-
-def unpack(packed):
-    """``uint32 (n, words)`` -> int64 ``(n, words * 32)`` 0/1 (LSB-first, like bits.py)."""
-    little = np.ascontiguousarray(packed, dtype="<u4")
-    return np.unpackbits(little.view(np.uint8), axis=1, bitorder="little").astype(np.int64)
-
-
-def reference_match(queries, refs, *, rac, k=1):
-    """Exact top-k by Fraction scores, ties -> lowest index. Returns (idx, S, M) lists."""
-    qb, rb = unpack(queries), unpack(refs)
-    overlaps = qb @ rb.T
-    q_pop, r_pop = qb.sum(1), rb.sum(1)
-    out_idx, out_s, out_m = [], [], []
-    for qi in range(len(queries)):
-        keys = []
-        for ri in range(len(refs)):
-            s = int(overlaps[qi, ri])
-            m = max(int(r_pop[ri]), int(q_pop[qi]), 1) if rac else 1
-            keys.append((-Fraction(s, m), ri, s, m))
-        keys.sort()
-        top = keys[:k]
-        out_idx.append([t[1] for t in top])
-        out_s.append([t[2] for t in top])
-        out_m.append([t[3] for t in top])
-    return np.array(out_idx), np.array(out_s), np.array(out_m), q_pop
 
 
 def assert_matches(queries, refs, *, rac, k=None, prepared=None, **kw):

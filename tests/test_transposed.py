@@ -1,9 +1,8 @@
 """flash_jax.transposed against flash_match and an independent numpy / Fraction reference."""
 
-from fractions import Fraction
-
 import numpy as np
 import pytest
+from reference import reference_top1, unpack
 
 from flash_jax import transposed
 from flash_jax.bits import pack_frames
@@ -25,40 +24,11 @@ def random_frames(rng, n, density, shape=SHAPE):
     return pack_frames(rng.random((n, *shape)) < density)
 
 
-def unpack(packed):
-    """``uint32 (n, words)`` -> int64 0/1 ``(n, words * 32)``, LSB first (bits.py order)."""
-    little = np.ascontiguousarray(packed, dtype="<u4")
-    return np.unpackbits(little.view(np.uint8), axis=1, bitorder="little").astype(np.int64)
-
-
-def reference_match(queries, refs, *, rac):
-    """Exact best by Fraction, ties -> lowest index: (indices, float32 scores)."""
-    qb, rb = unpack(queries), unpack(refs)
-    overlaps = qb @ rb.T
-    q_pop, r_pop = qb.sum(1), rb.sum(1)
-    out_i, out_s = [], []
-    for qi in range(len(queries)):
-        best = None
-        for ri in range(len(refs)):
-            s = int(overlaps[qi, ri])
-            m = max(int(r_pop[ri]), int(q_pop[qi]), 1) if rac else 1
-            key = (Fraction(s, m), -ri)
-            if best is None or key > best[0]:
-                best = (key, ri, s, m)
-        _, ri, s, m = best
-        out_i.append(ri)
-        if rac:
-            out_s.append(np.float32(q_pop[qi]) * np.float32(s) / np.float32(m))
-        else:
-            out_s.append(np.float32(s))
-    return np.array(out_i, np.int32), np.array(out_s, np.float32)
-
-
 def check(queries, refs, index, *, rac, dense=True):
     idx, score = transposed_match(queries, index, rac=rac)
     idx, score = np.asarray(idx), np.asarray(score)
     assert idx.dtype == np.int32 and score.dtype == np.float32
-    want_i, want_s = reference_match(queries, refs, rac=rac)
+    want_i, want_s = reference_top1(queries, refs, rac=rac)
     np.testing.assert_array_equal(idx, want_i)
     np.testing.assert_array_equal(score, want_s)
     if dense:
@@ -221,7 +191,7 @@ def test_no_recompilation_in_the_same_bucket():
     before = transposed._TRACE_COUNT["match"]
     idx, _ = transposed_match(second, index)
     assert transposed._TRACE_COUNT["match"] == before
-    np.testing.assert_array_equal(np.asarray(idx), reference_match(second, refs, rac=True)[0])
+    np.testing.assert_array_equal(np.asarray(idx), reference_top1(second, refs, rac=True)[0])
 
 
 def test_validation_errors():
