@@ -39,8 +39,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._chunks import check_positive
-from .search import PreparedRefs, _check_packed, flash_match, prepare_refs
-from .transposed import TransposedIndex, _bucket, build_transposed_index, transposed_match
+from .search import _LANES_FROM, PreparedRefs, _check_packed, flash_match, prepare_refs
+from .transposed import (
+    _BYTE_GROUPS,
+    _NIBBLE_ROWS,
+    TransposedIndex,
+    _bucket,
+    build_transposed_index,
+    transposed_match,
+)
 
 __all__ = ["HybridIndex", "prefer_transposed"]
 
@@ -49,8 +56,7 @@ _SINGLE = ((0.62, 0.0102), (1.6, 0.0152))  # (a, b): a + b rows, up to / above 2
 _BATCHED = ((0.2, 0.042), (15.0, 0.0206))
 _DENSE_PER_QUERY = 32.0  # B < 8
 _DENSE_BATCH = (97.0, 6.0)  # B >= 8: a + b B
-_LANES_FROM = 8
-_BYTE_ROWS = 240
+_BYTE_ROWS = _BYTE_GROUPS * _NIBBLE_ROWS  # 240: above it the transposed count is int32
 LAYOUTS = ("auto", "dense", "transposed")
 
 
@@ -78,10 +84,17 @@ def prefer_transposed(n_queries: int, active_pixels) -> bool:
       True when the cost model of the module docstring prefers the transposed
       index (ties go to the dense kernel).
     """
-    n_queries = int(n_queries)
-    if n_queries < 1:
-        raise ValueError(f"n_queries must be >= 1, got {n_queries}")
-    ks = np.broadcast_to(np.asarray(active_pixels, dtype=np.int64), (n_queries,))
+    n_queries = check_positive("n_queries", n_queries)
+    ks = np.asarray(active_pixels)
+    if ks.dtype == bool or not np.issubdtype(ks.dtype, np.integer):
+        raise TypeError(f"active_pixels must be integers, got dtype {ks.dtype}")
+    if ks.ndim == 0:
+        ks = np.full(n_queries, ks)
+    elif ks.shape != (n_queries,):
+        raise ValueError(
+            f"active_pixels must be one int or {n_queries} ints (one per query), "
+            f"got shape {ks.shape}"
+        )
     if np.any(ks < 0):
         raise ValueError("active_pixels must be >= 0")
     cost = sum(_transposed_cost(n_queries, _bucket(int(k))) for k in ks)
@@ -102,6 +115,21 @@ class HybridIndex:
 
     dense: PreparedRefs
     transposed: TransposedIndex
+
+    def __post_init__(self):
+        if not isinstance(self.dense, PreparedRefs):
+            raise TypeError(f"dense must be a PreparedRefs, got {type(self.dense).__name__}")
+        if not isinstance(self.transposed, TransposedIndex):
+            raise TypeError(
+                f"transposed must be a TransposedIndex, got {type(self.transposed).__name__}"
+            )
+        mine = (self.dense.n_refs, self.dense.n_words)
+        theirs = (self.transposed.n_refs, self.transposed.n_words)
+        if mine != theirs:
+            raise ValueError(
+                f"the two layouts hold different databases: dense {mine[0]} references of "
+                f"{mine[1]} words, transposed {theirs[0]} of {theirs[1]}"
+            )
 
     @classmethod
     def build(cls, packed_refs, *, frame_size=None, ref_chunk: int = 512) -> HybridIndex:

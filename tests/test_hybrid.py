@@ -80,6 +80,10 @@ def test_prefer_transposed_follows_the_cost_model():
         fj.prefer_transposed(0, 5)
     with pytest.raises(ValueError, match="active_pixels"):
         fj.prefer_transposed(2, [-1, 3])
+    with pytest.raises(ValueError, match="one per query"):
+        fj.prefer_transposed(3, [5, 6])
+    with pytest.raises(TypeError, match="integers"):
+        fj.prefer_transposed(1, 2.5)
 
 
 def test_bad_input(data):
@@ -96,3 +100,8 @@ def test_bad_input(data):
         index.match(sparse, top_k=2, layout="transposed")
     idx, score = index.match(sparse[:0])
     assert idx.shape == (0,) and score.shape == (0,)
+    other = fj.build_transposed_index(refs[:-1], frame_size=FRAME_SIZE)
+    with pytest.raises(ValueError, match="different databases"):
+        fj.HybridIndex(dense=index.dense, transposed=other)
+    with pytest.raises(TypeError, match="PreparedRefs"):
+        fj.HybridIndex(dense=refs, transposed=index.transposed)
