@@ -13,11 +13,14 @@ results/transposed/transposed_vs_dense.{json,md} (atomically); the rule of
 
     python experiments/transposed_vs_dense.py               # ~3 minutes on 2 cores
     python experiments/transposed_vs_dense.py --sizes 100000 1300000 --ks 3 27 90
+    python experiments/transposed_vs_dense.py --ks 27 --batches 64 --query-batch 64 \
+        --out results/transposed/query_batch_64         # calls of 64 queries instead of 4
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import platform
@@ -36,6 +39,7 @@ from flash_jax.transposed import build_transposed_index, transposed_match
 FRAME = (86, 65)
 N_PIXELS = FRAME[0] * FRAME[1]
 N_WORDS = 175
+DEFAULT_QUERY_BATCH = inspect.signature(transposed_match).parameters["query_batch"].default
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "transposed"
 
 
@@ -87,9 +91,16 @@ def main():
     parser.add_argument("--ks", type=int, nargs="+", default=[3, 9, 27, 60, 90, 170, 300, 500])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64])
     parser.add_argument("--runs", type=int, default=21, help="timed calls at B=1 (fewer above)")
+    parser.add_argument(
+        "--query-batch",
+        type=int,
+        default=None,
+        help="transposed_match query_batch (default: its own default)",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     rng = np.random.default_rng(1)
+    options = {} if args.query_batch is None else {"query_batch": args.query_batch}
     rows = []
     for n in args.sizes:
         refs, _ = generate_frames(n, 27, seed=0)
@@ -105,12 +116,15 @@ def main():
             for b in args.batches:
                 q = queries[:b]
                 for rac in (True, False) if b == 1 else (True,):
-                    t_idx, t_sc = transposed_match(q, index, rac=rac)
+                    t_idx, t_sc = transposed_match(q, index, rac=rac, **options)
                     d_idx, d_sc = flash_match(q, prepared, rac=rac)
                     assert np.array_equal(np.asarray(t_idx), np.asarray(d_idx)), (n, k, b, rac)
                     assert np.array_equal(np.asarray(t_sc), np.asarray(d_sc)), (n, k, b, rac)
                     runs = args.runs if b == 1 else max(3, args.runs // 4)
-                    trans = latencies(lambda: transposed_match(q, index, rac=rac), runs)  # noqa: B023
+                    trans = latencies(
+                        lambda: transposed_match(q, index, rac=rac, **options),  # noqa: B023
+                        runs,
+                    )
                     if (b, rac) not in dense_cache:  # the dense kernel does not depend on k
                         dense_cache[b, rac] = latencies(
                             lambda: flash_match(q, prepared, rac=rac),  # noqa: B023
@@ -129,6 +143,7 @@ def main():
                         rule_transposed=bool(prefer_transposed(b, k)),
                         build_s=build_s,
                         runs=len(trans),
+                        query_batch=options.get("query_batch", DEFAULT_QUERY_BATCH),
                     )
                     rows.append(row)
                     print(

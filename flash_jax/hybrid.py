@@ -25,7 +25,7 @@ references, with ``rows`` = a query's active pixels padded to its bucket (15,
 The transposed index is used when its summed cost is lower. In the measured
 grid it wins for every single query up to 500 active pixels (21 ms vs 45 ms
 at k = 500), and in batches of 16-64 up to ~90-170 active pixels per query
-(64 queries of 27 pixels: 70 ms vs 0.62 s); the committed table shows the
+(64 queries of 27 pixels: 65 ms vs 0.63 s); the committed table shows the
 rule's pick next to the measured winner. On another machine rerun the experiment and pass
 ``layout=`` explicitly if the crossover moved.
 """

@@ -615,10 +615,11 @@ def transposed_match(
       top_k: must be None (top-k is not implemented for this layout; use
         :func:`flash_jax.flash_match`).
       query_batch: at most this many queries per compiled call (default 4:
-        measured at N = 1.3x10^6, 64 queries took 63-67 ms in calls of 1-4
-        queries and ~120 ms in calls of 8-64). Queries are grouped by bucket
-        (padded active-pixel count); a group's last block is padded to a power
-        of two, so calls compile once per (bucket, block size).
+        at N = 1.3x10^6, 64 queries of 27 pixels took 65 ms in calls of 4 and
+        127 ms in calls of 64; ``experiments/transposed_vs_dense.py``).
+        Queries are grouped by bucket (padded active-pixel count); a group's
+        last block is padded to a power of two, so calls compile once per
+        (bucket, block size).
 
     Returns:
       ``(indices, scores)``: int32 and float32 ``(n_query,)``,
