@@ -27,7 +27,7 @@ import numpy as np
 from .atomic import atomic_path
 from .bits import popcount
 from .frames import DEFAULT_FRAME_SIZE, FrameConfig, packed_frames
-from .hybrid import LAYOUTS, HybridIndex
+from .hybrid import DECISION_BATCH, LAYOUTS, HybridIndex
 from .search import PreparedRefs, flash_match, prepare_refs
 from .transposed import TransposedIndex, build_transposed_index
 from .traverse import POSITION_KINDS, Positions, Traverse
@@ -279,7 +279,7 @@ class ReferenceDatabase:
             idx, score = flash_match(q, dense, rac=rac, top_k=top_k, query_batch=query_batch)
         else:
             both = HybridIndex(dense=dense, transposed=self.transposed())
-            batch = min(query_batch, 64) if layout == "auto" else query_batch
+            batch = min(query_batch, DECISION_BATCH) if layout == "auto" else query_batch
             idx, score = both.match(q, rac=rac, top_k=top_k, query_batch=batch, layout=layout)
         return np.asarray(idx), np.asarray(score)
 

@@ -58,6 +58,7 @@ _DENSE_PER_QUERY = 32.0  # B < 8
 _DENSE_BATCH = (97.0, 6.0)  # B >= 8: a + b B
 _BYTE_ROWS = _BYTE_GROUPS * _NIBBLE_ROWS  # 240: above it the transposed count is int32
 LAYOUTS = ("auto", "dense", "transposed")
+DECISION_BATCH = 64  # queries per layout decision in match(layout="auto")
 
 
 def _dense_cost(n_queries: int) -> float:
@@ -155,7 +156,7 @@ class HybridIndex:
         *,
         rac: bool = True,
         top_k: int | None = None,
-        query_batch: int = 64,
+        query_batch: int = DECISION_BATCH,
         layout: str = "auto",
     ) -> tuple[jax.Array, jax.Array]:
         """Best reference for every query; same results as :func:`flash_jax.flash_match`.

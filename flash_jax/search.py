@@ -355,7 +355,6 @@ def _overlaps_queries_in_lanes(q_t, rows):
     acc = lax.population_count(refs[:, None, 0, None] & q_t[None, :, 0, :])
     for w in range(1, n_words):
         acc = acc + lax.population_count(refs[:, None, w, None] & q_t[None, :, w, :])
-    chunk, n_blocks, lanes = acc.shape
     return acc
 
 
