@@ -118,6 +118,8 @@ class TransposedIndex:
       n_pixels: pixels per frame (``W * H`` when built with ``frame_size``,
         else ``32 * frame_words``).
       chunk: references per block (a multiple of 512).
+      ref_popcounts: int32 ``(n_blocks * chunk,)``, ``|R|`` in reference
+        order on the host (0 for padding): the host ranking's copy.
     """
 
     blocks: tuple[jax.Array, ...]
@@ -127,6 +129,7 @@ class TransposedIndex:
     frame_words: int
     n_pixels: int
     chunk: int
+    ref_popcounts: np.ndarray
 
     @classmethod
     def build(cls, packed_refs, *, frame_size=None, ref_chunk: int = 1 << 21) -> TransposedIndex:
@@ -145,11 +148,7 @@ class TransposedIndex:
     @property
     def popcounts(self) -> np.ndarray:
         """int32 ``(n_refs,)``: ``|R|`` per reference in reference order (a host copy)."""
-        pos = _position_refs(self.chunk // _MIN_BLOCK)
-        out = np.zeros(len(self.blocks) * self.chunk, np.int32)
-        for b, pops in enumerate(self.block_popcounts):
-            out[b * self.chunk + pos.reshape(-1)] = np.asarray(pops).reshape(-1)
-        return out[: self.n_refs]
+        return self.ref_popcounts[: self.n_refs].copy()
 
 
 def _check_packed(name: str, arr) -> np.ndarray:
@@ -241,6 +240,7 @@ def build_transposed_index(
     pos = _position_refs(segments)
     step = min(_BUILD_BLOCK, next_pow2(chunk))  # references transposed per call
     blocks, pops_out, inv_out = [], [], []
+    ref_pops = np.zeros(n_blocks * chunk, np.int32)
     for b0 in range(0, n_refs, chunk):
         rows = np.zeros((n_pixels + 1, chunk // 32), np.uint32)
         pops = np.zeros(chunk, np.int32)
@@ -254,6 +254,7 @@ def build_transposed_index(
             planes = np.asarray(_transpose_bits(jnp.asarray(part)))  # (32 * n_words, step // 32)
             width = min(step, chunk - local) // 32
             rows[:n_pixels, local // 32 : local // 32 + width] = planes[:n_pixels, :width]
+        ref_pops[b0 : b0 + chunk] = pops
         pops_pos = pops[pos]
         inverse = (np.float32(_INV_SCALE) / np.maximum(pops_pos, 1)).astype(np.float16)
         blocks.append(jnp.asarray(rows.reshape(n_pixels + 1, segments, 16)))
@@ -267,6 +268,7 @@ def build_transposed_index(
         frame_words=int(n_words),
         n_pixels=int(n_pixels),
         chunk=chunk,
+        ref_popcounts=ref_pops,
     )
 
 
@@ -339,8 +341,20 @@ def _slices(counts):
     return out
 
 
+def _two_groups(rows, ids):
+    """A bucket of one group padded with a second group of zero rows.
+
+    Alone, the group was fused into its consumers by XLA:CPU and recomputed
+    per slice (2.7 ms instead of 0.3 ms at 1.3x10^6 references without RAC).
+    """
+    pad = jnp.full((_NIBBLE_ROWS,), rows.shape[0] - 1, ids.dtype)
+    return jnp.concatenate([ids, pad])
+
+
 def _counts(rows, ids):
     """The query's overlap counts with one block (see :func:`_slices` for the layouts)."""
+    if ids.shape[0] == _NIBBLE_ROWS:
+        ids = _two_groups(rows, ids)
     if ids.shape[0] <= _BYTE_GROUPS * _NIBBLE_ROWS:
         return _byte_counts(rows, ids)
     # more than 240 rows: blocks of 240 rows, byte counts widened to int32 and summed
@@ -354,6 +368,53 @@ def _counts(rows, ids):
     return lax.fori_loop(1, ids.shape[0] // block, body, first)
 
 
+def _nibble_slices(nibbles):
+    """``S`` as 32 int32 slices ``(J, 16)`` in position order, straight from the nibble groups.
+
+    ``nibbles`` is ``(groups, J, 4, 16)`` (:func:`_nibble_group` stacked); slice
+    ``q = 16 h + 4 y + s`` sums nibble ``2 y + h`` of ``[g, :, s, :]`` over the
+    groups. For a few groups this is cheaper than the byte stage of
+    :func:`_byte_counts`, which XLA:CPU runs as a slow loop of its own (~0.1 ms
+    for 1.3x10^6 references).
+    """
+    out = []
+    for h in range(2):
+        for y in range(4):
+            for s in range(4):
+                shift = 4 * h + 8 * y
+                acc = None
+                for g in range(nibbles.shape[0]):
+                    t = (nibbles[g, :, s, :] >> shift) & jnp.uint32(0xF)
+                    acc = t if acc is None else acc + t
+                out.append(acc.astype(jnp.int32))
+    return out
+
+
+_DIRECT_GROUPS = 4  # nibble groups (60 rows) up to which the filter skips the byte stage
+
+
+def _filter_one(rows, ids, inv, q_pop, *, rac: bool):
+    groups = ids.shape[0] // _NIBBLE_ROWS
+    if groups == 1:
+        ids, groups = _two_groups(rows, ids), 2
+    if groups <= _DIRECT_GROUPS:
+        nibbles = [
+            _nibble_group(rows, ids[g * _NIBBLE_ROWS : (g + 1) * _NIBBLE_ROWS])
+            for g in range(groups)
+        ]
+        s_list = _nibble_slices(lax.optimization_barrier(jnp.stack(nibbles)))
+    else:
+        s_list = _slices(_counts(rows, ids))
+    return _cells_one(s_list, inv, q_pop, rac=rac)
+
+
+def _filter_impl(rows, ids, inv, q_pop, *, rac: bool):
+    """The filter's segment maxima only, float32 ``(n_q, J)`` (for the host ranking)."""
+    _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
+    one = functools.partial(_filter_one, rac=rac)
+    return jax.vmap(one, (None, 0, None, 0))(rows, ids, inv, q_pop)
+
+
 def _count_impl(rows, ids, inv, q_pop, *, rac: bool):
     """Counts and segment maxima of a block of queries: ``ids (n_q, bucket)``, ``q_pop (n_q,)``.
 
@@ -362,7 +423,8 @@ def _count_impl(rows, ids, inv, q_pop, *, rac: bool):
     """
     _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
     counts = jax.vmap(_counts, (None, 0))(rows, ids)
-    seg_max = jax.vmap(functools.partial(_cells_one, rac=rac), (0, None, 0))(counts, inv, q_pop)
+    cells = functools.partial(_cells_one, rac=rac)
+    seg_max = jax.vmap(lambda c, inv, q: cells(_slices(c), inv, q), (0, None, 0))(counts, inv, q_pop)
     return counts, seg_max
 
 
@@ -389,17 +451,28 @@ def _keys(s_list, inv, q_pop):
     ]
 
 
-def _cells_one(counts, inv, q_pop, *, rac: bool):
+def _fold_lanes(op, cell):
+    """``op`` folded over the 16 lanes of ``(J, 16)`` by pairwise halving: ``(J,)``.
+
+    (Strided lane slices folded one by one took ~1.7x longer on XLA:CPU.)
+    """
+    while cell.shape[-1] > 1:
+        half = cell.shape[-1] // 2
+        cell = op(cell[..., :half], cell[..., half:])
+    return cell[..., 0]
+
+
+def _cells_one(s_list, inv, q_pop, *, rac: bool):
     """The filter key's maxima: float32 ``(J,)`` per segment of 512 references.
 
-    Elementwise chains only (over the 32 slices, then over the 16 lanes); the
-    reductions over them run in the next program: fused into a reduction,
-    XLA:CPU ran these loops scalar (~5x slower).
+    ``s_list``: the 32 slices of ``S`` (:func:`_slices`). Elementwise chains
+    only (over the 32 slices, then over the 16 lanes); the reductions over
+    them run in the next program: fused into a reduction, XLA:CPU ran these
+    loops scalar (~5x slower).
     """
-    s_list = _slices(counts)
     keys = _keys(s_list, inv, q_pop) if rac else [s.astype(jnp.float32) for s in s_list]
     cell = _chain(jnp.maximum, keys)  # (J, 16)
-    return _chain(jnp.maximum, [cell[:, lane] for lane in range(cell.shape[1])])
+    return _fold_lanes(jnp.maximum, cell)
 
 
 def _best_by_index(s, m, idx, *, wide: bool):
@@ -514,7 +587,7 @@ def _better_segments(counts, pops, inv, q_pop, thr, cand, *, rac: bool, wide: bo
         for k, s, m in zip(keys, s_list, m_list, strict=True)
     ]
     cell = _chain(jnp.logical_or, hits)  # (J, 16)
-    return _chain(jnp.logical_or, [cell[:, lane] for lane in range(cell.shape[1])])
+    return _fold_lanes(jnp.logical_or, cell)
 
 
 def _merge(best, new, start, *, wide: bool):
@@ -555,6 +628,8 @@ def _finish(best, q_pop, *, rac: bool):
 
 
 _count_kernel = Compiled(_count_impl, ("rac",))
+_filter_kernel = Compiled(_filter_impl, ("rac",))
+_finish_kernel = Compiled(_finish, ("rac",))
 _resolve_kernel = Compiled(_resolve_impl, ("rac", "wide"))
 _better_kernel = Compiled(_better_impl, ("rac", "wide"))
 
@@ -569,26 +644,127 @@ def _initial_best(n_q: int):
     )
 
 
-def _search(ids, q_pop, index: TransposedIndex, *, rac: bool):
-    """``(idx, score)`` of a padded query block ``ids (n_q, bucket)`` over every block."""
+def _device_block(best, counts, seg_max, rows_data, q_pop, start, *, rac, wide, cpu):
+    """One block's exact winners merged into ``best``, ranked on the device (any backend).
+
+    Returns the merged best ``(s, m, idx)`` and its ``(idx, score)``.
+    """
+    pops, inv = rows_data
+    data = (counts, pops, inv, q_pop)
+    cand, complete, thr, merged, result = _resolve_kernel(
+        best, seg_max, None, None, *data, start, rac=rac, wide=wide, on_cpu=cpu
+    )
+    while not bool(complete):  # candidates in many segments: look for strictly better ones
+        eligible = _better_kernel(*data, thr, cand, rac=rac, wide=wide, on_cpu=cpu)
+        cand, complete, _, merged, result = _resolve_kernel(
+            best, seg_max, eligible, cand, *data, start, rac=rac, wide=wide, on_cpu=cpu
+        )
+    return merged, result
+
+
+def _search_device(ids, q_pop, index: TransposedIndex, *, rac: bool):
+    """``(idx, score)`` of a padded query block ``ids (n_q, bucket)``, ranked on the device."""
     cpu = on_cpu(index.blocks[0])
     wide = index.n_pixels > _SMALL_PRODUCTS
     best = _initial_best(ids.shape[0])
     blocks = zip(index.blocks, index.block_popcounts, index.block_inverse, strict=True)
     for b, (rows, pops, inv) in enumerate(blocks):
-        start = np.int32(b * index.chunk)
         counts, seg_max = _count_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=cpu)
-        data = (counts, pops, inv, q_pop)
-        cand, complete, thr, merged, result = _resolve_kernel(
-            best, seg_max, None, None, *data, start, rac=rac, wide=wide, on_cpu=cpu
+        best, result = _device_block(
+            best, counts, seg_max, (pops, inv), q_pop, np.int32(b * index.chunk),
+            rac=rac, wide=wide, cpu=cpu,
         )
-        while not bool(complete):  # candidates in many segments: look for strictly better ones
-            eligible = _better_kernel(*data, thr, cand, rac=rac, wide=wide, on_cpu=cpu)
-            cand, complete, _, merged, result = _resolve_kernel(
-                best, seg_max, eligible, cand, *data, start, rac=rac, wide=wide, on_cpu=cpu
-            )
-        best = merged
     return result
+
+
+_HOST_WORK = 2048  # active pixels x candidate segments ranked on the host (~0.45 ms); more
+# go to the device passes (the host recount costs ~0.2 us per pixel and segment)
+
+
+def _host_best(rows, pixels: np.ndarray, segs: np.ndarray, pops: np.ndarray, q_pop: int, *, rac):
+    """Exact best ``(s, m, local index)`` over every reference of the segments ``segs``.
+
+    Recounts ``S`` from the bit-rows of the query's active ``pixels`` (a host
+    view of the block, ``(n_pixels + 1, J, 16)``) in reference order: bit
+    ``i`` of word ``16 j + l`` is reference ``512 j + 32 l + i``, so with
+    ``segs`` ascending the first maximum is the lowest index. ``S / M`` in
+    float64 ranks exactly: two different fractions with denominators below
+    2**26 differ by more than float64's resolution, and equal fractions round
+    to the same double. ``pops`` is the block's ``|R|`` in reference order.
+    Few numpy calls: their overhead, not the work, is the cost.
+    """
+    words = rows[np.ix_(pixels, segs)]  # (k, n, 16) uint32
+    bits = np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")  # (k, n, 512)
+    s = bits.sum(axis=0, dtype=np.int32)  # (n, 512)
+    if rac:
+        m = np.maximum(pops.reshape(-1, _MIN_BLOCK)[segs], max(q_pop, 1))
+        i = int(np.argmax(s / m))
+        m_i = int(m.flat[i])
+    else:
+        i = int(np.argmax(s))
+        m_i = 1
+    return int(s.flat[i]), m_i, int(_MIN_BLOCK * segs[i // _MIN_BLOCK] + i % _MIN_BLOCK)
+
+
+def _search_host(ids, q_pop, index: TransposedIndex, *, rac: bool):
+    """As :func:`_search_device`, with the ranking on the host (numpy; CPU indexes only).
+
+    The device program counts and folds the filter's segment maxima only
+    (no counts are written); the host picks each query's candidate segments
+    (the filter threshold of :func:`_resolve_one`), recounts their
+    references from the bit-rows (a zero-copy view) and ranks them exactly.
+    This skips the ranking program and its per-op overhead (~0.2 ms a query
+    on XLA:CPU). Without RAC the filter is exact (``S``), so only the first
+    candidate segment is ranked. A block where some query has more than
+    ``_HOST_WORK`` active pixels x candidate segments (spread-out RAC ties,
+    dense queries) is ranked by the device passes instead.
+    """
+    wide = index.n_pixels > _SMALL_PRODUCTS
+    n_q = ids.shape[0]
+    slack = np.float32(_SLACK if rac else 0.0)
+    best = [[-1, 1, _INVALID_INDEX] for _ in range(n_q)]
+    blocks = zip(index.blocks, index.block_popcounts, index.block_inverse, strict=True)
+    launched = [  # dispatch every block's filter before waiting for the first
+        (_filter_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=True), rows, pops, inv)
+        for rows, pops, inv in blocks
+    ]
+    for b, (seg_max, rows, pops, inv) in enumerate(launched):
+        start = b * index.chunk
+        seg = np.asarray(seg_max)  # (n_q, J) float32; waits for the block
+        k_max = seg.max(axis=1)
+        thr = k_max - k_max * slack
+        cand = [np.flatnonzero(seg[q] >= thr[q]) for q in range(n_q)]
+        if not rac:  # the filter is S itself: the first candidate segment holds the lowest
+            cand = [c[:1] for c in cand]  # index of the maximum
+        if any(k_max[q] > 0 and q_pop[q] * len(c) > _HOST_WORK for q, c in enumerate(cand)):
+            dev = tuple(jnp.asarray(np.array(col, np.int32)) for col in zip(*best, strict=True))
+            counts, seg_max = _count_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=True)
+            merged, _ = _device_block(
+                dev, counts, seg_max, (pops, inv), q_pop, np.int32(start),
+                rac=rac, wide=wide, cpu=True,
+            )
+            best = [list(v) for v in zip(*(np.asarray(x).tolist() for x in merged), strict=True)]
+            continue
+        rows_h = np.asarray(rows)
+        pops_h = index.ref_popcounts[start : start + index.chunk]
+        for q in range(n_q):
+            if k_max[q] <= 0:  # no overlap anywhere: every reference ties, the first one wins
+                s, m, r = 0, 1, 0
+            else:
+                pixels = ids[q, : q_pop[q]]  # the active pixels (the rest pads the bucket)
+                s, m, r = _host_best(rows_h, pixels, cand[q], pops_h, int(q_pop[q]), rac=rac)
+            bs, bm, br = best[q]
+            if s * bm > bs * m or (s * bm == bs * m and start + r < br):
+                best[q] = [s, m, start + r]
+    s, m, idx = (np.array(col, np.int32) for col in zip(*best, strict=True))
+    return _finish_kernel((s, m, idx), q_pop, rac=rac, on_cpu=True)  # one dispatch for both
+
+
+def _search(ids, q_pop, index: TransposedIndex, *, rac: bool, host: bool):
+    """``(idx, score)`` of a padded query block ``ids (n_q, bucket)`` over every block."""
+    if host:
+        return _search_host(ids, q_pop, index, rac=rac)
+    return _search_device(ids, q_pop, index, rac=rac)
 
 
 # --------------------------------------------------------------------------- public entry
@@ -601,6 +777,7 @@ def transposed_match(
     rac: bool = True,
     top_k: int | None = None,
     query_batch: int = 4,
+    host_ranking: bool | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Best reference for every query, via the transposed index (exact).
 
@@ -620,16 +797,26 @@ def transposed_match(
         Queries are grouped by bucket (padded active-pixel count); a group's
         last block is padded to a power of two, so calls compile once per
         (bucket, block size).
+      host_ranking: where the exact ranking of the filtered candidates runs
+        (the counting and the filter always run on the index's device).
+        None (default): on the host when the index lives on CPU, else on
+        the device; False forces the device ranking (any backend); True
+        forces the host ranking (CPU indexes only: it reads the bit-rows
+        through a zero-copy view). Both are exact and return identical
+        results; the host ranking skips the device ranking program and its
+        per-op overhead (~0.2 ms a query on XLA:CPU).
 
     Returns:
       ``(indices, scores)``: int32 and float32 ``(n_query,)``,
       ``indices[query]`` into the references.
 
     Raises:
-      TypeError: non-uint32 queries, or ``index`` not a TransposedIndex.
+      TypeError: non-uint32 queries, ``index`` not a TransposedIndex, or
+        ``host_ranking`` not None or a bool.
       NotImplementedError: ``top_k`` is not None.
       ValueError: wrong shape, word count different from the index's, padding
-        bits set past ``index.n_pixels``, invalid ``query_batch``.
+        bits set past ``index.n_pixels``, invalid ``query_batch``,
+        ``host_ranking=True`` with an index off the CPU.
     """
     if not isinstance(index, TransposedIndex):
         raise TypeError(
@@ -643,6 +830,15 @@ def transposed_match(
             "use flash_jax.flash_match for top-k"
         )
     query_batch = check_positive("query_batch", query_batch)
+    cpu = on_cpu(index.blocks[0])
+    if host_ranking is None:
+        host = cpu
+    elif isinstance(host_ranking, (bool, np.bool_)):
+        host = bool(host_ranking)
+        if host and not cpu:
+            raise ValueError("host_ranking=True needs an index on CPU (it reads the bit-rows)")
+    else:
+        raise TypeError(f"host_ranking must be None, True or False, got {host_ranking!r}")
     n_query = queries.shape[0]
     if n_query == 0:
         return jnp.zeros(0, jnp.int32), jnp.zeros(0, jnp.float32)
@@ -653,6 +849,10 @@ def transposed_match(
         )
     q_pop = np.bitwise_count(queries).sum(axis=1, dtype=np.int32)
     q_rows, pixels = np.nonzero(_unpack(queries))
+    if n_query == 1:  # the latency path: no grouping
+        ids = np.full((1, _bucket(int(q_pop[0]))), index.n_pixels, np.int32)
+        ids[0, : len(pixels)] = pixels
+        return _search(ids, q_pop, index, rac=bool(rac), host=host)
     buckets = np.array([_bucket(int(k)) for k in q_pop])
     # position of each active pixel within its query's list
     rank = np.arange(len(q_rows)) - np.searchsorted(q_rows, np.arange(n_query))[q_rows]
@@ -671,7 +871,7 @@ def transposed_match(
                 fill = size - len(block)
                 blk_ids = np.concatenate([blk_ids, np.full((fill, bucket), index.n_pixels)])
                 blk_pop = np.concatenate([blk_pop, np.zeros(fill, np.int32)])
-            res = _search(blk_ids.astype(np.int32), blk_pop, index, rac=bool(rac))
+            res = _search(blk_ids.astype(np.int32), blk_pop, index, rac=bool(rac), host=host)
             pending.append((block, res))
     if len(pending) == 1 and len(pending[0][0]) == n_query:  # one block, queries in order
         i, s = pending[0][1]

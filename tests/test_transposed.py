@@ -24,13 +24,17 @@ def random_frames(rng, n, density, shape=SHAPE):
     return pack_frames(rng.random((n, *shape)) < density)
 
 
-def check(queries, refs, index, *, rac, dense=True):
-    idx, score = transposed_match(queries, index, rac=rac)
-    idx, score = np.asarray(idx), np.asarray(score)
-    assert idx.dtype == np.int32 and score.dtype == np.float32
+RANKINGS = (None, False)  # the CPU default (host ranking) and the device ranking (any backend)
+
+
+def check(queries, refs, index, *, rac, dense=True, rankings=RANKINGS):
     want_i, want_s = reference_top1(queries, refs, rac=rac)
-    np.testing.assert_array_equal(idx, want_i)
-    np.testing.assert_array_equal(score, want_s)
+    for host_ranking in rankings:
+        idx, score = transposed_match(queries, index, rac=rac, host_ranking=host_ranking)
+        idx, score = np.asarray(idx), np.asarray(score)
+        assert idx.dtype == np.int32 and score.dtype == np.float32
+        np.testing.assert_array_equal(idx, want_i, err_msg=f"host_ranking={host_ranking}")
+        np.testing.assert_array_equal(score, want_s, err_msg=f"host_ranking={host_ranking}")
     if dense:
         d_idx, d_score = flash_match(queries, refs, rac=rac)
         np.testing.assert_array_equal(idx, np.asarray(d_idx))
@@ -63,20 +67,7 @@ def test_ties_go_to_lowest_index():
         assert int(np.asarray(transposed_match(base, index, rac=rac)[0])[0]) == 600
 
 
-@pytest.mark.parametrize("segments", [1, 2], ids=["1-candidate-segment", "2-candidate-segments"])
-def test_ties_in_more_segments_than_the_fast_path_resolves(monkeypatch, segments):
-    # the fast path gathers at most _CAND_SEGMENTS segments of 512 references; with
-    # candidates in more segments, passes for strictly better ones must give the same answer
-    monkeypatch.setattr(transposed, "_CAND_SEGMENTS", segments)
-    full_passes = []
-    slow = transposed._better_kernel
-
-    def counted(*args, **kwargs):
-        full_passes.append(1)
-        return slow(*args, **kwargs)
-
-    monkeypatch.setattr(transposed, "_better_kernel", counted)
-    rng = np.random.default_rng(11)
+def tie_case(rng):
     refs = random_frames(rng, 2048, 0.002)
     query = random_frames(rng, 1, 0.002)
     twin = query | random_frames(rng, 1, 0.002)  # contains the query: S = |Q|
@@ -85,9 +76,41 @@ def test_ties_in_more_segments_than_the_fast_path_resolves(monkeypatch, segments
     index = build_transposed_index(refs, ref_chunk=4096)
     assert len(index.blocks) == 1
     queries = np.concatenate([query, twin, random_frames(rng, 3, 0.002)])
+    return refs, index, queries
+
+
+@pytest.mark.parametrize("segments", [1, 2], ids=["1-candidate-segment", "2-candidate-segments"])
+@pytest.mark.parametrize("host_ranking", RANKINGS, ids=["host", "device"])
+def test_ties_in_more_segments_than_the_fast_paths_rank(monkeypatch, segments, host_ranking):
+    # the device fast path gathers at most _CAND_SEGMENTS segments of 512 references; with
+    # candidates in more segments, passes for strictly better ones must give the same
+    # answer. _HOST_WORK = 0 sends every block of the host ranking to these passes too.
+    monkeypatch.setattr(transposed, "_CAND_SEGMENTS", segments)
+    monkeypatch.setattr(transposed, "_HOST_WORK", 0)
+    full_passes = []
+    slow = transposed._better_kernel
+
+    def counted(*args, **kwargs):
+        full_passes.append(1)
+        return slow(*args, **kwargs)
+
+    monkeypatch.setattr(transposed, "_better_kernel", counted)
+    refs, index, queries = tie_case(np.random.default_rng(11))
     for rac in (True, False):
-        check(queries, refs, index, rac=rac, dense=False)
+        check(queries, refs, index, rac=rac, dense=False, rankings=(host_ranking,))
     assert full_passes  # the extra passes ran (twin ties in 4 segments without RAC)
+
+
+def test_host_ranking_resolves_ties_across_segments_without_the_device_ranking(monkeypatch):
+    # with the default limits the CPU default ranks the tied segments on the host alone
+    # (without RAC the twins tie in 4 segments: only the first is ranked)
+    def fail(*args, **kwargs):
+        raise AssertionError("the device ranking ran")
+
+    monkeypatch.setattr(transposed, "_resolve_kernel", fail)
+    refs, index, queries = tie_case(np.random.default_rng(11))
+    for rac in (True, False):
+        check(queries, refs, index, rac=rac, dense=False, rankings=(None, True))
 
 
 def test_rac_ties_between_different_fractions():
@@ -226,6 +249,17 @@ def test_validation_errors():
         transposed_match(refs, index, top_k=2)
     with pytest.raises(ValueError, match="query_batch"):
         transposed_match(refs, index, query_batch=0)
+    with pytest.raises(TypeError, match="host_ranking"):
+        transposed_match(refs, index, host_ranking="yes")
+
+
+def test_host_ranking_needs_a_cpu_index(monkeypatch):
+    rng = np.random.default_rng(6)
+    refs = random_frames(rng, 10, 0.1)
+    index = build_transposed_index(refs, frame_size=FRAME_SIZE)
+    monkeypatch.setattr(transposed, "on_cpu", lambda array: False)  # as if on a GPU
+    with pytest.raises(ValueError, match="host_ranking=True needs an index on CPU"):
+        transposed_match(refs, index, host_ranking=True)
 
 
 def test_full_resolution_frames_use_the_two_limb_comparison():
