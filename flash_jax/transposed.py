@@ -424,7 +424,9 @@ def _count_impl(rows, ids, inv, q_pop, *, rac: bool):
     _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
     counts = jax.vmap(_counts, (None, 0))(rows, ids)
     cells = functools.partial(_cells_one, rac=rac)
-    seg_max = jax.vmap(lambda c, inv, q: cells(_slices(c), inv, q), (0, None, 0))(counts, inv, q_pop)
+    seg_max = jax.vmap(lambda c, inv, q: cells(_slices(c), inv, q), (0, None, 0))(
+        counts, inv, q_pop
+    )
     return counts, seg_max
 
 
@@ -671,8 +673,15 @@ def _search_device(ids, q_pop, index: TransposedIndex, *, rac: bool):
     for b, (rows, pops, inv) in enumerate(blocks):
         counts, seg_max = _count_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=cpu)
         best, result = _device_block(
-            best, counts, seg_max, (pops, inv), q_pop, np.int32(b * index.chunk),
-            rac=rac, wide=wide, cpu=cpu,
+            best,
+            counts,
+            seg_max,
+            (pops, inv),
+            q_pop,
+            np.int32(b * index.chunk),
+            rac=rac,
+            wide=wide,
+            cpu=cpu,
         )
     return result
 
@@ -740,8 +749,15 @@ def _search_host(ids, q_pop, index: TransposedIndex, *, rac: bool):
             dev = tuple(jnp.asarray(np.array(col, np.int32)) for col in zip(*best, strict=True))
             counts, seg_max = _count_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=True)
             merged, _ = _device_block(
-                dev, counts, seg_max, (pops, inv), q_pop, np.int32(start),
-                rac=rac, wide=wide, cpu=True,
+                dev,
+                counts,
+                seg_max,
+                (pops, inv),
+                q_pop,
+                np.int32(start),
+                rac=rac,
+                wide=wide,
+                cpu=True,
             )
             best = [list(v) for v in zip(*(np.asarray(x).tolist() for x in merged), strict=True)]
             continue
