@@ -631,7 +631,7 @@ def _finish(best, q_pop, *, rac: bool):
 
 _count_kernel = Compiled(_count_impl, ("rac",))
 _filter_kernel = Compiled(_filter_impl, ("rac",))
-_finish_kernel = Compiled(_finish, ("rac",))
+_to_device = jax.jit(lambda idx, score: (idx, score))
 _resolve_kernel = Compiled(_resolve_impl, ("rac", "wide"))
 _better_kernel = Compiled(_better_impl, ("rac", "wide"))
 
@@ -686,8 +686,15 @@ def _search_device(ids, q_pop, index: TransposedIndex, *, rac: bool):
     return result
 
 
-_HOST_WORK = 2048  # active pixels x candidate segments ranked on the host (~0.45 ms); more
-# go to the device passes (the host recount costs ~0.2 us per pixel and segment)
+def _host_affordable(k: int, n_cand: int, rows: int, n_segments: int) -> bool:
+    """Whether ranking ``n_cand`` candidate segments on the host beats the device passes.
+
+    Measured on the 2-core CPU: the host recount costs ~0.2 us per active
+    pixel and segment (``k * n_cand``), the device passes about the counting
+    program again (~0.005 us per bucket row and segment of the block) plus
+    ~0.5 ms of fixed cost.
+    """
+    return 0.2 * k * n_cand <= 0.005 * rows * n_segments + 500.0
 
 
 def _host_best(rows, pixels: np.ndarray, segs: np.ndarray, pops: np.ndarray, q_pop: int, *, rac):
@@ -724,9 +731,10 @@ def _search_host(ids, q_pop, index: TransposedIndex, *, rac: bool):
     references from the bit-rows (a zero-copy view) and ranks them exactly.
     This skips the ranking program and its per-op overhead (~0.2 ms a query
     on XLA:CPU). Without RAC the filter is exact (``S``), so only the first
-    candidate segment is ranked. A block where some query has more than
-    ``_HOST_WORK`` active pixels x candidate segments (spread-out RAC ties,
-    dense queries) is ranked by the device passes instead.
+    candidate segment is ranked. A block where some query has so many
+    candidate segments that recounting them costs more than the device
+    passes (:func:`_host_affordable`: spread-out RAC ties) is ranked by
+    those passes instead.
     """
     wide = index.n_pixels > _SMALL_PRODUCTS
     n_q = ids.shape[0]
@@ -745,7 +753,11 @@ def _search_host(ids, q_pop, index: TransposedIndex, *, rac: bool):
         cand = [np.flatnonzero(seg[q] >= thr[q]) for q in range(n_q)]
         if not rac:  # the filter is S itself: the first candidate segment holds the lowest
             cand = [c[:1] for c in cand]  # index of the maximum
-        if any(k_max[q] > 0 and q_pop[q] * len(c) > _HOST_WORK for q, c in enumerate(cand)):
+        n_seg, rows_q = seg.shape[1], ids.shape[1]
+        if any(
+            k_max[q] > 0 and not _host_affordable(int(q_pop[q]), len(c), rows_q, n_seg)
+            for q, c in enumerate(cand)
+        ):
             dev = tuple(jnp.asarray(np.array(col, np.int32)) for col in zip(*best, strict=True))
             counts, seg_max = _count_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=True)
             merged, _ = _device_block(
@@ -772,8 +784,11 @@ def _search_host(ids, q_pop, index: TransposedIndex, *, rac: bool):
             bs, bm, br = best[q]
             if s * bm > bs * m or (s * bm == bs * m and start + r < br):
                 best[q] = [s, m, start + r]
-    s, m, idx = (np.array(col, np.int32) for col in zip(*best, strict=True))
-    return _finish_kernel((s, m, idx), q_pop, rac=rac, on_cpu=True)  # one dispatch for both
+    idx = np.array([r for _, _, r in best], np.int32)
+    score = np.array([s for s, _, _ in best], np.float32)
+    if rac:  # S_w = |Q| * S / M, the same float32 operations as _finish
+        score = q_pop.astype(np.float32) * score / np.array([m for _, m, _ in best], np.float32)
+    return _to_device(idx, score)  # one dispatch for both (jnp.asarray: ~26 us each)
 
 
 def _search(ids, q_pop, index: TransposedIndex, *, rac: bool, host: bool):

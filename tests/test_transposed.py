@@ -84,9 +84,9 @@ def tie_case(rng):
 def test_ties_in_more_segments_than_the_fast_paths_rank(monkeypatch, segments, host_ranking):
     # the device fast path gathers at most _CAND_SEGMENTS segments of 512 references; with
     # candidates in more segments, passes for strictly better ones must give the same
-    # answer. _HOST_WORK = 0 sends every block of the host ranking to these passes too.
+    # answer. The host ranking hands such blocks to these passes too (forced here).
     monkeypatch.setattr(transposed, "_CAND_SEGMENTS", segments)
-    monkeypatch.setattr(transposed, "_HOST_WORK", 0)
+    monkeypatch.setattr(transposed, "_host_affordable", lambda *args: False)
     full_passes = []
     slow = transposed._better_kernel
 
