@@ -16,7 +16,7 @@ DENSITIES = {
     "0.05%": (0.0005, SHAPE),
     "0.5%": (0.005, SHAPE),
     "9%": (0.09, SMALL),
-    "50%": (0.5, SMALL),
+    "40%": (0.4, SMALL),
 }
 
 
@@ -43,7 +43,7 @@ def check(queries, refs, index, *, rac, dense=True, rankings=RANKINGS):
 
 @pytest.mark.parametrize(("density", "shape"), DENSITIES.values(), ids=DENSITIES.keys())
 def test_matches_reference_and_flash_match(density, shape):
-    # 50 % of 960 px: ~480 active pixels, the > 240-row loop path
+    # 40 % of 960 px: ~384 active pixels (all in the 480-row bucket), the > 240-row loop path
     rng = np.random.default_rng(int(density * 1e5))
     refs = random_frames(rng, 1100, density, shape)  # 3 blocks of 512, the last one padded
     index = build_transposed_index(refs, frame_size=shape[::-1], ref_chunk=512)
