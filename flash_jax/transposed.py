@@ -74,7 +74,9 @@ reference for a bucket of up to 240 rows (``groups = rows / 15``: 2 bytes at
 
 from __future__ import annotations
 
+import collections
 import functools
+import itertools
 from dataclasses import dataclass
 
 import jax
@@ -722,9 +724,18 @@ def _host_best(rows, pixels: np.ndarray, segs: np.ndarray, pops: np.ndarray, q_p
     return int(s.flat[i]), m_i, int(_MIN_BLOCK * segs[i // _MIN_BLOCK] + i % _MIN_BLOCK)
 
 
-def _search_host(ids, q_pop, index: TransposedIndex, *, rac: bool):
-    """As :func:`_search_device`, with the ranking on the host (numpy; CPU indexes only).
+def _launch_host(ids, q_pop, index: TransposedIndex, *, rac: bool):
+    """Dispatch every block's filter program for a query block (asynchronous)."""
+    return [
+        _filter_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=True)
+        for rows, inv in zip(index.blocks, index.block_inverse, strict=True)
+    ]
 
+
+def _rank_host(launched, ids, q_pop, index: TransposedIndex, *, rac: bool):
+    """The exact winners of a query block ranked on the host (numpy; CPU indexes only).
+
+    ``launched``: the filter maxima of every block (:func:`_launch_host`).
     The device program counts and folds the filter's segment maxima only
     (no counts are written); the host picks each query's candidate segments
     (the filter threshold of :func:`_resolve_one`), recounts their
@@ -735,17 +746,15 @@ def _search_host(ids, q_pop, index: TransposedIndex, *, rac: bool):
     candidate segments that recounting them costs more than the device
     passes (:func:`_host_affordable`: spread-out RAC ties) is ranked by
     those passes instead.
+
+    Returns numpy ``(idx int32, score float32)``, each ``(n_q,)``.
     """
     wide = index.n_pixels > _SMALL_PRODUCTS
     n_q = ids.shape[0]
     slack = np.float32(_SLACK if rac else 0.0)
     best = [[-1, 1, _INVALID_INDEX] for _ in range(n_q)]
-    blocks = zip(index.blocks, index.block_popcounts, index.block_inverse, strict=True)
-    launched = [  # dispatch every block's filter before waiting for the first
-        (_filter_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=True), rows, pops, inv)
-        for rows, pops, inv in blocks
-    ]
-    for b, (seg_max, rows, pops, inv) in enumerate(launched):
+    blocks = zip(launched, index.blocks, index.block_popcounts, index.block_inverse, strict=True)
+    for b, (seg_max, rows, pops, inv) in enumerate(blocks):
         start = b * index.chunk
         seg = np.asarray(seg_max)  # (n_q, J) float32; waits for the block
         k_max = seg.max(axis=1)
@@ -760,16 +769,9 @@ def _search_host(ids, q_pop, index: TransposedIndex, *, rac: bool):
         ):
             dev = tuple(jnp.asarray(np.array(col, np.int32)) for col in zip(*best, strict=True))
             counts, seg_max = _count_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=True)
+            data = (pops, inv)
             merged, _ = _device_block(
-                dev,
-                counts,
-                seg_max,
-                (pops, inv),
-                q_pop,
-                np.int32(start),
-                rac=rac,
-                wide=wide,
-                cpu=True,
+                dev, counts, seg_max, data, q_pop, np.int32(start), rac=rac, wide=wide, cpu=True
             )
             best = [list(v) for v in zip(*(np.asarray(x).tolist() for x in merged), strict=True)]
             continue
@@ -788,14 +790,32 @@ def _search_host(ids, q_pop, index: TransposedIndex, *, rac: bool):
     score = np.array([s for s, _, _ in best], np.float32)
     if rac:  # S_w = |Q| * S / M, the same float32 operations as _finish
         score = q_pop.astype(np.float32) * score / np.array([m for _, m, _ in best], np.float32)
-    return _to_device(idx, score)  # one dispatch for both (jnp.asarray: ~26 us each)
+    return idx, score
 
 
-def _search(ids, q_pop, index: TransposedIndex, *, rac: bool, host: bool):
-    """``(idx, score)`` of a padded query block ``ids (n_q, bucket)`` over every block."""
-    if host:
-        return _search_host(ids, q_pop, index, rac=rac)
-    return _search_device(ids, q_pop, index, rac=rac)
+_IN_FLIGHT = 8  # query blocks whose filters are dispatched ahead of the host ranking
+
+
+def _match_host(jobs, index: TransposedIndex, *, rac: bool, n_query: int):
+    """Host-ranked results of ``jobs`` (``(members, ids, q_pop)`` query blocks), pipelined.
+
+    The filters of up to ``_IN_FLIGHT`` blocks are dispatched ahead, so the
+    device counts the next queries while the host ranks the current ones.
+    Returns jax ``(idx, score)``, each ``(n_query,)``.
+    """
+    out_idx = np.zeros(n_query, np.int32)
+    out_score = np.zeros(n_query, np.float32)
+    queue = collections.deque()
+    for job in itertools.chain(jobs, [None] * _IN_FLIGHT):
+        if job is not None:
+            members, ids, q_pop = job
+            queue.append((members, ids, q_pop, _launch_host(ids, q_pop, index, rac=rac)))
+        if queue and (job is None or len(queue) > _IN_FLIGHT):
+            members, ids, q_pop, launched = queue.popleft()
+            idx, score = _rank_host(launched, ids, q_pop, index, rac=rac)
+            out_idx[members] = idx[: len(members)]
+            out_score[members] = score[: len(members)]
+    return _to_device(out_idx, out_score)  # one dispatch for both (jnp.asarray: ~26 us each)
 
 
 # --------------------------------------------------------------------------- public entry
@@ -807,7 +827,7 @@ def transposed_match(
     *,
     rac: bool = True,
     top_k: int | None = None,
-    query_batch: int = 4,
+    query_batch: int = 1,
     host_ranking: bool | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Best reference for every query, via the transposed index (exact).
@@ -883,14 +903,34 @@ def transposed_match(
     if n_query == 1:  # the latency path: no grouping
         ids = np.full((1, _bucket(int(q_pop[0]))), index.n_pixels, np.int32)
         ids[0, : len(pixels)] = pixels
-        return _search(ids, q_pop, index, rac=bool(rac), host=host)
+        jobs = [(np.zeros(1, np.int64), ids, q_pop)]
+    else:
+        jobs = _query_blocks(q_pop, q_rows, pixels, index.n_pixels, query_batch)
+    if host:
+        return _match_host(jobs, index, rac=bool(rac), n_query=n_query)
+    out_idx = np.zeros(n_query, np.int32)
+    out_score = np.zeros(n_query, np.float32)
+    for members, ids, blk_pop in jobs:
+        i, s = _search_device(ids, blk_pop, index, rac=bool(rac))
+        if len(jobs) == 1 and len(members) == n_query:  # one block, queries in order
+            return (i, s) if i.shape[0] == n_query else (i[:n_query], s[:n_query])
+        out_idx[members] = np.asarray(i)[: len(members)]
+        out_score[members] = np.asarray(s)[: len(members)]
+    return jnp.asarray(out_idx), jnp.asarray(out_score)
+
+
+def _query_blocks(q_pop, q_rows, pixels, n_pixels: int, query_batch: int):
+    """Queries grouped by bucket into blocks of at most ``query_batch``: ``(members, ids,
+    q_pop)`` each, ``ids`` int32 ``(size, bucket)`` padded with the zero row ``n_pixels``
+    and ``size`` a power of two (padding queries have no active pixel)."""
+    n_query = len(q_pop)
     buckets = np.array([_bucket(int(k)) for k in q_pop])
     # position of each active pixel within its query's list
     rank = np.arange(len(q_rows)) - np.searchsorted(q_rows, np.arange(n_query))[q_rows]
-    pending = []
+    jobs = []
     for bucket in np.unique(buckets):
         members = np.flatnonzero(buckets == bucket)
-        ids = np.full((n_query, int(bucket)), index.n_pixels, np.int32)
+        ids = np.full((n_query, int(bucket)), n_pixels, np.int32)
         mine = buckets[q_rows] == bucket
         ids[q_rows[mine], rank[mine]] = pixels[mine]
         ids = ids[members]
@@ -900,16 +940,7 @@ def transposed_match(
             blk_ids, blk_pop = ids[start : start + query_batch], q_pop[block]
             if len(block) < size:
                 fill = size - len(block)
-                blk_ids = np.concatenate([blk_ids, np.full((fill, bucket), index.n_pixels)])
+                blk_ids = np.concatenate([blk_ids, np.full((fill, bucket), n_pixels)])
                 blk_pop = np.concatenate([blk_pop, np.zeros(fill, np.int32)])
-            res = _search(blk_ids.astype(np.int32), blk_pop, index, rac=bool(rac), host=host)
-            pending.append((block, res))
-    if len(pending) == 1 and len(pending[0][0]) == n_query:  # one block, queries in order
-        i, s = pending[0][1]
-        return (i, s) if i.shape[0] == n_query else (i[:n_query], s[:n_query])
-    out_idx = np.zeros(n_query, np.int32)
-    out_score = np.zeros(n_query, np.float32)
-    for block, (i, s) in pending:
-        out_idx[block] = np.asarray(i)[: len(block)]
-        out_score[block] = np.asarray(s)[: len(block)]
-    return jnp.asarray(out_idx), jnp.asarray(out_score)
+            jobs.append((block, blk_ids.astype(np.int32), blk_pop))
+    return jobs
