@@ -16,17 +16,19 @@ layouts cost time linear in N, so the model is in milliseconds per 10^6
 references, with ``rows`` = a query's active pixels padded to its bucket (15,
 30, 45, 60, 90, 120, 180, 240, 480, 960, ...):
 
-* transposed, per query: a single query ``0.62 + 0.0102 rows`` (``1.6 +
-  0.0152 rows`` above 240 rows); in a batch ``0.2 + 0.042 rows`` (``15 +
-  0.0206 rows`` above 240);
+* transposed, per query: a single query ``0.35 + 0.0095 rows`` (``1.5 +
+  0.0154 rows`` above 240 rows); in a batch ``0.1 + 0.0107 rows`` (``1.55 +
+  0.0159 rows`` above 240: the device filters the next queries while the
+  host ranks the current one);
 * dense, per batch of ``B``: ``32 B`` for ``B < 8`` (one pass per query),
   ``97 + 6.0 B`` from 8 on (the queries-in-lanes layout).
 
 The transposed index is used when its summed cost is lower. In the measured
-grid it wins for every single query up to 500 active pixels (21 ms vs 45 ms
-at k = 500), and in batches of 16-64 up to ~90-170 active pixels per query
-(64 queries of 27 pixels: 65 ms vs 0.63 s); the committed table shows the
-rule's pick next to the measured winner. On another machine rerun the experiment and pass
+grid it wins for every single query up to 500 active pixels (21 ms vs 48 ms
+at k = 500), in batches of 16 up to ~300 active pixels per query and in
+batches of 64 up to ~170 (64 queries of 27 pixels: 33 ms vs 0.63 s); the
+committed table shows the rule's pick next to the measured winner (the same
+in all 32 cases). On another machine rerun the experiment and pass
 ``layout=`` explicitly if the crossover moved.
 """
 
@@ -52,8 +54,8 @@ from .transposed import (
 __all__ = ["HybridIndex", "prefer_transposed"]
 
 # cost model, milliseconds per 10^6 references (fitted, see the module docstring)
-_SINGLE = ((0.62, 0.0102), (1.6, 0.0152))  # (a, b): a + b rows, up to / above 240 rows
-_BATCHED = ((0.2, 0.042), (15.0, 0.0206))
+_SINGLE = ((0.35, 0.0095), (1.5, 0.0154))  # (a, b): a + b rows, up to / above 240 rows
+_BATCHED = ((0.1, 0.0107), (1.55, 0.0159))
 _DENSE_PER_QUERY = 32.0  # B < 8
 _DENSE_BATCH = (97.0, 6.0)  # B >= 8: a + b B
 _BYTE_ROWS = _BYTE_GROUPS * _NIBBLE_ROWS  # 240: above it the transposed count is int32

@@ -58,8 +58,8 @@ def test_prefer_transposed_follows_the_cost_model():
     # the documented model, written out here independently of hybrid.py's tables
     def transposed(b, rows):
         if b == 1:
-            return 0.62 + 0.0102 * rows if rows <= 240 else 1.6 + 0.0152 * rows
-        return 0.2 + 0.042 * rows if rows <= 240 else 15.0 + 0.0206 * rows
+            return 0.35 + 0.0095 * rows if rows <= 240 else 1.5 + 0.0154 * rows
+        return 0.1 + 0.0107 * rows if rows <= 240 else 1.55 + 0.0159 * rows
 
     def dense(b):
         return 32.0 * b if b < 8 else 97.0 + 6.0 * b
@@ -71,8 +71,8 @@ def test_prefer_transposed_follows_the_cost_model():
             assert fj.prefer_transposed(b, k) == (b * transposed(b, rows) < dense(b)), (b, k)
     # the measured winners (experiments/results/transposed, N = 1.3e6)
     assert fj.prefer_transposed(1, 27) and fj.prefer_transposed(1, 500)
-    assert fj.prefer_transposed(64, 90) and not fj.prefer_transposed(16, 300)
-    assert fj.prefer_transposed(16, 170) and not fj.prefer_transposed(64, 170)
+    assert fj.prefer_transposed(64, 170) and not fj.prefer_transposed(64, 300)
+    assert fj.prefer_transposed(16, 300) and not fj.prefer_transposed(16, 500)
     mixed = [5, 200, 1000]  # per-query active pixels: the costs add up
     want = transposed(3, 15) + transposed(3, 240) + transposed(3, 1920) < dense(3)
     assert fj.prefer_transposed(3, mixed) == want
