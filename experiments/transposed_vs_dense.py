@@ -14,7 +14,9 @@ results/transposed/transposed_vs_dense.{json,md} (atomically); the rule of
     python experiments/transposed_vs_dense.py               # ~3 minutes on 2 cores
     python experiments/transposed_vs_dense.py --sizes 100000 1300000 --ks 3 27 90
     python experiments/transposed_vs_dense.py --ks 27 --batches 64 --query-batch 64 \
-        --out results/transposed/query_batch_64         # calls of 64 queries instead of 4
+        --out results/transposed/query_batch_64         # calls of 64 queries instead of 1
+    python experiments/transposed_vs_dense.py --ks 27 170 --batches 16 --query-batch 4 \
+        --out results/transposed/query_batch_4          # calls of 4
 """
 
 from __future__ import annotations

@@ -11,9 +11,10 @@ references, default 2**21); each block is one device array ``(n_pixels + 1,
 J, 16)`` uint32 (``J = block / 512``: 16 words = one 512-bit vector per row
 segment), zero-padded past the last reference.
 
-Algorithm, per query and block: two XLA programs per block (counting with
-the filter's segment maxima, then the exact ranking); their elementwise
-passes are split over the CPU cores:
+Algorithm, per query and block: one XLA program counts and folds the
+filter's segment maxima (its elementwise passes are split over the CPU
+cores), then the exact ranking runs on the host (CPU indexes, the default
+there) or as a second XLA program (any backend; ``host_ranking=False``):
 
 1. the query's ``k`` active pixels are found on the host and padded with the
    zero row to a bucket size (15, 30, 45, 60, 90, 120, 180, 240 rows, then 480,
@@ -26,6 +27,11 @@ passes are split over the CPU cores:
    AND R|`` for every reference as 32 *slices* of shape ``(J, 16)``, slice
    ``q = 16 h + 4 y + s`` holding reference ``32 (16 j + l) + 4 (2 y + h) +
    s`` at ``[j, l]`` (the *position order*; popcounts are stored in it).
+   For the filter alone (host ranking, buckets up to 60 rows) the slices are
+   summed straight from the nibble groups: XLA:CPU ran the byte stage as a
+   slow loop of its own (~0.1 ms at 1.3x10^6 references). A bucket of one
+   group gets a second group of zero rows (alone, XLA fused it into every
+   slice: 2.7 ms instead of 0.3 without RAC).
    A carry-save (bit-plane) adder tree was tried first: XLA:CPU computed each
    output bit-plane in its own fusion and recomputed the shared tree per plane
    (3-10x slower than the SWAR counters);
@@ -35,17 +41,29 @@ passes are split over the CPU cores:
    loops, ran several times slower). The key is ``S`` without RAC (exact in
    float32) and ``S * min(fl16(1024 / max(|R|, 1)), 1024 / max(|Q|, 1))``
    with RAC (relative error below ``2**-10``, so every exact maximiser of ``S
-   / max(|R|, |Q|, 1)`` has ``key >= k_max (1 - 2**-8)``). The ranking program
-   then takes the first 16 candidate segments (ascending; the usual case is
-   one to a few), gathers their 512 references each and finds the exact
-   winner, ties to the lowest index, by integer cross-multiplication
-   (:func:`flash_jax.search._compare`). When more segments held candidates,
-   a pass over the block marks the segments holding a candidate *strictly*
-   better than that winner (a tie in a later segment has a higher index) and
-   the ranking reruns on them, until no segment is left: exact either way,
-   one or two extra passes where ties are spread out (e.g. a query denser
-   than every reference, where RAC ranks by ``S`` alone). ``k_max = 0`` (no
-   overlap anywhere) ties every reference: the block's first one wins.
+   / max(|R|, |Q|, 1)`` has ``key >= k_max (1 - 2**-8)``); the segments
+   whose maximum reaches that threshold hold every candidate.
+
+   *Host ranking* (CPU): the host reads the maxima, recounts the references
+   of the candidate segments from the bit-rows (a zero-copy view) and ranks
+   them in float64, which is exact for these fractions (ties to the lowest
+   index); without RAC the filter is ``S`` itself and only the first
+   candidate segment is ranked. This avoids the device ranking program's
+   per-op overhead (~0.2 ms a query on XLA:CPU); the usual case is one to a
+   few candidate segments. A block where the recount would cost more than
+   the device passes below (spread-out RAC ties) is handed to them.
+
+   *Device ranking* (any backend): a second program takes the first 16
+   candidate segments (ascending), gathers their 512 references each and
+   finds the exact winner, ties to the lowest index, by integer
+   cross-multiplication (:func:`flash_jax.search._compare`). When more
+   segments held candidates, a pass over the block marks the segments
+   holding a candidate *strictly* better than that winner (a tie in a later
+   segment has a higher index) and the ranking reruns on them, until no
+   segment is left: exact either way, one or two extra passes where ties are
+   spread out (e.g. a query denser than every reference, where RAC ranks by
+   ``S`` alone). ``k_max = 0`` (no overlap anywhere) ties every reference:
+   the block's first one wins.
 
    Block winners merge into the running best with the same exact comparison;
    ties go to the lowest reference index, also across blocks. Padding
@@ -67,9 +85,13 @@ crossover.
 
 Memory: the rows take ``(n_pixels + 1) * N / 8`` bytes (the packed database's
 size), plus 6 bytes per reference for the popcounts (int32) and inverse
-popcounts (fp16). Scratch per query and block: ``groups / 2 + 1`` bytes per
+popcounts (fp16) on the device and 4 on the host (the popcounts in reference
+order, for the host ranking). Scratch per query and block: ``groups / 2 + 1`` bytes per
 reference for a bucket of up to 240 rows (``groups = rows / 15``: 2 bytes at
-30 rows), 8 + 4 bytes above; queries run in calls of ``query_batch`` (4).
+30 rows), 8 + 4 bytes above (the host ranking writes only the maxima, 4
+bytes per segment). Queries run one per call by default (``query_batch``);
+with the host ranking, the next queries' filters are dispatched while the
+host ranks the current one.
 """
 
 from __future__ import annotations
@@ -842,12 +864,14 @@ def transposed_match(
       rac: apply Reference Activity Compensation (default True).
       top_k: must be None (top-k is not implemented for this layout; use
         :func:`flash_jax.flash_match`).
-      query_batch: at most this many queries per compiled call (default 4:
-        at N = 1.3x10^6, 64 queries of 27 pixels took 65 ms in calls of 4 and
-        127 ms in calls of 64; ``experiments/transposed_vs_dense.py``).
-        Queries are grouped by bucket (padded active-pixel count); a group's
-        last block is padded to a power of two, so calls compile once per
-        (bucket, block size).
+      query_batch: at most this many queries per compiled call (default 1:
+        at N = 1.3x10^6, 16 queries took 1.4x (27 pixels) and 3.5x (170
+        pixels) longer in calls of 4, 64 queries of 27 pixels 100 ms in
+        calls of 64 against 32 ms one by one:
+        ``experiments/results/transposed/query_batch_{4,64}/``). Queries are
+        grouped by bucket (padded active-pixel count); a group's last block
+        is padded to a power of two, so calls compile once per (bucket,
+        block size).
       host_ranking: where the exact ranking of the filtered candidates runs
         (the counting and the filter always run on the index's device).
         None (default): on the host when the index lives on CPU, else on
