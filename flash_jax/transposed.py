@@ -837,7 +837,9 @@ def _match_host(jobs, index: TransposedIndex, *, rac: bool, n_query: int):
             idx, score = _rank_host(launched, ids, q_pop, index, rac=rac)
             out_idx[members] = idx[: len(members)]
             out_score[members] = score[: len(members)]
-    return _to_device(out_idx, out_score)  # one dispatch for both (jnp.asarray: ~26 us each)
+    if n_query == 1:  # one dispatch for both (jnp.asarray: ~26 us each), compiled once
+        return _to_device(out_idx, out_score)
+    return jnp.asarray(out_idx), jnp.asarray(out_score)  # no compilation per query count
 
 
 # --------------------------------------------------------------------------- public entry
