@@ -42,14 +42,8 @@ import numpy as np
 
 from ._chunks import check_positive
 from .search import _LANES_FROM, PreparedRefs, _check_packed, flash_match, prepare_refs
-from .transposed import (
-    _BYTE_GROUPS,
-    _NIBBLE_ROWS,
-    TransposedIndex,
-    _bucket,
-    build_transposed_index,
-    transposed_match,
-)
+from .transposed import TransposedIndex, build_transposed_index, transposed_match
+from .transposed_kernels import _BYTE_GROUPS, _NIBBLE_ROWS, _bucket
 
 __all__ = ["HybridIndex", "prefer_transposed"]
 

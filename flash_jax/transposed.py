@@ -104,23 +104,29 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from ._chunks import check_chunk, check_positive, check_same_words, next_pow2
-from ._compile import CPU_OPTIONS, Compiled, on_cpu
-from .search import _better, _compare
+from ._compile import CPU_OPTIONS, on_cpu
 from .search import _check_packed as _check_packed_dense
+from .transposed_kernels import (
+    _INV_SCALE,
+    _INVALID_INDEX,
+    _MIN_BLOCK,
+    _SLACK,
+    _better_kernel,
+    _bucket,
+    _count_kernel,
+    _filter_kernel,
+    _initial_best,
+    _position_refs,
+    _resolve_kernel,
+    _to_device,
+)
 
 __all__ = ["TransposedIndex", "build_transposed_index", "transposed_match"]
 
-_TRACE_COUNT = {"match": 0}
 _SMALL_PRODUCTS = 46340  # n_pixels up to this: S1 * M2 fits int32
-_SLACK = 2.0**-8  # relative width of the fp16 candidate filter (errors are < 2**-10)
-_INV_SCALE = 1024.0  # fp16 inverse popcounts are scaled: 1024 / |R| stays a normal fp16
-_INVALID_INDEX = np.iinfo(np.int32).max
 _BUILD_BLOCK = 65536  # references transposed per call while building
-_MIN_BLOCK = 512  # 16 words of 32 references: one 512-bit vector per row segment
-_CAND_SEGMENTS = 16  # candidate segments of 512 references resolved exactly on the fast path
 
 
 @dataclass(frozen=True)
@@ -184,15 +190,6 @@ def _unpack(packed: np.ndarray) -> np.ndarray:
     """``uint32 (n, words)`` -> uint8 0/1 ``(n, 32 * words)``, bit order of bits.py."""
     little = np.ascontiguousarray(packed, dtype="<u4")
     return np.unpackbits(little.view(np.uint8), axis=1, bitorder="little")
-
-
-def _position_refs(n_segments: int, xp=np):
-    """Local reference index at each position ``[q, j, l]``: int32 ``(32, n_segments, 16)``."""
-    q = xp.arange(32, dtype=np.int32)[:, None, None]
-    j = xp.arange(n_segments, dtype=np.int32)[None, :, None]
-    lane = xp.arange(16, dtype=np.int32)[None, None, :]
-    h, y, s = q >> 4, (q >> 2) & 3, q & 3
-    return 32 * (16 * j + lane) + 4 * (2 * y + h) + s
 
 
 @functools.partial(jax.jit, compiler_options=CPU_OPTIONS)
@@ -293,380 +290,6 @@ def build_transposed_index(
         n_pixels=int(n_pixels),
         chunk=chunk,
         ref_popcounts=ref_pops,
-    )
-
-
-# --------------------------------------------------------------------------- vertical counting
-
-_NIBBLE_ROWS = 15  # rows per 4-bit counter group (15 is the largest count a nibble holds)
-_BYTE_GROUPS = 16  # nibble groups per byte counter (16 * 15 = 240 <= 255)
-_GROUP_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16)  # then 32, 64, ... groups
-_NIBBLE = 0x11111111
-_LOW_NIBBLES = 0x0F0F0F0F
-
-
-def _bucket(k: int) -> int:
-    """Padded row count for a query with ``k`` active pixels (a multiple of 15)."""
-    groups = -(-max(int(k), 1) // _NIBBLE_ROWS)
-    for g in _GROUP_BUCKETS:
-        if groups <= g:
-            return g * _NIBBLE_ROWS
-    return next_pow2(groups) * _NIBBLE_ROWS
-
-
-def _nibble_group(rows, ids):
-    """4-bit counters of up to 15 rows: uint32 ``(J, 4, 16)``.
-
-    Element ``[j, s, l]`` holds, in nibble ``t``, how many of the rows ``ids``
-    have bit ``4 t + s`` of word ``16 j + l`` set (3 ops per row per element).
-    """
-    shifts = jnp.arange(4, dtype=jnp.uint32).reshape(1, 4, 1)
-    acc = None
-    for i in range(ids.shape[0]):
-        x = lax.dynamic_index_in_dim(rows, ids[i], 0, keepdims=False)  # (J, 16)
-        t = (x[:, None, :] >> shifts) & jnp.uint32(_NIBBLE)
-        acc = t if acc is None else acc + t
-    return acc
-
-
-def _byte_counts(rows, ids):
-    """8-bit counters of up to 240 rows: uint32 ``(2, J, 4, 16)`` (even, odd nibbles).
-
-    Byte ``y`` of ``[h, j, s, l]`` counts bit ``4 (2 y + h) + s`` of word ``16 j
-    + l``. Each group of 15 rows is counted in nibbles (materialised first:
-    letting XLA fuse them into the byte stage recomputes them per consumer).
-    """
-    groups = ids.shape[0] // _NIBBLE_ROWS
-    nibbles = [
-        _nibble_group(rows, ids[g * _NIBBLE_ROWS : (g + 1) * _NIBBLE_ROWS]) for g in range(groups)
-    ]
-    nibbles = lax.optimization_barrier(jnp.stack(nibbles))  # (groups, J, 4, 16)
-    low = nibbles[0] & jnp.uint32(_LOW_NIBBLES)
-    high = (nibbles[0] >> 4) & jnp.uint32(_LOW_NIBBLES)
-    for g in range(1, groups):
-        low = low + (nibbles[g] & jnp.uint32(_LOW_NIBBLES))
-        high = high + ((nibbles[g] >> 4) & jnp.uint32(_LOW_NIBBLES))
-    return jnp.stack([low, high])
-
-
-def _slices(counts):
-    """``S`` as 32 int32 slices ``(J, 16)`` in position order, from either count layout.
-
-    ``counts`` is ``(2, J, 4, 16)`` packed byte counters (:func:`_byte_counts`)
-    or int32 ``(32, J, 16)`` (buckets above 240 rows).
-    """
-    if counts.ndim == 3:
-        return [counts[q] for q in range(32)]
-    out = []
-    for h in range(2):
-        for y in range(4):
-            for s in range(4):
-                out.append(((counts[h, :, s, :] >> (8 * y)) & 0xFF).astype(jnp.int32))
-    return out
-
-
-def _two_groups(rows, ids):
-    """A bucket of one group padded with a second group of zero rows.
-
-    Alone, the group was fused into its consumers by XLA:CPU and recomputed
-    per slice (2.7 ms instead of 0.3 ms at 1.3x10^6 references without RAC).
-    """
-    pad = jnp.full((_NIBBLE_ROWS,), rows.shape[0] - 1, ids.dtype)
-    return jnp.concatenate([ids, pad])
-
-
-def _counts(rows, ids):
-    """The query's overlap counts with one block (see :func:`_slices` for the layouts)."""
-    if ids.shape[0] == _NIBBLE_ROWS:
-        ids = _two_groups(rows, ids)
-    if ids.shape[0] <= _BYTE_GROUPS * _NIBBLE_ROWS:
-        return _byte_counts(rows, ids)
-    # more than 240 rows: blocks of 240 rows, byte counts widened to int32 and summed
-    block = _BYTE_GROUPS * _NIBBLE_ROWS
-
-    def body(i, acc):
-        part = _byte_counts(rows, lax.dynamic_slice_in_dim(ids, i * block, block))
-        return acc + jnp.stack(_slices(part))
-
-    first = jnp.stack(_slices(_byte_counts(rows, ids[:block])))
-    return lax.fori_loop(1, ids.shape[0] // block, body, first)
-
-
-def _nibble_slices(nibbles):
-    """``S`` as 32 int32 slices ``(J, 16)`` in position order, straight from the nibble groups.
-
-    ``nibbles`` is ``(groups, J, 4, 16)`` (:func:`_nibble_group` stacked); slice
-    ``q = 16 h + 4 y + s`` sums nibble ``2 y + h`` of ``[g, :, s, :]`` over the
-    groups. For a few groups this is cheaper than the byte stage of
-    :func:`_byte_counts`, which XLA:CPU runs as a slow loop of its own (~0.1 ms
-    for 1.3x10^6 references).
-    """
-    out = []
-    for h in range(2):
-        for y in range(4):
-            for s in range(4):
-                shift = 4 * h + 8 * y
-                acc = None
-                for g in range(nibbles.shape[0]):
-                    t = (nibbles[g, :, s, :] >> shift) & jnp.uint32(0xF)
-                    acc = t if acc is None else acc + t
-                out.append(acc.astype(jnp.int32))
-    return out
-
-
-_DIRECT_GROUPS = 4  # nibble groups (60 rows) up to which the filter skips the byte stage
-
-
-def _filter_one(rows, ids, inv, q_pop, *, rac: bool):
-    groups = ids.shape[0] // _NIBBLE_ROWS
-    if groups == 1:
-        ids, groups = _two_groups(rows, ids), 2
-    if groups <= _DIRECT_GROUPS:
-        nibbles = [
-            _nibble_group(rows, ids[g * _NIBBLE_ROWS : (g + 1) * _NIBBLE_ROWS])
-            for g in range(groups)
-        ]
-        s_list = _nibble_slices(lax.optimization_barrier(jnp.stack(nibbles)))
-    else:
-        s_list = _slices(_counts(rows, ids))
-    return _cells_one(s_list, inv, q_pop, rac=rac)
-
-
-def _filter_impl(rows, ids, inv, q_pop, *, rac: bool):
-    """The filter's segment maxima only, float32 ``(n_q, J)`` (for the host ranking)."""
-    _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
-    one = functools.partial(_filter_one, rac=rac)
-    return jax.vmap(one, (None, 0, None, 0))(rows, ids, inv, q_pop)
-
-
-def _count_impl(rows, ids, inv, q_pop, *, rac: bool):
-    """Counts and segment maxima of a block of queries: ``ids (n_q, bucket)``, ``q_pop (n_q,)``.
-
-    Returns the counts ``(n_q, ...)`` (see :func:`_slices`) and the filter's
-    maxima float32 ``(n_q, J)`` (:func:`_cells_one`).
-    """
-    _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
-    counts = jax.vmap(_counts, (None, 0))(rows, ids)
-    cells = functools.partial(_cells_one, rac=rac)
-    seg_max = jax.vmap(lambda c, inv, q: cells(_slices(c), inv, q), (0, None, 0))(
-        counts, inv, q_pop
-    )
-    return counts, seg_max
-
-
-# --------------------------------------------------------------------------- exact ranking
-
-
-def _chain(op, xs):
-    """``op`` folded over equal-shape arrays: one elementwise loop, materialised.
-
-    The barrier keeps XLA from fusing the loop into the reduction that
-    consumes it (a fused reduction runs several times slower on CPU).
-    """
-    out = xs[0]
-    for x in xs[1:]:
-        out = op(out, x)
-    return lax.optimization_barrier(out)
-
-
-def _keys(s_list, inv, q_pop):
-    inv_q = jnp.float32(_INV_SCALE) / jnp.maximum(q_pop, 1).astype(jnp.float32)
-    return [
-        s.astype(jnp.float32) * jnp.minimum(inv[q].astype(jnp.float32), inv_q)
-        for q, s in enumerate(s_list)
-    ]
-
-
-def _fold_lanes(op, cell):
-    """``op`` folded over the 16 lanes of ``(J, 16)`` by pairwise halving: ``(J,)``.
-
-    (Strided lane slices folded one by one took ~1.7x longer on XLA:CPU.)
-    """
-    while cell.shape[-1] > 1:
-        half = cell.shape[-1] // 2
-        cell = op(cell[..., :half], cell[..., half:])
-    return cell[..., 0]
-
-
-def _cells_one(s_list, inv, q_pop, *, rac: bool):
-    """The filter key's maxima: float32 ``(J,)`` per segment of 512 references.
-
-    ``s_list``: the 32 slices of ``S`` (:func:`_slices`). Elementwise chains
-    only (over the 32 slices, then over the 16 lanes); the reductions over
-    them run in the next program: fused into a reduction, XLA:CPU ran these
-    loops scalar (~5x slower).
-    """
-    keys = _keys(s_list, inv, q_pop) if rac else [s.astype(jnp.float32) for s in s_list]
-    cell = _chain(jnp.maximum, keys)  # (J, 16)
-    return _fold_lanes(jnp.maximum, cell)
-
-
-def _best_by_index(s, m, idx, *, wide: bool):
-    """Exact best ``(s, m, idx)`` of flat candidates (``s = -1``: none), ties -> lowest ``idx``.
-
-    ``idx`` may repeat only with equal ``(s, m)``. Lowest-index candidate of
-    the maximal integer-exact key first, then, while a candidate is strictly
-    better (cross-multiplication), the lowest-index strictly better one; with
-    ``m = 1`` (no RAC) the first step is already exact.
-    """
-    big = jnp.int32(_INVALID_INDEX)
-
-    def value(r):
-        hit = idx == r
-        return jnp.max(jnp.where(hit, s, -1)), jnp.max(jnp.where(hit, m, 1))
-
-    def better(s_c, m_c):
-        gt, _ = _compare(s, m, s_c, m_c, wide=wide)
-        return jnp.min(jnp.where(gt & (s >= 0), idx, big))
-
-    def body(state):
-        _, _, _, nxt = state
-        s_c, m_c = value(nxt)
-        return nxt, s_c, m_c, better(s_c, m_c)
-
-    key = s.astype(jnp.float32) / m.astype(jnp.float32)
-    k_max = jnp.max(key)
-    r0 = jnp.min(jnp.where(key >= k_max - jnp.abs(k_max) * jnp.float32(2.0**-20), idx, big))
-    s0, m0 = value(r0)
-    r, s_c, m_c, _ = lax.while_loop(lambda st: st[3] != big, body, (r0, s0, m0, better(s0, m0)))
-    return s_c, m_c, r
-
-
-def _first_true(mask, size: int):
-    """The first ``size`` indices where ``mask`` is set, ascending (padded with the last
-    index), and how many are set. A log-depth prefix sum and a scatter: ``jnp.nonzero``
-    (and ``lax.top_k``) took ~0.1 ms more on CPU for 2,540 segments."""
-    n = mask.shape[0]
-    rank = lax.associative_scan(jnp.add, mask.astype(jnp.int32)) - 1
-    slot = jnp.where(mask & (rank < size), rank, size)
-    sel = jnp.full((size + 1,), n - 1, jnp.int32).at[slot].set(jnp.arange(n, dtype=jnp.int32))
-    return sel[:size], rank[-1] + 1
-
-
-def _resolve_one(seg_max, eligible, floor, counts, pops, inv, q_pop, *, rac: bool, wide: bool):
-    """Exact best candidate ``(s, m, local index)`` of one query in the first candidate segments.
-
-    Candidates pass the float filter (``key >= thr``, ``thr`` from the block's
-    maximum ``k_max``) and, when ``floor = (s, m)`` is given, rank strictly
-    above it; only segments with ``eligible`` set (all when None) are looked
-    at. The first ``_CAND_SEGMENTS`` candidate segments (ascending) are
-    gathered with each position's reference index, and the exact winner among
-    them (ties -> lowest index) is found by integer cross-multiplication
-    (:func:`_best_by_index`). ``complete`` is False when more segments held
-    candidates: a later segment can then still hold a
-    *strictly* better reference (a tie there has a higher index), which
-    :func:`_better_segments` finds. Without RAC the key is ``S`` itself (exact
-    in float32).
-
-    Returns ``((s, m, r), complete, thr)``.
-    """
-    n_seg = seg_max.shape[0]
-    k_max = jnp.max(seg_max)
-    thr = k_max - k_max * jnp.float32(_SLACK if rac else 0.0)
-    cand = seg_max >= thr
-    if eligible is not None:
-        cand = cand & eligible
-    size = min(_CAND_SEGMENTS, n_seg)
-    sel, n_cand = _first_true(cand, size)
-    complete = n_cand <= size
-    # the candidate segments in position order, with each position's reference index
-    # (reordering these small arrays cost more in XLA:CPU's per-op overhead than the work)
-    s_sub = jnp.stack(_slices(counts[:, sel])).reshape(-1)
-    refs = (_MIN_BLOCK * sel[None, :, None] + _position_refs(1, jnp)).reshape(-1)
-    if rac:
-        m_sub = jnp.maximum(jnp.maximum(pops[:, sel].reshape(-1), q_pop), 1)
-        inv_q = jnp.float32(_INV_SCALE) / jnp.maximum(q_pop, 1).astype(jnp.float32)
-        inv_sub = jnp.minimum(inv[:, sel].reshape(-1).astype(jnp.float32), inv_q)
-        key_sub = s_sub.astype(jnp.float32) * inv_sub
-    else:
-        m_sub = jnp.ones_like(s_sub)
-        key_sub = s_sub.astype(jnp.float32)
-    ok = key_sub >= thr
-    if floor is not None:
-        ok = ok & _compare(s_sub, m_sub, floor[0], floor[1], wide=wide)[0]
-    s_c, m_c, r_c = _best_by_index(jnp.where(ok, s_sub, -1), m_sub, refs, wide=wide)
-    if floor is not None:  # nothing strictly better than the floor: it stays the best
-        none = s_c < 0
-        s_c, m_c, r_c = (jnp.where(none, f, x) for f, x in zip(floor, (s_c, m_c, r_c), strict=True))
-    zero = k_max <= 0  # no overlap anywhere: every reference ties, the first one wins
-    s_c = jnp.where(zero, 0, s_c)
-    m_c = jnp.where(zero, 1, m_c)
-    r_c = jnp.where(zero, 0, r_c)
-    return (s_c, m_c, r_c), zero | complete, thr
-
-
-def _better_segments(counts, pops, inv, q_pop, thr, cand, *, rac: bool, wide: bool):
-    """bool ``(J,)``: segments holding a filter candidate strictly better than ``cand``.
-
-    Elementwise chains only (one pass over the block, split over the cores).
-    """
-    s_list = _slices(counts)
-    if rac:
-        keys = _keys(s_list, inv, q_pop)
-        m_list = [jnp.maximum(jnp.maximum(pops[q], q_pop), 1) for q in range(32)]
-    else:
-        keys = [s.astype(jnp.float32) for s in s_list]
-        m_list = [jnp.ones_like(s) for s in s_list]
-    s_c, m_c, _ = cand
-    hits = [
-        (k >= thr) & _compare(s, m, s_c, m_c, wide=wide)[0]
-        for k, s, m in zip(keys, s_list, m_list, strict=True)
-    ]
-    cell = _chain(jnp.logical_or, hits)  # (J, 16)
-    return _fold_lanes(jnp.logical_or, cell)
-
-
-def _merge(best, new, start, *, wide: bool):
-    s, m, r = new
-    new = (s, m, jnp.where(s >= 0, start + r, _INVALID_INDEX))
-    keep = _better(best, new, wide=wide)
-    return tuple(jnp.where(keep, x, y) for x, y in zip(best, new, strict=True))
-
-
-def _resolve_impl(
-    best, seg_max, eligible, floor, counts, pops, inv, q_pop, start, *, rac: bool, wide: bool
-):
-    """A block's candidates for a query block, merged into ``best``: see :func:`_resolve_one`.
-
-    Returns ``(cand, all complete, thr, merged best, (idx, score))``.
-    """
-    _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
-    one = functools.partial(_resolve_one, rac=rac, wide=wide)
-    axes = (0, None if eligible is None else 0, None if floor is None else 0, 0, None, None, 0)
-    cand, complete, thr = jax.vmap(one, axes)(seg_max, eligible, floor, counts, pops, inv, q_pop)
-    merged = _merge(best, cand, start, wide=wide)
-    return cand, jnp.all(complete), thr, merged, _finish(merged, q_pop, rac=rac)
-
-
-def _better_impl(counts, pops, inv, q_pop, thr, cand, *, rac: bool, wide: bool):
-    _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
-    one = functools.partial(_better_segments, rac=rac, wide=wide)
-    return jax.vmap(one, (0, None, None, 0, 0, 0))(counts, pops, inv, q_pop, thr, cand)
-
-
-def _finish(best, q_pop, *, rac: bool):
-    """``(idx, score)`` of the running best: the score is ``S_w`` (``S`` without RAC)."""
-    s, m, idx = best
-    score = s.astype(jnp.float32)
-    if rac:
-        score = q_pop.astype(jnp.float32) * score / m.astype(jnp.float32)
-    return idx, score
-
-
-_count_kernel = Compiled(_count_impl, ("rac",))
-_filter_kernel = Compiled(_filter_impl, ("rac",))
-_to_device = jax.jit(lambda idx, score: (idx, score))
-_resolve_kernel = Compiled(_resolve_impl, ("rac", "wide"))
-_better_kernel = Compiled(_better_impl, ("rac", "wide"))
-
-
-@functools.lru_cache(maxsize=32)
-def _initial_best(n_q: int):
-    """The running best before any block (immutable device arrays, so cached)."""
-    return (
-        jnp.full((n_q,), -1, jnp.int32),
-        jnp.ones((n_q,), jnp.int32),
-        jnp.full((n_q,), _INVALID_INDEX, jnp.int32),
     )
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from reference import reference_top1, unpack
 
-from flash_jax import transposed
+from flash_jax import transposed, transposed_kernels
 from flash_jax.bits import pack_frames
 from flash_jax.search import flash_match
 from flash_jax.transposed import TransposedIndex, build_transposed_index, transposed_match
@@ -85,7 +85,7 @@ def test_ties_in_more_segments_than_the_fast_paths_rank(monkeypatch, segments, h
     # the device fast path gathers at most _CAND_SEGMENTS segments of 512 references; with
     # candidates in more segments, passes for strictly better ones must give the same
     # answer. The host ranking hands such blocks to these passes too (forced here).
-    monkeypatch.setattr(transposed, "_CAND_SEGMENTS", segments)
+    monkeypatch.setattr(transposed_kernels, "_CAND_SEGMENTS", segments)
     monkeypatch.setattr(transposed, "_host_affordable", lambda *args: False)
     full_passes = []
     slow = transposed._better_kernel
@@ -211,9 +211,9 @@ def test_no_recompilation_in_the_same_bucket():
     first = pack_frames(sparse_queries(rng, [20, 25], n_pixels).reshape(-1, *SHAPE))
     second = pack_frames(sparse_queries(rng, [17, 30], n_pixels).reshape(-1, *SHAPE))
     transposed_match(first, index)
-    before = transposed._TRACE_COUNT["match"]
+    before = transposed_kernels._TRACE_COUNT["match"]
     idx, _ = transposed_match(second, index)
-    assert transposed._TRACE_COUNT["match"] == before
+    assert transposed_kernels._TRACE_COUNT["match"] == before
     np.testing.assert_array_equal(np.asarray(idx), reference_top1(second, refs, rac=True)[0])
 
 
