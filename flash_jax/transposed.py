@@ -336,12 +336,12 @@ def _search_device(ids, q_pop, index: TransposedIndex, *, rac: bool):
 def _host_affordable(k: int, n_cand: int, rows: int, n_segments: int) -> bool:
     """Whether ranking ``n_cand`` candidate segments on the host beats the device passes.
 
-    Measured on the 2-core CPU: the host recount costs ~0.2 us per active
+    Measured on the 2-core CPU: the host recount costs ~0.1 us per active
     pixel and segment (``k * n_cand``), the device passes about the counting
     program again (~0.005 us per bucket row and segment of the block) plus
     ~0.5 ms of fixed cost.
     """
-    return 0.2 * k * n_cand <= 0.005 * rows * n_segments + 500.0
+    return 0.1 * k * n_cand <= 0.005 * rows * n_segments + 500.0
 
 
 def _host_best(rows, pixels: np.ndarray, segs: np.ndarray, pops: np.ndarray, q_pop: int, *, rac):
@@ -356,9 +356,10 @@ def _host_best(rows, pixels: np.ndarray, segs: np.ndarray, pops: np.ndarray, q_p
     to the same double. ``pops`` is the block's ``|R|`` in reference order.
     Few numpy calls: their overhead, not the work, is the cost.
     """
-    words = rows[np.ix_(pixels, segs)]  # (k, n, 16) uint32
+    words = rows[pixels[:, None], segs]  # (k, n, 16) uint32
     bits = np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")  # (k, n, 512)
-    s = bits.sum(axis=0, dtype=np.int32)  # (n, 512)
+    # summed in the narrowest type that holds k (casting to int32 while summing was 4x slower)
+    s = bits.sum(axis=0, dtype=np.uint8 if len(pixels) < 256 else np.int32)  # (n, 512)
     if rac:
         m = np.maximum(pops.reshape(-1, _MIN_BLOCK)[segs], max(q_pop, 1))
         i = int(np.argmax(s / m))
