@@ -491,9 +491,9 @@ def transposed_match(
       top_k: must be None (top-k is not implemented for this layout; use
         :func:`flash_jax.flash_match`).
       query_batch: at most this many queries per compiled call (default 1:
-        at N = 1.3x10^6, 16 queries took 1.4x (27 pixels) and 3.5x (170
-        pixels) longer in calls of 4, 64 queries of 27 pixels 100 ms in
-        calls of 64 against 32 ms one by one:
+        at N = 1.3x10^6, 16 queries took 1.4x (27 pixels) and 3.4x (170
+        pixels) longer in calls of 4, 64 queries of 27 pixels 103 ms in
+        calls of 64 against 33 ms one by one:
         ``experiments/results/transposed/query_batch_{4,64}/``). Queries are
         grouped by bucket (padded active-pixel count); a group's last block
         is padded to a power of two, so calls compile once per (bucket,
