@@ -17,6 +17,8 @@ results/transposed/transposed_vs_dense.{json,md} (atomically); the rule of
         --out results/transposed/query_batch_64         # calls of 64 queries instead of 1
     python experiments/transposed_vs_dense.py --ks 27 170 --batches 16 --query-batch 4 \
         --out results/transposed/query_batch_4          # calls of 4
+    python experiments/transposed_vs_dense.py --ks 3 27 90 --batches 1 16 --ranking device \
+        --out results/transposed/device_ranking         # the pure-JAX ranking (GPU/TPU path)
 """
 
 from __future__ import annotations
@@ -99,10 +101,18 @@ def main():
         default=None,
         help="transposed_match query_batch (default: its own default)",
     )
+    parser.add_argument(
+        "--ranking",
+        choices=["auto", "host", "device"],
+        default="auto",
+        help="transposed_match host_ranking: auto (host on CPU), host, or device (pure JAX)",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     rng = np.random.default_rng(1)
     options = {} if args.query_batch is None else {"query_batch": args.query_batch}
+    if args.ranking != "auto":
+        options["host_ranking"] = args.ranking == "host"
     rows = []
     for n in args.sizes:
         refs, _ = generate_frames(n, 27, seed=0)
@@ -146,6 +156,7 @@ def main():
                         build_s=build_s,
                         runs=len(trans),
                         query_batch=options.get("query_batch", DEFAULT_QUERY_BATCH),
+                        ranking=args.ranking,
                     )
                     rows.append(row)
                     print(
