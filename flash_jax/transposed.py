@@ -54,13 +54,14 @@ there) or as a second XLA program (any backend; ``host_ranking=False``):
    the device passes below (spread-out RAC ties) is handed to them.
 
    *Device ranking* (any backend): a second program takes the first 16
-   candidate segments (ascending), gathers their 512 references each and
-   finds the exact winner, ties to the lowest index, by integer
-   cross-multiplication (:func:`flash_jax.search._compare`). When more
-   segments held candidates, a pass over the block marks the segments
-   holding a candidate *strictly* better than that winner (a tie in a later
-   segment has a higher index) and the ranking reruns on them, until no
-   segment is left: exact either way, one or two extra passes where ties are
+   candidate segments (ascending), recounts their 512 references each from
+   the query's bit-rows and finds the exact winner, ties to the lowest
+   index, by integer cross-multiplication (:func:`flash_jax.search._compare`).
+   When more segments held candidates, a pass over the block marks the
+   segments holding a candidate *strictly* better than that winner (a tie in
+   a later segment has a higher index) and the ranking reruns on them, until
+   no segment is left (the whole block's counts are computed for these
+   passes only): exact either way, one or two extra passes where ties are
    spread out (e.g. a query denser than every reference, where RAC ranks by
    ``S`` alone). ``k_max = 0`` (no overlap anywhere) ties every reference:
    the block's first one wins.
@@ -76,22 +77,24 @@ indices are identical. An empty query scores 0 everywhere and gets index 0.
 
 Cost. A query reads ``k`` rows of ``N / 32`` words (O(k N / 32) words, ~12 ops
 per word per row, 8 references per op) plus ~3 bytes per reference for the
-ranking (the counts and the fp16 inverse popcounts); the dense kernel reads
+filter (the nibble groups, written and read, and the fp16 inverse
+popcounts); the dense kernel reads
 700 bytes per 86x65 reference. The transposed index wins for sparse queries
 (sub-ms windows: tens of active pixels); the dense kernel wins for dense
 queries and large batches (its queries-in-lanes layout shares each database
 load between queries); ``experiments/transposed_vs_dense.py`` measures the
 crossover.
 
-Memory: the rows take ``(n_pixels + 1) * N / 8`` bytes (the packed database's
-size), plus 6 bytes per reference for the popcounts (int32) and inverse
-popcounts (fp16) on the device and 4 on the host (the popcounts in reference
-order, for the host ranking). Scratch per query and block: ``groups / 2 + 1`` bytes per
-reference for a bucket of up to 240 rows (``groups = rows / 15``: 2 bytes at
-30 rows), 8 + 4 bytes above (the host ranking writes only the maxima, 4
-bytes per segment). Queries run one per call by default (``query_batch``);
-with the host ranking, the next queries' filters are dispatched while the
-host ranks the current one.
+Memory: the rows take ``(n_pixels + 1) * N / 8`` bytes (the packed
+database's size), plus 6 bytes per reference for the popcounts (int32) and
+inverse popcounts (fp16) on the device and 4 on the host (the popcounts in
+reference order, for the host ranking). Scratch per query and block: the
+nibble groups, ``groups / 2`` bytes per reference (``groups = rows / 15``: 1
+byte at 30 rows), the maxima (4 bytes per segment of 512), and only for the
+device ranking's passes the byte counts (1 byte per reference, 4 above 240
+rows). Queries run one per call by default (``query_batch``); with the host
+ranking, the next queries' filters are dispatched while the host ranks the
+current one.
 """
 
 from __future__ import annotations
@@ -293,18 +296,26 @@ def build_transposed_index(
     )
 
 
-def _device_block(best, counts, seg_max, rows_data, q_pop, start, *, rac, wide, cpu):
+def _device_block(best, seg_max, block, ids, q_pop, start, *, rac, wide, cpu):
     """One block's exact winners merged into ``best``, ranked on the device (any backend).
 
+    ``block``: the block's ``(rows, pops, inv)``; ``seg_max``: its filter
+    maxima for the queries ``ids``. The whole block's counts are computed
+    only when the candidates span more than the fast path's segments.
     Returns the merged best ``(s, m, idx)`` and its ``(idx, score)``.
     """
-    pops, inv = rows_data
-    data = (counts, pops, inv, q_pop)
+    rows, pops, inv = block
+    data = (rows, ids, pops, inv, q_pop)
     cand, complete, thr, merged, result = _resolve_kernel(
         best, seg_max, None, None, *data, start, rac=rac, wide=wide, on_cpu=cpu
     )
+    counts = None
     while not bool(complete):  # candidates in many segments: look for strictly better ones
-        eligible = _better_kernel(*data, thr, cand, rac=rac, wide=wide, on_cpu=cpu)
+        if counts is None:
+            counts = _count_kernel(rows, ids, on_cpu=cpu)
+        eligible = _better_kernel(
+            counts, pops, inv, q_pop, thr, cand, rac=rac, wide=wide, on_cpu=cpu
+        )
         cand, complete, _, merged, result = _resolve_kernel(
             best, seg_max, eligible, cand, *data, start, rac=rac, wide=wide, on_cpu=cpu
         )
@@ -318,17 +329,10 @@ def _search_device(ids, q_pop, index: TransposedIndex, *, rac: bool):
     best = _initial_best(ids.shape[0])
     blocks = zip(index.blocks, index.block_popcounts, index.block_inverse, strict=True)
     for b, (rows, pops, inv) in enumerate(blocks):
-        counts, seg_max = _count_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=cpu)
+        seg_max = _filter_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=cpu)
+        start = np.int32(b * index.chunk)
         best, result = _device_block(
-            best,
-            counts,
-            seg_max,
-            (pops, inv),
-            q_pop,
-            np.int32(b * index.chunk),
-            rac=rac,
-            wide=wide,
-            cpu=cpu,
+            best, seg_max, (rows, pops, inv), ids, q_pop, start, rac=rac, wide=wide, cpu=cpu
         )
     return result
 
@@ -414,10 +418,9 @@ def _rank_host(launched, ids, q_pop, index: TransposedIndex, *, rac: bool):
             for q, c in enumerate(cand)
         ):
             dev = tuple(jnp.asarray(np.array(col, np.int32)) for col in zip(*best, strict=True))
-            counts, seg_max = _count_kernel(rows, ids, inv, q_pop, rac=rac, on_cpu=True)
-            data = (pops, inv)
+            block = (rows, pops, inv)
             merged, _ = _device_block(
-                dev, counts, seg_max, data, q_pop, np.int32(start), rac=rac, wide=wide, cpu=True
+                dev, seg_max, block, ids, q_pop, np.int32(start), rac=rac, wide=wide, cpu=True
             )
             best = [list(v) for v in zip(*(np.asarray(x).tolist() for x in merged), strict=True)]
             continue

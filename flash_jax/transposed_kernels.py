@@ -117,9 +117,13 @@ def _two_groups(rows, ids):
     return jnp.concatenate([ids, pad])
 
 
-def _counts(rows, ids):
-    """The query's overlap counts with one block (see :func:`_slices` for the layouts)."""
-    if ids.shape[0] == _NIBBLE_ROWS:
+def _counts(rows, ids, *, pad: bool = True):
+    """The query's overlap counts with one block (see :func:`_slices` for the layouts).
+
+    ``pad``: a one-group bucket gets a second group of zero rows (the last row
+    of ``rows`` must then be the zero row; :func:`_two_groups`).
+    """
+    if pad and ids.shape[0] == _NIBBLE_ROWS:
         ids = _two_groups(rows, ids)
     if ids.shape[0] <= _BYTE_GROUPS * _NIBBLE_ROWS:
         return _byte_counts(rows, ids)
@@ -181,19 +185,13 @@ def _filter_impl(rows, ids, inv, q_pop, *, rac: bool):
     return jax.vmap(one, (None, 0, None, 0))(rows, ids, inv, q_pop)
 
 
-def _count_impl(rows, ids, inv, q_pop, *, rac: bool):
-    """Counts and segment maxima of a block of queries: ``ids (n_q, bucket)``, ``q_pop (n_q,)``.
+def _count_impl(rows, ids):
+    """The counts of a block of queries ``ids (n_q, bucket)``: ``(n_q, ...)`` (:func:`_slices`).
 
-    Returns the counts ``(n_q, ...)`` (see :func:`_slices`) and the filter's
-    maxima float32 ``(n_q, J)`` (:func:`_cells_one`).
+    Only the device ranking's passes over the whole block need them.
     """
     _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
-    counts = jax.vmap(_counts, (None, 0))(rows, ids)
-    cells = functools.partial(_cells_one, rac=rac)
-    seg_max = jax.vmap(lambda c, inv, q: cells(_slices(c), inv, q), (0, None, 0))(
-        counts, inv, q_pop
-    )
-    return counts, seg_max
+    return jax.vmap(_counts, (None, 0))(rows, ids)
 
 
 # --------------------------------------------------------------------------- exact ranking
@@ -285,14 +283,16 @@ def _first_true(mask, size: int):
     return sel[:size], rank[-1] + 1
 
 
-def _resolve_one(seg_max, eligible, floor, counts, pops, inv, q_pop, *, rac: bool, wide: bool):
+def _resolve_one(seg_max, eligible, floor, rows, ids, pops, inv, q_pop, *, rac: bool, wide: bool):
     """Exact best candidate ``(s, m, local index)`` of one query in the first candidate segments.
 
     Candidates pass the float filter (``key >= thr``, ``thr`` from the block's
     maximum ``k_max``) and, when ``floor = (s, m)`` is given, rank strictly
     above it; only segments with ``eligible`` set (all when None) are looked
     at. The first ``_CAND_SEGMENTS`` candidate segments (ascending) are
-    gathered with each position's reference index, and the exact winner among
+    recounted from the query's bit-rows ``rows[ids]`` (a few thousand words:
+    cheaper than writing and reading the whole block's counts) with each
+    position's reference index, and the exact winner among
     them (ties -> lowest index) is found by integer cross-multiplication
     (:func:`_best_by_index`). ``complete`` is False when more segments held
     candidates: a later segment can then still hold a
@@ -311,9 +311,11 @@ def _resolve_one(seg_max, eligible, floor, counts, pops, inv, q_pop, *, rac: boo
     size = min(_CAND_SEGMENTS, n_seg)
     sel, n_cand = _first_true(cand, size)
     complete = n_cand <= size
-    # the candidate segments in position order, with each position's reference index
-    # (reordering these small arrays cost more in XLA:CPU's per-op overhead than the work)
-    s_sub = jnp.stack(_slices(counts[:, sel])).reshape(-1)
+    # the candidate segments recounted, in position order, with each position's reference
+    # index (reordering these small arrays cost more in XLA:CPU's per-op overhead than the work)
+    sub_rows = rows[ids[:, None], sel[None, :]]  # (bucket, size, 16)
+    sub_counts = _counts(sub_rows, jnp.arange(ids.shape[0]), pad=False)
+    s_sub = jnp.stack(_slices(sub_counts)).reshape(-1)
     refs = (_MIN_BLOCK * sel[None, :, None] + _position_refs(1, jnp)).reshape(-1)
     if rac:
         m_sub = jnp.maximum(jnp.maximum(pops[:, sel].reshape(-1), q_pop), 1)
@@ -366,7 +368,7 @@ def _merge(best, new, start, *, wide: bool):
 
 
 def _resolve_impl(
-    best, seg_max, eligible, floor, counts, pops, inv, q_pop, start, *, rac: bool, wide: bool
+    best, seg_max, eligible, floor, rows, ids, pops, inv, q_pop, start, *, rac: bool, wide: bool
 ):
     """A block's candidates for a query block, merged into ``best``: see :func:`_resolve_one`.
 
@@ -374,8 +376,17 @@ def _resolve_impl(
     """
     _TRACE_COUNT["match"] += 1  # runs at trace time only: counts compilations
     one = functools.partial(_resolve_one, rac=rac, wide=wide)
-    axes = (0, None if eligible is None else 0, None if floor is None else 0, 0, None, None, 0)
-    cand, complete, thr = jax.vmap(one, axes)(seg_max, eligible, floor, counts, pops, inv, q_pop)
+    axes = (
+        0,
+        None if eligible is None else 0,
+        None if floor is None else 0,
+        None,
+        0,
+        None,
+        None,
+        0,
+    )
+    cand, complete, thr = jax.vmap(one, axes)(seg_max, eligible, floor, rows, ids, pops, inv, q_pop)
     merged = _merge(best, cand, start, wide=wide)
     return cand, jnp.all(complete), thr, merged, _finish(merged, q_pop, rac=rac)
 
@@ -395,7 +406,7 @@ def _finish(best, q_pop, *, rac: bool):
     return idx, score
 
 
-_count_kernel = Compiled(_count_impl, ("rac",))
+_count_kernel = Compiled(_count_impl)
 _filter_kernel = Compiled(_filter_impl, ("rac",))
 _to_device = jax.jit(lambda idx, score: (idx, score))
 _resolve_kernel = Compiled(_resolve_impl, ("rac", "wide"))
