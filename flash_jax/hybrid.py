@@ -24,9 +24,9 @@ references, with ``rows`` = a query's active pixels padded to its bucket (15,
   ``97 + 6.0 B`` from 8 on (the queries-in-lanes layout).
 
 The transposed index is used when its summed cost is lower. In the measured
-grid it wins for every single query up to 500 active pixels (19 ms vs 44 ms
+grid it wins for every single query up to 500 active pixels (18 ms vs 43 ms
 at k = 500), in batches of 16 up to ~300 active pixels per query and in
-batches of 64 up to ~170 (64 queries of 27 pixels: 33 ms vs 0.63 s); the
+batches of 64 up to ~170 (64 queries of 27 pixels: 33 ms vs 0.62 s); the
 committed table shows the rule's pick next to the measured winner (the same
 in all 32 cases). On another machine rerun the experiment and pass
 ``layout=`` explicitly if the crossover moved.
