@@ -160,8 +160,10 @@ class HybridIndex:
         Args:
           queries: uint32 ``(n_query, n_words)`` packed query frames.
           rac: apply Reference Activity Compensation.
-          top_k: None, or the number of best matches (the dense kernel only:
-            ``layout="auto"`` then always uses it).
+          top_k: None, or the number of best matches: ``layout="auto"`` then
+            uses the dense kernel (the rule is fitted to the single best
+            match), ``"transposed"`` the transposed index's host ranking (an
+            index on CPU).
           query_batch: queries per decision (and per kernel call).
           layout: ``"auto"`` (:func:`prefer_transposed` per batch),
             ``"dense"`` or ``"transposed"``.

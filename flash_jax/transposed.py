@@ -53,6 +53,12 @@ there) or as a second XLA program (any backend; ``host_ranking=False``):
    few candidate segments. A block where the recount would cost more than
    the device passes below (spread-out RAC ties) is handed to them.
 
+   *Top-k* (host ranking only): the candidate segments are those whose
+   maximum reaches the ``k``-th largest maximum less the same slack (``k``
+   segments each hold a reference of at least that key, so the ``k``-th best
+   does too); they are recounted and ranked exactly, and the blocks' lists
+   merge in rank order.
+
    *Device ranking* (any backend): a second program takes the first 16
    candidate segments (ascending), recounts their 512 references each from
    the query's bit-rows and finds the exact winner, ties to the lowest
@@ -108,7 +114,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._chunks import check_chunk, check_positive, check_same_words, next_pow2
+from ._chunks import check_chunk, check_positive, check_same_words, check_top_k, next_pow2
 from ._compile import CPU_OPTIONS, on_cpu
 from .search import _check_packed as _check_packed_dense
 from .transposed_kernels import (
@@ -442,18 +448,85 @@ def _rank_host(launched, ids, q_pop, index: TransposedIndex, *, rac: bool):
     return idx, score
 
 
+def _host_top_k(rows, pixels, segs, pops, q_pop: int, n_valid: int, k: int, *, rac: bool):
+    """Exact ``k`` best ``(s, m, local index)`` arrays over the references of ``segs``.
+
+    As :func:`_host_best` (same recount, same float64 ranking), in rank order:
+    higher ``S / M`` first, ties -> lower index; references at or past
+    ``n_valid`` (the padding of the last block) are left out.
+    """
+    words = rows[pixels[:, None], segs]  # (k_px, n, 16) uint32
+    bits = np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")  # (k_px, n, 512)
+    s = bits.sum(axis=0, dtype=np.int64).reshape(-1)
+    local = (_MIN_BLOCK * segs[:, None].astype(np.int64) + np.arange(_MIN_BLOCK)).reshape(-1)
+    if rac:
+        m = np.maximum(pops.reshape(-1, _MIN_BLOCK)[segs].reshape(-1), max(q_pop, 1))
+    else:
+        m = np.ones_like(s)
+    keep = local < n_valid
+    s, m, local = s[keep], m[keep].astype(np.int64), local[keep]
+    order = np.lexsort((local, -(s / m)))[:k]
+    return s[order], m[order], local[order]
+
+
+def _rank_host_top_k(launched, ids, q_pop, index: TransposedIndex, k: int, *, rac: bool):
+    """The exact ``k`` best of a query block, ranked on the host (CPU indexes).
+
+    Per block and query the candidate segments are those whose filter maximum
+    reaches the ``k``-th largest maximum less the filter's slack: ``k``
+    segments each hold a reference of at least that key, so the ``k``-th
+    best reference does too, and every one of the ``k`` best lies in such a
+    segment (the argument of :func:`_resolve_one`, with the ``k``-th maximum
+    for the first). They are recounted and ranked exactly; the block lists
+    merge in rank order. Returns numpy ``(idx int32, score float32)``, each
+    ``(n_q, k)``.
+    """
+    n_q = ids.shape[0]
+    slack = np.float32(_SLACK if rac else 0.0)
+    lists = [[np.zeros(0, np.int64)] * 3 for _ in range(n_q)]  # s, m, global index
+    for b, (seg_max, rows) in enumerate(zip(launched, index.blocks, strict=True)):
+        start = b * index.chunk
+        n_valid = min(index.chunk, index.n_refs - start)
+        seg = np.asarray(seg_max)  # (n_q, J) float32; waits for the block
+        rows_h = np.asarray(rows)
+        pops_h = index.ref_popcounts[start : start + index.chunk]
+        kk = min(k, seg.shape[1])
+        for q in range(n_q):
+            v = np.partition(seg[q], seg.shape[1] - kk)[seg.shape[1] - kk]  # kk-th largest
+            if v <= 0:  # every reference at key 0 is a candidate: the first ones win
+                local = np.arange(min(k, n_valid), dtype=np.int64)
+                s, m = np.zeros_like(local), np.ones_like(local)
+            else:
+                segs = np.flatnonzero(seg[q] >= v - v * slack)
+                pixels = ids[q, : q_pop[q]]
+                s, m, local = _host_top_k(
+                    rows_h, pixels, segs, pops_h, int(q_pop[q]), n_valid, k, rac=rac
+                )
+            new = (s, m, start + local)
+            merged = [np.concatenate([a, x]) for a, x in zip(lists[q], new, strict=True)]
+            order = np.lexsort((merged[2], -(merged[0] / merged[1])))[:k]
+            lists[q] = [x[order] for x in merged]
+    idx = np.stack([x[2] for x in lists]).astype(np.int32)
+    score = np.stack([x[0] for x in lists]).astype(np.float32)
+    if rac:  # S_w = |Q| * S / M, the same float32 operations as _finish
+        m = np.stack([x[1] for x in lists]).astype(np.float32)
+        score = q_pop.astype(np.float32)[:, None] * score / m
+    return idx, score
+
+
 _IN_FLIGHT = 8  # query blocks whose filters are dispatched ahead of the host ranking
 
 
-def _match_host(jobs, index: TransposedIndex, *, rac: bool, n_query: int):
+def _match_host(jobs, index: TransposedIndex, *, rac: bool, n_query: int, top_k=None):
     """Host-ranked results of ``jobs`` (``(members, ids, q_pop)`` query blocks), pipelined.
 
     The filters of up to ``_IN_FLIGHT`` blocks are dispatched ahead, so the
     device counts the next queries while the host ranks the current ones.
-    Returns jax ``(idx, score)``, each ``(n_query,)``.
+    Returns jax ``(idx, score)``, each ``(n_query,)``, or ``(n_query, top_k)``.
     """
-    out_idx = np.zeros(n_query, np.int32)
-    out_score = np.zeros(n_query, np.float32)
+    shape = (n_query,) if top_k is None else (n_query, top_k)
+    out_idx = np.zeros(shape, np.int32)
+    out_score = np.zeros(shape, np.float32)
     queue = collections.deque()
     for job in itertools.chain(jobs, [None] * _IN_FLIGHT):
         if job is not None:
@@ -461,10 +534,13 @@ def _match_host(jobs, index: TransposedIndex, *, rac: bool, n_query: int):
             queue.append((members, ids, q_pop, _launch_host(ids, q_pop, index, rac=rac)))
         if queue and (job is None or len(queue) > _IN_FLIGHT):
             members, ids, q_pop, launched = queue.popleft()
-            idx, score = _rank_host(launched, ids, q_pop, index, rac=rac)
+            if top_k is None:
+                idx, score = _rank_host(launched, ids, q_pop, index, rac=rac)
+            else:
+                idx, score = _rank_host_top_k(launched, ids, q_pop, index, top_k, rac=rac)
             out_idx[members] = idx[: len(members)]
             out_score[members] = score[: len(members)]
-    if n_query == 1:  # one dispatch for both (jnp.asarray: ~26 us each), compiled once
+    if n_query == 1 and top_k is None:  # one dispatch for both (jnp.asarray: ~26 us each)
         return _to_device(out_idx, out_score)
     return jnp.asarray(out_idx), jnp.asarray(out_score)  # no compilation per query count
 
@@ -491,8 +567,9 @@ def transposed_match(
       queries_packed: uint32 ``(n_query, n_words)`` packed query frames.
       index: a :class:`TransposedIndex` from :func:`build_transposed_index`.
       rac: apply Reference Activity Compensation (default True).
-      top_k: must be None (top-k is not implemented for this layout; use
-        :func:`flash_jax.flash_match`).
+      top_k: None for the single best match; an int for the ``top_k`` best
+        in rank order, as :func:`flash_jax.flash_match` returns them (host
+        ranking only, i.e. an index on CPU).
       query_batch: at most this many queries per compiled call (default 1:
         at N = 1.3x10^6, 16 queries took 1.4x (27 pixels) and 3.4x (170
         pixels) longer in calls of 4, 64 queries of 27 pixels 103 ms in
@@ -511,16 +588,17 @@ def transposed_match(
         per-op overhead (~0.2 ms a query on XLA:CPU).
 
     Returns:
-      ``(indices, scores)``: int32 and float32 ``(n_query,)``,
-      ``indices[query]`` into the references.
+      ``(indices, scores)``: int32 and float32 ``(n_query,)`` (``(n_query,
+      top_k)`` with ``top_k``), ``indices[query]`` into the references.
 
     Raises:
       TypeError: non-uint32 queries, ``index`` not a TransposedIndex, or
         ``host_ranking`` not None or a bool.
-      NotImplementedError: ``top_k`` is not None.
+      NotImplementedError: ``top_k`` with the device ranking.
       ValueError: wrong shape, word count different from the index's, padding
-        bits set past ``index.n_pixels``, invalid ``query_batch``,
-        ``host_ranking=True`` with an index off the CPU.
+        bits set past ``index.n_pixels``, invalid ``query_batch``, ``top_k``
+        not in ``1 .. n_refs``, ``host_ranking=True`` with an index off the
+        CPU.
     """
     if not isinstance(index, TransposedIndex):
         raise TypeError(
@@ -528,11 +606,7 @@ def transposed_match(
         )
     queries = _check_packed("queries_packed", queries_packed)
     check_same_words(queries.shape[1], index.frame_words, "the index has")
-    if top_k is not None:
-        raise NotImplementedError(
-            "transposed_match supports only the single best match (top_k=None); "
-            "use flash_jax.flash_match for top-k"
-        )
+    k = None if top_k is None else check_top_k(top_k, index.n_refs)
     query_batch = check_positive("query_batch", query_batch)
     cpu = on_cpu(index.blocks[0])
     if host_ranking is None:
@@ -543,9 +617,15 @@ def transposed_match(
             raise ValueError("host_ranking=True needs an index on CPU (it reads the bit-rows)")
     else:
         raise TypeError(f"host_ranking must be None, True or False, got {host_ranking!r}")
+    if k is not None and not host:
+        raise NotImplementedError(
+            "top_k on the transposed index needs the host ranking (an index on CPU); "
+            "use flash_jax.flash_match for top-k on other devices"
+        )
     n_query = queries.shape[0]
     if n_query == 0:
-        return jnp.zeros(0, jnp.int32), jnp.zeros(0, jnp.float32)
+        shape = (0,) if k is None else (0, k)
+        return jnp.zeros(shape, jnp.int32), jnp.zeros(shape, jnp.float32)
     spare = 32 * index.frame_words - index.n_pixels  # padding bits of the last word
     if spare and np.any(queries[:, -1] >> np.uint32(32 - spare)):
         raise ValueError(
@@ -560,7 +640,7 @@ def transposed_match(
     else:
         jobs = _query_blocks(q_pop, q_rows, pixels, index.n_pixels, query_batch)
     if host:
-        return _match_host(jobs, index, rac=bool(rac), n_query=n_query)
+        return _match_host(jobs, index, rac=bool(rac), n_query=n_query, top_k=k)
     out_idx = np.zeros(n_query, np.int32)
     out_score = np.zeros(n_query, np.float32)
     for members, ids, blk_pop in jobs:

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from reference import reference_top1
+from reference import reference_match, reference_top1
 
 import flash_jax as fj
 from flash_jax import hybrid
@@ -50,8 +50,13 @@ def test_auto_uses_the_rule_per_batch(data, monkeypatch):
     assert calls == want
     assert calls == ["t", "d", "d", "d", "d"]  # the data exercise both branches
     calls.clear()
-    index.match(sparse, top_k=2)  # top-k exists only on the dense kernel
+    idx, _ = index.match(sparse, top_k=2)  # auto sends top-k to the dense kernel
     assert calls == ["d"]
+    t_idx, _ = index.match(sparse, top_k=2, layout="transposed")  # the host ranking's top-k
+    assert calls == ["d", "t"]
+    want = reference_match(sparse, refs, rac=True, k=2)[0]
+    np.testing.assert_array_equal(np.asarray(idx), want)
+    np.testing.assert_array_equal(np.asarray(t_idx), want)
 
 
 def test_prefer_transposed_follows_the_cost_model():
@@ -96,8 +101,6 @@ def test_bad_input(data):
         index.match(sparse[:, :100])
     with pytest.raises(TypeError, match="uint32"):
         index.match(sparse.astype(np.int32))
-    with pytest.raises(NotImplementedError, match="top_k"):
-        index.match(sparse, top_k=2, layout="transposed")
     idx, score = index.match(sparse[:0])
     assert idx.shape == (0,) and score.shape == (0,)
     other = fj.build_transposed_index(refs[:-1], frame_size=FRAME_SIZE)

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from reference import reference_top1, unpack
+from reference import reference_match, reference_top1, unpack
 
 from flash_jax import transposed, transposed_kernels
 from flash_jax.bits import pack_frames
@@ -111,6 +111,56 @@ def test_host_ranking_resolves_ties_across_segments_without_the_device_ranking(m
     refs, index, queries = tie_case(np.random.default_rng(11))
     for rac in (True, False):
         check(queries, refs, index, rac=rac, dense=False, rankings=(None, True))
+
+
+@pytest.mark.parametrize("ref_chunk", [512, 4096], ids=["3-blocks", "1-block-3-segments"])
+@pytest.mark.parametrize("k", [1, 3, 10])
+def test_top_k_matches_reference_and_flash_match(k, ref_chunk):
+    rng = np.random.default_rng(20 + k)
+    refs = random_frames(rng, 1100, 0.005)  # the last block (or segment) padded
+    refs[[10, 600, 1090]] = refs[300]  # ties across blocks / segments
+    index = build_transposed_index(refs, frame_size=FRAME_SIZE, ref_chunk=ref_chunk)
+    empty = np.zeros((1, refs.shape[1]), np.uint32)  # every reference at 0: the first k win
+    queries = np.concatenate([random_frames(rng, 4, 0.005), refs[[300]], empty])
+    for rac in (True, False):
+        idx, score = transposed_match(queries, index, rac=rac, top_k=k)
+        idx, score = np.asarray(idx), np.asarray(score)
+        assert idx.shape == score.shape == (len(queries), k)
+        want_idx, want_s, want_m, q_pop = reference_match(queries, refs, rac=rac, k=k)
+        np.testing.assert_array_equal(idx, want_idx)
+        if rac:
+            want_score = q_pop[:, None].astype(np.float32) * want_s.astype(np.float32)
+            want_score = want_score / want_m.astype(np.float32)
+        else:
+            want_score = want_s.astype(np.float32)
+        np.testing.assert_array_equal(score, want_score)
+        d_idx, d_score = flash_match(queries, refs, rac=rac, top_k=k)
+        np.testing.assert_array_equal(idx, np.asarray(d_idx))
+        np.testing.assert_array_equal(score, np.asarray(d_score))
+    assert list(idx[-1]) == list(range(k))  # the empty query, without RAC as well
+    single, _ = transposed_match(queries[:1], index, top_k=k)
+    assert single.shape == (1, k)
+
+
+def test_top_k_of_the_whole_database_and_its_limits():
+    rng = np.random.default_rng(21)
+    refs = random_frames(rng, 40, 0.05)
+    refs[7] = refs[30]
+    index = build_transposed_index(refs, frame_size=FRAME_SIZE)
+    queries = random_frames(rng, 3, 0.05)
+    for rac in (True, False):
+        idx, _ = transposed_match(queries, index, rac=rac, top_k=40)
+        np.testing.assert_array_equal(
+            np.asarray(idx), reference_match(queries, refs, rac=rac, k=40)[0]
+        )
+    with pytest.raises(ValueError, match="exceeds the database size"):
+        transposed_match(queries, index, top_k=41)
+    with pytest.raises(ValueError, match="top_k"):
+        transposed_match(queries, index, top_k=0)
+    with pytest.raises(NotImplementedError, match="host ranking"):
+        transposed_match(queries, index, top_k=2, host_ranking=False)
+    idx, score = transposed_match(queries[:0], index, top_k=2)
+    assert idx.shape == score.shape == (0, 2)
 
 
 def test_rac_ties_between_different_fractions():
@@ -245,8 +295,6 @@ def test_validation_errors():
         transposed_match(refs[:, :100], index)
     with pytest.raises(TypeError, match="TransposedIndex"):
         transposed_match(refs, refs)
-    with pytest.raises(NotImplementedError, match="top_k"):
-        transposed_match(refs, index, top_k=2)
     with pytest.raises(ValueError, match="query_batch"):
         transposed_match(refs, index, query_batch=0)
     with pytest.raises(TypeError, match="host_ranking"):
