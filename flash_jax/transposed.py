@@ -29,9 +29,10 @@ there) or as a second XLA program (any backend; ``host_ranking=False``):
    s`` at ``[j, l]`` (the *position order*; popcounts are stored in it).
    For the filter alone (host ranking, buckets up to 60 rows) the slices are
    summed straight from the nibble groups: XLA:CPU ran the byte stage as a
-   slow loop of its own (~0.1 ms at 1.3x10^6 references). A bucket of one
+   slow loop of its own (the filter program took 0.64 ms instead of 0.41 at
+   1.3x10^6 references, ``experiments/transposed_profile.py``). A bucket of one
    group gets a second group of zero rows (alone, XLA fused it into every
-   slice: 2.7 ms instead of 0.3 without RAC).
+   slice: 2.8 ms instead of 0.47 without RAC).
    A carry-save (bit-plane) adder tree was tried first: XLA:CPU computed each
    output bit-plane in its own fusion and recomputed the shared tree per plane
    (3-10x slower than the SWAR counters);
@@ -49,7 +50,8 @@ there) or as a second XLA program (any backend; ``host_ranking=False``):
    them in float64, which is exact for these fractions (ties to the lowest
    index); without RAC the filter is ``S`` itself and only the first
    candidate segment is ranked. This avoids the device ranking program's
-   per-op overhead (~0.2 ms a query on XLA:CPU); the usual case is one to a
+   per-op overhead (0.23 ms a query on XLA:CPU, against 0.03 ms on the host:
+   ``experiments/transposed_profile.py``); the usual case is one to a
    few candidate segments. A block where the recount would cost more than
    the device passes below (spread-out RAC ties) is handed to them.
 
@@ -396,12 +398,12 @@ def _rank_host(launched, ids, q_pop, index: TransposedIndex, *, rac: bool):
     (no counts are written); the host picks each query's candidate segments
     (the filter threshold of :func:`_resolve_one`), recounts their
     references from the bit-rows (a zero-copy view) and ranks them exactly.
-    This skips the ranking program and its per-op overhead (~0.2 ms a query
-    on XLA:CPU). Without RAC the filter is exact (``S``), so only the first
-    candidate segment is ranked. A block where some query has so many
-    candidate segments that recounting them costs more than the device
-    passes (:func:`_host_affordable`: spread-out RAC ties) is ranked by
-    those passes instead.
+    This skips the ranking program and its per-op overhead (0.23 ms a query
+    on XLA:CPU, ``experiments/transposed_profile.py``). Without RAC the
+    filter is exact (``S``), so only the first candidate segment is ranked.
+    A block where some query has so many candidate segments that recounting
+    them costs more than the device passes (:func:`_host_affordable`:
+    spread-out RAC ties) is ranked by those passes instead.
 
     Returns numpy ``(idx int32, score float32)``, each ``(n_q,)``.
     """
@@ -585,7 +587,8 @@ def transposed_match(
         forces the host ranking (CPU indexes only: it reads the bit-rows
         through a zero-copy view). Both are exact and return identical
         results; the host ranking skips the device ranking program and its
-        per-op overhead (~0.2 ms a query on XLA:CPU).
+        per-op overhead (0.23 ms a query on XLA:CPU, against 0.03 ms on the
+        host: ``experiments/transposed_profile.py``).
 
     Returns:
       ``(indices, scores)``: int32 and float32 ``(n_query,)`` (``(n_query,
