@@ -131,7 +131,6 @@ from .transposed_kernels import (
     _initial_best,
     _position_refs,
     _resolve_kernel,
-    _to_device,
 )
 
 __all__ = ["TransposedIndex", "build_transposed_index", "transposed_match"]
@@ -356,24 +355,49 @@ def _host_affordable(k: int, n_cand: int, rows: int, n_segments: int) -> bool:
     return 0.1 * k * n_cand <= 0.005 * rows * n_segments + 500.0
 
 
-def _host_best(rows, pixels: np.ndarray, segs: np.ndarray, pops: np.ndarray, q_pop: int, *, rac):
-    """Exact best ``(s, m, local index)`` over every reference of the segments ``segs``.
+def _recount(rows, pixels: np.ndarray, segs: np.ndarray) -> np.ndarray:
+    """``S`` of every reference of the segments ``segs``: ``(len(segs), 512)``, reference order.
 
-    Recounts ``S`` from the bit-rows of the query's active ``pixels`` (a host
-    view of the block, ``(n_pixels + 1, J, 16)``) in reference order: bit
-    ``i`` of word ``16 j + l`` is reference ``512 j + 32 l + i``, so with
-    ``segs`` ascending the first maximum is the lowest index. ``S / M`` in
-    float64 ranks exactly: two different fractions with denominators below
-    2**26 differ by more than float64's resolution, and equal fractions round
-    to the same double. ``pops`` is the block's ``|R|`` in reference order.
-    Few numpy calls: their overhead, not the work, is the cost.
+    Recounted from the bit-rows of the query's active ``pixels`` (a host view
+    of the block, ``(n_pixels + 1, J, 16)``): bit ``i`` of word ``16 j + l``
+    is reference ``512 j + 32 l + i``. Summed in the narrowest type that
+    holds ``len(pixels)`` (casting to int32 while summing was 4x slower).
     """
     words = rows[pixels[:, None], segs]  # (k, n, 16) uint32
     bits = np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")  # (k, n, 512)
-    # summed in the narrowest type that holds k (casting to int32 while summing was 4x slower)
-    s = bits.sum(axis=0, dtype=np.uint8 if len(pixels) < 256 else np.int32)  # (n, 512)
+    return bits.sum(axis=0, dtype=np.uint8 if len(pixels) < 256 else np.int32)
+
+
+def _denominators(pops: np.ndarray, segs: np.ndarray, q_pop: int) -> np.ndarray:
+    """RAC's ``M = max(|R|, |Q|, 1)`` for the references of ``segs``: ``(len(segs), 512)``."""
+    return np.maximum(pops.reshape(-1, _MIN_BLOCK)[segs], max(q_pop, 1))
+
+
+def _scores(s, m, q_pop, *, rac: bool) -> np.ndarray:
+    """float32 ``S_w = |Q| * S / M`` (``S`` without RAC), the operations of ``_finish``.
+
+    ``s``, ``m``: ``(n_q,)`` or ``(n_q, k)``; ``q_pop``: ``(n_q,)``.
+    """
+    score = np.asarray(s, np.float32)
+    if not rac:
+        return score
+    q = np.asarray(q_pop, np.float32).reshape((-1,) + (1,) * (score.ndim - 1))
+    return q * score / np.asarray(m, np.float32)
+
+
+def _host_best(rows, pixels: np.ndarray, segs: np.ndarray, pops: np.ndarray, q_pop: int, *, rac):
+    """Exact best ``(s, m, local index)`` over every reference of the segments ``segs``.
+
+    :func:`_recount` gives ``S`` in reference order, so with ``segs``
+    ascending the first maximum is the lowest index. ``S / M`` in float64
+    ranks exactly: two different fractions with denominators below 2**26
+    differ by more than float64's resolution, and equal fractions round to
+    the same double. ``pops`` is the block's ``|R|`` in reference order. Few
+    numpy calls: their overhead, not the work, is the cost.
+    """
+    s = _recount(rows, pixels, segs)  # (n, 512)
     if rac:
-        m = np.maximum(pops.reshape(-1, _MIN_BLOCK)[segs], max(q_pop, 1))
+        m = _denominators(pops, segs, q_pop)
         i = int(np.argmax(s / m))
         m_i = int(m.flat[i])
     else:
@@ -443,11 +467,8 @@ def _rank_host(launched, ids, q_pop, index: TransposedIndex, *, rac: bool):
             bs, bm, br = best[q]
             if s * bm > bs * m or (s * bm == bs * m and start + r < br):
                 best[q] = [s, m, start + r]
-    idx = np.array([r for _, _, r in best], np.int32)
-    score = np.array([s for s, _, _ in best], np.float32)
-    if rac:  # S_w = |Q| * S / M, the same float32 operations as _finish
-        score = q_pop.astype(np.float32) * score / np.array([m for _, m, _ in best], np.float32)
-    return idx, score
+    s, m, idx = (np.array(col) for col in zip(*best, strict=True))
+    return idx.astype(np.int32), _scores(s, m, q_pop, rac=rac)
 
 
 def _host_top_k(rows, pixels, segs, pops, q_pop: int, n_valid: int, k: int, *, rac: bool):
@@ -457,14 +478,9 @@ def _host_top_k(rows, pixels, segs, pops, q_pop: int, n_valid: int, k: int, *, r
     higher ``S / M`` first, ties -> lower index; references at or past
     ``n_valid`` (the padding of the last block) are left out.
     """
-    words = rows[pixels[:, None], segs]  # (k_px, n, 16) uint32
-    bits = np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")  # (k_px, n, 512)
-    s = bits.sum(axis=0, dtype=np.int64).reshape(-1)
+    s = _recount(rows, pixels, segs).reshape(-1).astype(np.int64)
     local = (_MIN_BLOCK * segs[:, None].astype(np.int64) + np.arange(_MIN_BLOCK)).reshape(-1)
-    if rac:
-        m = np.maximum(pops.reshape(-1, _MIN_BLOCK)[segs].reshape(-1), max(q_pop, 1))
-    else:
-        m = np.ones_like(s)
+    m = _denominators(pops, segs, q_pop).reshape(-1) if rac else np.ones_like(s)
     keep = local < n_valid
     s, m, local = s[keep], m[keep].astype(np.int64), local[keep]
     order = np.lexsort((local, -(s / m)))[:k]
@@ -508,15 +524,12 @@ def _rank_host_top_k(launched, ids, q_pop, index: TransposedIndex, k: int, *, ra
             merged = [np.concatenate([a, x]) for a, x in zip(lists[q], new, strict=True)]
             order = np.lexsort((merged[2], -(merged[0] / merged[1])))[:k]
             lists[q] = [x[order] for x in merged]
-    idx = np.stack([x[2] for x in lists]).astype(np.int32)
-    score = np.stack([x[0] for x in lists]).astype(np.float32)
-    if rac:  # S_w = |Q| * S / M, the same float32 operations as _finish
-        m = np.stack([x[1] for x in lists]).astype(np.float32)
-        score = q_pop.astype(np.float32)[:, None] * score / m
-    return idx, score
+    s, m, idx = (np.stack(col) for col in zip(*lists, strict=True))
+    return idx.astype(np.int32), _scores(s, m, q_pop, rac=rac)
 
 
 _IN_FLIGHT = 8  # query blocks whose filters are dispatched ahead of the host ranking
+_to_device = jax.jit(lambda idx, score: (idx, score))  # both results in one dispatch
 
 
 def _match_host(jobs, index: TransposedIndex, *, rac: bool, n_query: int, top_k=None):

@@ -411,7 +411,6 @@ def _finish(best, q_pop, *, rac: bool):
 
 _count_kernel = Compiled(_count_impl)
 _filter_kernel = Compiled(_filter_impl, ("rac",))
-_to_device = jax.jit(lambda idx, score: (idx, score))
 _resolve_kernel = Compiled(_resolve_impl, ("rac", "wide"))
 _better_kernel = Compiled(_better_impl, ("rac", "wide"))
 
