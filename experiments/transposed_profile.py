@@ -17,7 +17,12 @@ Rows:
 * a 15-row bucket without RAC, with and without the second group of zero
   rows (the fusion pathology);
 * the ranking of one query's candidates: the host ranking (numpy, zero-copy
-  rows) against the device ranking program.
+  rows) against the device ranking program;
+* the constants of `transposed._host_affordable`: the host recount per
+  active pixel and segment, the counts program the device passes start with
+  per bucket row and segment;
+* one query end to end through `transposed_match` (an index made of these
+  rows), best match and top-10.
 
     python experiments/transposed_profile.py            # ~1 minute on 2 cores
 
@@ -221,6 +226,65 @@ def main():
         )
         print(f"{name:55s} ({len(cand)} candidate segments) p50 {table[-1]['p50_ms']:.3f} ms")
 
+    # the constants of transposed._host_affordable: the host recount per active pixel and
+    # segment, against the whole-block counts program the device passes start with
+    segs = np.sort(rng.choice(n_seg, 64, replace=False))
+    recount = _times(lambda: T._recount(rows_h, ids[0, :27], segs), lambda: (), args.runs)
+    counts = _times(lambda: K._count_kernel(rows, ids, on_cpu=True), lambda: (), args.runs)
+    units = {
+        "host recount, 64 segments": (recount, 27 * 64, "us per active pixel x segment"),
+        "counts program (device passes)": (counts, 30 * n_seg, "us per bucket row x segment"),
+    }
+    for name, (t, n_units, unit) in units.items():
+        per = float(np.median(t) * 1e6 / n_units)
+        table.append(
+            dict(
+                step=name,
+                k=27,
+                rows=30,
+                rac=True,
+                p50_ms=float(np.median(t) * 1e3),
+                p10_ms=float(np.percentile(t, 10) * 1e3),
+                per_unit_us=per,
+                unit=unit,
+            )
+        )
+        print(f"{name:55s} p50 {table[-1]['p50_ms']:.3f} ms = {per:.4f} {unit}")
+
+    # a single query end to end, best match and top-10 (host ranking), on an index of these rows
+    index = T.TransposedIndex(
+        blocks=(rows,),
+        block_popcounts=(pops_pos,),
+        block_inverse=(inv,),
+        n_refs=n_seg * 512,
+        frame_words=175,
+        n_pixels=N_PIXELS,
+        chunk=n_seg * 512,
+        ref_popcounts=pops,
+    )
+
+    def packed_query():
+        frame = np.zeros((1, 175), np.uint32)
+        pix = rng.choice(N_PIXELS, 27, replace=False)
+        np.bitwise_or.at(frame[0], pix // 32, np.uint32(1) << (pix % 32).astype(np.uint32))
+        return (frame,)
+
+    for top_k in (None, 10):
+        t = _times(
+            lambda q, k=top_k: T.transposed_match(q, index, top_k=k), packed_query, args.runs
+        )
+        table.append(
+            dict(
+                step=f"transposed_match, top_k={top_k}",
+                k=27,
+                rows=30,
+                rac=True,
+                p50_ms=float(np.median(t) * 1e3),
+                p10_ms=float(np.percentile(t, 10) * 1e3),
+            )
+        )
+        print(f"transposed_match top_k={top_k!s:4} p50 {table[-1]['p50_ms']:.3f} ms")
+
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     meta = dict(
         machine=platform.processor() or platform.machine(),
@@ -235,13 +299,15 @@ def main():
         f"Machine: {meta['machine']}, {meta['cpus']} CPUs, jax {meta['jax']}; "
         f"N = {args.n_refs:,} references; {meta['note']}",
         "",
-        "| step | k | rows | RAC | p50 ms | p10 ms |",
-        "|---|---:|---:|---|---:|---:|",
+        "| step | k | rows | RAC | p50 ms | p10 ms | per unit |",
+        "|---|---:|---:|---|---:|---:|---|",
     ]
     for r in table:
+        per = f"{r['per_unit_us']:.4f} {r['unit']}" if "unit" in r else ""
         lines.append(
             f"| {r['step']} | {r['k']} | {r['rows']} | {'yes' if r['rac'] else 'no'} "
-            f"| {r['p50_ms']:.3f} | {r['p10_ms']:.3f} |"
+            f"| {r['p50_ms']:.3f} | {r['p10_ms']:.3f} "
+            f"| {per} |"
         )
     md = "\n".join(lines) + "\n"
     args.out.mkdir(parents=True, exist_ok=True)

@@ -29,10 +29,10 @@ there) or as a second XLA program (any backend; ``host_ranking=False``):
    s`` at ``[j, l]`` (the *position order*; popcounts are stored in it).
    For the filter alone (host ranking, buckets up to 60 rows) the slices are
    summed straight from the nibble groups: XLA:CPU ran the byte stage as a
-   slow loop of its own (the filter program took 0.64 ms instead of 0.41 at
+   slow loop of its own (the filter program took 0.66 ms instead of 0.38 at
    1.3x10^6 references, ``experiments/transposed_profile.py``). A bucket of one
    group gets a second group of zero rows (alone, XLA fused it into every
-   slice: 2.8 ms instead of 0.47 without RAC).
+   slice: 2.7 ms instead of 0.43 without RAC).
    A carry-save (bit-plane) adder tree was tried first: XLA:CPU computed each
    output bit-plane in its own fusion and recomputed the shared tree per plane
    (3-10x slower than the SWAR counters);
@@ -50,7 +50,7 @@ there) or as a second XLA program (any backend; ``host_ranking=False``):
    them in float64, which is exact for these fractions (ties to the lowest
    index); without RAC the filter is ``S`` itself and only the first
    candidate segment is ranked. This avoids the device ranking program's
-   per-op overhead (0.23 ms a query on XLA:CPU, against 0.03 ms on the host:
+   per-op overhead (0.23 ms a query on XLA:CPU, against 0.02 ms on the host:
    ``experiments/transposed_profile.py``); the usual case is one to a
    few candidate segments. A block where the recount would cost more than
    the device passes below (spread-out RAC ties) is handed to them.
@@ -347,10 +347,11 @@ def _search_device(ids, q_pop, index: TransposedIndex, *, rac: bool):
 def _host_affordable(k: int, n_cand: int, rows: int, n_segments: int) -> bool:
     """Whether ranking ``n_cand`` candidate segments on the host beats the device passes.
 
-    Measured on the 2-core CPU: the host recount costs ~0.1 us per active
-    pixel and segment (``k * n_cand``), the device passes about the counting
-    program again (~0.005 us per bucket row and segment of the block) plus
-    ~0.5 ms of fixed cost.
+    On the 2-core CPU the host recount costs ~0.1 us per active pixel and
+    segment (``k * n_cand``), the device passes about the counting program
+    again (~0.005 us per bucket row and segment of the block; both measured
+    by ``experiments/transposed_profile.py``) plus their ranking programs
+    (~0.5 ms, a development estimate).
     """
     return 0.1 * k * n_cand <= 0.005 * rows * n_segments + 500.0
 
@@ -586,10 +587,10 @@ def transposed_match(
         in rank order, as :func:`flash_jax.flash_match` returns them (host
         ranking only, i.e. an index on CPU).
       query_batch: at most this many queries per compiled call (default 1:
-        at N = 1.3x10^6, 16 queries took 1.4x (27 pixels) and 3.4x (170
+        at N = 1.3x10^6, 16 queries took 1.5x (27 pixels) and 3.8x (170
         pixels) longer in calls of 4, 64 queries of 27 pixels 103 ms in
         calls of 64 against 33 ms one by one:
-        ``experiments/results/transposed/query_batch_{4,64}/``). Queries are
+        ``experiments/results/transposed/`` and its ``query_batch_{4,64}/``). Queries are
         grouped by bucket (padded active-pixel count); a group's last block
         is padded to a power of two, so calls compile once per (bucket,
         block size).
@@ -600,7 +601,7 @@ def transposed_match(
         forces the host ranking (CPU indexes only: it reads the bit-rows
         through a zero-copy view). Both are exact and return identical
         results; the host ranking skips the device ranking program and its
-        per-op overhead (0.23 ms a query on XLA:CPU, against 0.03 ms on the
+        per-op overhead (0.23 ms a query on XLA:CPU, against 0.02 ms on the
         host: ``experiments/transposed_profile.py``).
 
     Returns:

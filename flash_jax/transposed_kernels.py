@@ -111,7 +111,7 @@ def _two_groups(rows, ids):
     """A bucket of one group padded with a second group of zero rows.
 
     Alone, the group was fused into its consumers by XLA:CPU and recomputed
-    per slice (2.8 ms instead of 0.47 ms at 1.3x10^6 references without RAC,
+    per slice (2.7 ms instead of 0.43 ms at 1.3x10^6 references without RAC,
     ``experiments/transposed_profile.py``).
     """
     pad = jnp.full((_NIBBLE_ROWS,), rows.shape[0] - 1, ids.dtype)
@@ -146,7 +146,7 @@ def _nibble_slices(nibbles):
     ``q = 16 h + 4 y + s`` sums nibble ``2 y + h`` of ``[g, :, s, :]`` over the
     groups. For a few groups this is cheaper than the byte stage of
     :func:`_byte_counts`, which XLA:CPU runs as a slow loop of its own (the
-    filter program took 0.64 ms instead of 0.41 ms for 1.3x10^6 references,
+    filter program took 0.66 ms instead of 0.38 ms for 1.3x10^6 references,
     ``experiments/transposed_profile.py``).
     """
     out = []
@@ -222,8 +222,9 @@ def _keys(s_list, inv, q_pop):
 def _fold_lanes(op, cell):
     """``op`` folded over the 16 lanes of ``(J, 16)`` by pairwise halving: ``(J,)``.
 
-    (Folding the strided lane slices one by one made the filter program 1.8x
-    slower on XLA:CPU: ``experiments/transposed_profile.py``.)
+    (Folding the strided lane slices one by one made the filter program
+    ~1.2x slower on XLA:CPU, 0.45 ms instead of 0.38 ms:
+    ``experiments/transposed_profile.py``.)
     """
     while cell.shape[-1] > 1:
         half = cell.shape[-1] // 2
