@@ -107,6 +107,10 @@ def main():
     parser.add_argument("--runs", type=int, default=40)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
+    if args.n_refs < 64 * 512:
+        parser.error("--n-refs must be at least 32768 (64 segments of 512 are recounted)")
+    if args.runs < 1:
+        parser.error("--runs must be >= 1")
     rng = np.random.default_rng(0)
     n_seg = -(-args.n_refs // 512)
     shape = (N_PIXELS + 1, n_seg, 16)
