@@ -59,6 +59,12 @@ from .metrics import tcm_cdf_at as tcm_cdf_at
 from .metrics import tcm_distribution as tcm_distribution
 from .metrics import tcm_values as tcm_values
 from .metrics import tcm_values_ms as tcm_values_ms
+from .online import CameraSource as CameraSource
+from .online import Estimate as Estimate
+from .online import Localizer as Localizer
+from .online import LocalizerOverload as LocalizerOverload
+from .online import LocalizerStats as LocalizerStats
+from .online import replay as replay
 from .pixel_selection import PixelSelection as PixelSelection
 from .pixel_selection import mean_sampling_pixels as mean_sampling_pixels
 from .pixel_selection import random_pixels as random_pixels
