@@ -5,6 +5,7 @@ Commands (``flash-vpr COMMAND --help`` for each)::
     flash-vpr demo                       # synthetic two-traverse demo, all methods
     flash-vpr index EVENTS --window 0.125ms --out db.h5
     flash-vpr query db.h5 EVENTS --out matches.csv
+    flash-vpr localize db.h5 EVENTS --window 0.125ms --speed max --out estimates.csv
     flash-vpr eval --dataset synthetic --windows 0.125ms,1ms --methods flash,sad
     flash-vpr stats EVENTS --windows 15.625us,0.125ms,1ms
     flash-vpr bench --quick
@@ -138,6 +139,96 @@ def cmd_query(args) -> int:
             f.write(",".join(vals) + "\n")
     print(f"matched {len(idx):,} query windows against {len(db):,} references -> {args.out}")
     return 0
+
+
+def _speed(text: str) -> float | None:
+    if text.strip().lower() == "max":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(
+            f"--speed must be a positive number or 'max', got {text!r}"
+        )
+    return value
+
+
+def _localize_status(stats, est) -> str:
+    where = "-" if est is None else f"ref {est.index}"
+    if est is not None and est.position is not None:
+        where += " at (" + ", ".join(f"{v:.4g}" for v in est.position) + ")"
+    return (
+        f"{stats.windows:,} windows  {stats.windows_per_s:,.0f} windows/s  "
+        f"real-time x{stats.real_time_factor:.3g}  latency p50 {stats.latency_p50_s * 1e3:.3g} ms "
+        f"p99 {stats.latency_p99_s * 1e3:.3g} ms  {where}"
+    )
+
+
+def cmd_localize(args) -> int:
+    import time
+
+    from .atomic import atomic_path
+    from .database import ReferenceDatabase
+    from .frames import FrameConfig
+    from .online import Localizer, event_chunks, paced_packets
+
+    db = ReferenceDatabase.load(args.database)
+    chunks, sensor = event_chunks(
+        args.events, sensor_size=args.sensor_size or db.config.sensor_size, format=args.format
+    )
+    config = FrameConfig(
+        sensor_size=sensor,
+        frame_size=db.config.frame_size,
+        window_us=args.window or db.config.window_us,
+    )
+    loc = Localizer(db, frame_config=config, rac=not args.no_rac, layout=args.layout)
+    cols = ["window", "t_start_us", "match", "score", "empty", "active_pixels", "latency_ms"]
+    cols += ["ref_t_start_us"]
+    n_pos = 0 if db.positions is None else db.positions.shape[1]
+    cols += [f"position_{j}" for j in range(n_pos)]
+    live = sys.stderr.isatty()
+    interrupted, last, shown = False, None, 0.0
+
+    def write(f, ests):
+        nonlocal last
+        for e in ests:
+            vals = [str(e.window), repr(e.t_start_us), str(e.index), f"{e.score:.6g}"]
+            vals += [str(int(e.empty)), str(e.active_pixels), f"{e.latency_s * 1e3:.4g}"]
+            if e.empty:
+                vals += [""] * (1 + n_pos)
+            else:
+                last = e
+                vals.append(repr(float(db.times_us[e.index])))
+                vals += [repr(float(v)) for v in (e.position if n_pos else ())]
+            f.write(",".join(vals) + "\n")
+
+    with atomic_path(args.out) as tmp, open(tmp, "w") as f:
+        f.write(",".join(cols) + "\n")
+        try:  # Ctrl-C stops the stream; what was computed is kept and the file completed
+            for packet in paced_packets(chunks, packet_us=args.packet, speed=args.speed):
+                write(f, loc.push(packet))
+                if live and time.perf_counter() - shown > 0.5:
+                    shown = time.perf_counter()
+                    print("\r" + _localize_status(loc.stats(), last), end="", file=sys.stderr)
+            write(f, loc.flush())
+        except KeyboardInterrupt:
+            interrupted = True
+    if live:
+        print(file=sys.stderr)
+    s = loc.stats()
+    if interrupted:
+        print(f"interrupted: kept the {s.estimates:,} estimates computed so far")
+    if s.windows == 0:
+        print(f"{args.events} holds no complete {config.window_us} us window")
+    print(
+        f"localized {s.windows:,} windows ({s.searched:,} searched, {s.empty_windows:,} empty, "
+        f"{s.skipped_empty:,} skipped) of {s.stream_s:.4g} s of stream in {s.busy_s:.4g} s: "
+        f"{s.windows_per_s:,.0f} windows/s, real-time factor {s.real_time_factor:.3g}, latency "
+        f"p50 {s.latency_p50_s * 1e3:.3g} ms, p99 {s.latency_p99_s * 1e3:.3g} ms -> {args.out}"
+    )
+    return 130 if interrupted else 0
 
 
 def cmd_stats(args) -> int:
@@ -391,6 +482,34 @@ def build_parser() -> argparse.ArgumentParser:
         help="search layout: the dense kernel (default), the transposed index (fast for sparse, "
         "sub-ms windows; built on the fly, ~10 s per 10^6 references) or auto (per batch); "
         "all give the same matches",
+    )
+    event_options(p)
+
+    p = add(
+        "localize",
+        "Localise an event stream online, window by window, as it arrives.",
+        "flash-vpr localize db.h5 query.aedat4 --window 0.125ms --speed max --out estimates.csv",
+        cmd_localize,
+    )
+    p.add_argument("database", help="database file from 'flash-vpr index'")
+    p.add_argument("events", help="query event file, replayed as a stream")
+    p.add_argument(
+        "--window", type=_window, default=None, help="window duration (default: the database's)"
+    )
+    p.add_argument(
+        "--speed",
+        type=_speed,
+        default=1.0,
+        help="replay pace: 1 = recorded speed (default), 2 = twice as fast, max = no waiting",
+    )
+    p.add_argument("--packet", type=_window, default="1ms", help="packet duration (default 1ms)")
+    p.add_argument("--out", default="estimates.csv", help="CSV of estimates (written atomically)")
+    p.add_argument("--no-rac", action="store_true", help="disable Reference Activity Compensation")
+    p.add_argument(
+        "--layout",
+        choices=("dense", "transposed", "auto"),
+        default="auto",
+        help="search layout (default auto; all give the same matches)",
     )
     event_options(p)
 
