@@ -44,7 +44,7 @@ emits every empty window (O(gap) estimates, built in bounded chunks).
 
 Memory: the events of the open window, plus per push O(closed non-empty
 windows x words) for frames (at most ``max_batch`` at a time, in spans of at
-most ``SPAN_WINDOWS`` windows) and the returned estimates; the statistics are
+``SPAN_WINDOWS`` start times) and the returned estimates; the statistics are
 a fixed-size histogram.
 """
 
@@ -59,9 +59,10 @@ from fractions import Fraction
 import numpy as np
 
 from .._chunks import check_positive
+from ..bits import pack_frames
 from ..database import ReferenceDatabase
 from ..events import EVENT_DTYPE, make_events, validate_events
-from ..frames import FrameConfig, packed_frames
+from ..frames import FrameConfig, frame_pixel_index
 from ..hybrid import LAYOUTS, HybridIndex
 from ..windows import WindowGrid, as_window_us
 
@@ -74,8 +75,8 @@ __all__ = [
     "as_packet",
 ]
 
-#: At most this many consecutive windows per frame-building call (bounds the
-#: start-time array of :func:`flash_jax.packed_frames`).
+#: At most this many consecutive windows per start-time grid (bounds the array of
+#: :meth:`flash_jax.WindowGrid.starts_us` across a long gap).
 SPAN_WINDOWS = 1 << 16
 
 OVERLOAD_POLICIES = ("raise", "drop_oldest")
@@ -556,7 +557,7 @@ class Localizer:
         for b0 in range(0, len(busy), self.max_batch):
             sel = busy[b0 : b0 + self.max_batch]
             a, b = np.searchsorted(closed_win, [sel[0], sel[-1] + 1], side="left")
-            packed, starts = self._frames(closed[a:b], sel)
+            _, packed, starts = self._frames(closed[a:b], closed_win[a:b])
             idx, score = self._search_batch(packed)
             ready = self._clock() - started
             self._batch_sizes[len(sel)] += 1
@@ -577,34 +578,37 @@ class Localizer:
         self._next = max(self._next, close_to)
         return out
 
-    def _frames(self, events: np.ndarray, windows: np.ndarray):
-        """Packed frames and starts of the sorted absolute ``windows`` (offline functions)."""
-        packed, starts = [], []
+    def _frames(self, events: np.ndarray, win: np.ndarray):
+        """Packed frames and starts of the windows ``win`` of ``events`` hold (sorted, absolute).
+
+        The offline rules piece by piece (the pieces of :func:`flash_jax.packed_frames`,
+        which is checked equal to this in the tests): window membership by
+        :meth:`WindowGrid.index_of` (``win``), pixels by :func:`flash_jax.frames.frame_pixel_index`,
+        bits by :func:`flash_jax.pack_frames`, starts by :meth:`WindowGrid.starts_us`.
+        """
+        windows, row = np.unique(win, return_inverse=True)
+        fw, fh = self.config.frame_size
+        dense = np.zeros((len(windows), fh * fw), dtype=bool)
+        pix = frame_pixel_index(
+            events["x"],
+            events["y"],
+            sensor_size=self.config.sensor_size,
+            frame_size=self.config.frame_size,
+        )
+        dense[row, pix] = True
+        return windows, pack_frames(dense.reshape(-1, fh, fw)), self._starts(windows)
+
+    def _starts(self, windows: np.ndarray) -> np.ndarray:
+        """float64 starts of sorted absolute ``windows``, as the offline grid stamps them."""
+        out = np.empty(len(windows), np.float64)
         i = 0
-        while i < len(windows):
+        while i < len(windows):  # rebased grids of at most SPAN_WINDOWS starts each
             base = self._base(int(windows[i]))
             j = int(np.searchsorted(windows, base + SPAN_WINDOWS, side="left"))
-            group = windows[i:j]
-            grid = self._grid(base, 0)
-            end = grid.t_start + (int(group[-1]) + 1 - base) * self.config.window_us
-            lo, hi = np.searchsorted(
-                events["t"], [math.ceil(self.window_start(int(group[0]))), math.ceil(end)]
-            )
-            p, s = packed_frames(
-                events[lo:hi],
-                self.config.window_us,
-                sensor_size=self.config.sensor_size,
-                frame_size=self.config.frame_size,
-                t_start=grid.t_start,
-                t_end=math.ceil(end),
-                windows=group - base,
-            )
-            packed.append(p)
-            starts.append(s)
+            n = int(windows[j - 1]) + 1 - base
+            out[i:j] = self._grid(base, n).starts_us()[windows[i:j] - base]
             i = j
-        if len(packed) == 1:
-            return packed[0], starts[0]
-        return np.concatenate(packed), np.concatenate(starts)
+        return out
 
     def _estimate(self, w, start, idx, score, pop, frame, ready) -> Estimate:
         if self.top_k is None:
@@ -644,8 +648,7 @@ class Localizer:
         k = self.top_k
         for c0 in range(a, a + emit, SPAN_WINDOWS):
             c1 = min(a + emit, c0 + SPAN_WINDOWS)
-            base = self._base(c0)
-            starts = self._grid(base, c1 - base).starts_us()[c0 - base :]
+            starts = self._starts(np.arange(c0, c1))
             ready = self._clock() - started
             for w, s in zip(range(c0, c1), starts.tolist(), strict=True):
                 out.append(
