@@ -88,27 +88,30 @@ def distinct_rows(frames: np.ndarray) -> int:
 
 
 def bounds(per_push, max_batch: int, row_bytes: int, bandwidth: float, n_windows: int) -> dict:
-    """Per-query and batched bandwidth bounds, as windows/s, for these batches."""
-    per_query = batched = 0
+    """Bandwidth bounds, as windows/s: per query, for the run's batches, for batches of 8 / 64.
+
+    ``rows_*`` count the bit-rows read; a batch reads each distinct row once.
+    """
+    frames = [np.stack(b) for b in ([e.frame for e in p if not e.empty] for p in per_push) if b]
+    rows = dict(per_query=sum(int(np.bitwise_count(f).sum()) for f in frames), run=0)
     n_batches = 0
-    for ests in per_push:
-        busy = [e.frame for e in ests if not e.empty]
-        if not busy:
-            continue
-        frames = np.stack(busy)
-        per_query += int(np.bitwise_count(frames).sum())
-        for b0 in range(0, len(frames), max_batch):
-            batched += distinct_rows(frames[b0 : b0 + max_batch])
+    for f in frames:  # the batches of this run: each push, in chunks of max_batch
+        for b0 in range(0, len(f), max_batch):
+            rows["run"] += distinct_rows(f[b0 : b0 + max_batch])
             n_batches += 1
-    t_query = per_query * row_bytes / bandwidth
-    t_batch = batched * row_bytes / bandwidth
-    return dict(
-        rows_read_per_query_path=per_query,
-        rows_read_batched=batched,
-        distinct_rows_per_batch=batched / max(n_batches, 1),
-        bound_per_query_windows_per_s=n_windows / t_query if t_query else math.inf,
-        bound_batched_windows_per_s=n_windows / t_batch if t_batch else math.inf,
-    )
+    stream = np.concatenate(frames) if frames else np.zeros((0, 1), np.uint32)
+    for b in (8, 64):  # consecutive non-empty windows of the stream, b at a time
+        rows[f"batch_{b}"] = sum(distinct_rows(stream[i : i + b]) for i in range(0, len(stream), b))
+    out = {
+        "rows_per_window": rows["per_query"] / max(len(stream), 1),
+        "distinct_rows_per_batch": rows["run"] / max(n_batches, 1),
+        "distinct_rows_per_8": rows["batch_8"] / max(-(-len(stream) // 8), 1),
+        "distinct_rows_per_64": rows["batch_64"] / max(-(-len(stream) // 64), 1),
+    }
+    for key, n_rows in rows.items():
+        t = n_rows * row_bytes / bandwidth
+        out[f"bound_{key}_windows_per_s"] = n_windows / t if t else math.inf
+    return out
 
 
 def run(db, label, window, events, warm_events, args, bandwidth):
@@ -173,7 +176,7 @@ def markdown(meta, rows) -> str:
         "process; all paths gave identical matches.",
         "",
         "| database | N | window | search | windows/s | real-time factor | p50 | p99 | max | "
-        "mean batch | active px | bound per-query | bound batched | vs baseline |",
+        "mean batch | vs baseline | bound: per query | this run's batches | batches of 64 |",
         "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     key = "windows_per_s_vs_" + meta["baseline"]
@@ -182,16 +185,33 @@ def markdown(meta, rows) -> str:
             f"| {r['database']} | {r['n_refs']:,} | {r['window_ms']:g} ms | {r['search']} | "
             f"{r['windows_per_s']:,.0f} | {r['real_time_factor']:.3g} | "
             f"{r['latency_p50_ms']:.3g} ms | {r['latency_p99_ms']:.3g} ms | "
-            f"{r['latency_max_ms']:.3g} ms | {r['mean_batch']:.3g} | "
-            f"{r['mean_active_pixels']:.3g} | {r['bound_per_query_windows_per_s']:,.0f} | "
-            f"{r['bound_batched_windows_per_s']:,.0f} | {r[key]:.2f}x |"
+            f"{r['latency_max_ms']:.3g} ms | {r['mean_batch']:.3g} | {r[key]:.2f}x | "
+            f"{r['bound_per_query_windows_per_s']:,.0f} | {r['bound_run_windows_per_s']:,.0f} | "
+            f"{r['bound_batch_64_windows_per_s']:,.0f} |"
+        )
+    lines += [
+        "",
+        "Bit-rows read (each N/8 bytes): per window, and distinct per batch of consecutive "
+        "non-empty windows:",
+        "",
+        "| database | window | active px | rows / window | distinct / 8 windows | "
+        "distinct / 64 windows |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        if r["search"] != meta["baseline"]:
+            continue
+        lines.append(
+            f"| {r['database']} | {r['window_ms']:g} ms | {r['mean_active_pixels']:.3g} | "
+            f"{r['rows_per_window']:.3g} | {r['distinct_rows_per_8']:.3g} | "
+            f"{r['distinct_rows_per_64']:.3g} |"
         )
     lines += [
         "",
         "Real-time factor = stream time / wall time inside `push`/`flush` (>= 1 keeps up; "
         "8,000 windows/s at 0.125 ms). Latency = wall time from the start of the `push` that "
         "closed a window to its estimate. Bounds = windows / (bit-rows read x N/8 bytes / "
-        "streaming bandwidth): per-query reads every window's active rows, batched reads each "
+        "streaming bandwidth): per query, every window reads its active rows; for batches, each "
         "distinct row once per batch (what a batched transposed kernel could reach).",
         "",
     ]
