@@ -519,3 +519,60 @@ def test_cli_localize_errors_are_one_line(files, tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["localize", str(db_path), str(ev_path), "--speed", "fast"])
+
+
+# --------------------------------------------------------------------------- the experiment
+
+
+@pytest.mark.slow
+def test_online_latency_script_reports_the_offline_windows(tmp_path):
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+    import online_latency
+
+    cache, out = tmp_path / "sim", tmp_path / "out"
+    rows = online_latency.main(
+        [
+            "--duration",
+            "0.6",
+            "--cache",
+            str(cache),
+            "--n-refs",
+            "3000",
+            "--windows",
+            "1ms",
+            "--stream-s",
+            "0.02",
+            "--start-s",
+            "0.3",
+            "--warm-s",
+            "0.01",
+            "--bandwidth-bytes",
+            str(1 << 20),
+            "--out",
+            str(out),
+        ]
+    )
+    from flash_jax.simulator import synthetic_pair
+
+    _, qry = synthetic_pair(preset="indoor", duration_s=0.6, cache_dir=cache)
+    t0 = int(qry.events["t"][0] + 0.3e6)
+    packed, _ = fj.packed_frames(fj.events_between(qry.events, t0, t0 + 20_000), "1ms")
+    active = np.bitwise_count(packed).sum(axis=1)
+    assert [(r["database"], r["search"]) for r in rows] == [
+        ("own", "per-query"),
+        ("own", "batched"),
+        ("qcr-scale", "per-query"),
+        ("qcr-scale", "batched"),
+    ]
+    for r in rows:
+        assert r["windows"] == len(packed) and r["searched"] == int((active > 0).sum())
+        assert r["mean_active_pixels"] == pytest.approx(active[active > 0].mean())
+        assert r["real_time_factor"] == pytest.approx(r["stream_s"] / r["busy_s"])
+    assert rows[2]["n_refs"] == 3000
+    saved = json.loads((out / "online_latency.json").read_text())
+    assert saved["rows"] == json.loads(json.dumps(rows))
+    assert "| qcr-scale | 3,000 | 1 ms | batched |" in (out / "online_latency.md").read_text()
