@@ -256,6 +256,7 @@ def test_overload_raise_keeps_the_packet_and_drop_oldest_counts(db):
     with pytest.raises(LocalizerOverload, match="max_pending=5"):
         loc.push(ev)
     assert loc.open_window == 0 and loc.stats().windows == 0  # nothing consumed
+    assert loc.t_start is None
     got = []
     for i in range(0, len(ev), 3):  # small packets keep up
         got += loc.push(ev[i : i + 3])

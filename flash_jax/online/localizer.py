@@ -369,19 +369,26 @@ class Localizer:
                 return []
             self._check_order(events)
             newest = int(events["t"][-1])
-            self._t_seen = newest if self._t_seen is None else max(newest, self._t_seen)
-            if self._t0 is None:
+            t_seen = newest if self._t_seen is None else max(newest, self._t_seen)
+            first_packet = self._t0 is None
+            if first_packet:
                 self._t0 = int(events["t"][0])
             events = events[events["t"] >= self._t0]  # before window 0: ignored, as offline
-            if not events.size:
+            t_last = int(events["t"][-1]) if events.size else None
+            if t_last is None:
+                self._t_seen = t_seen
                 return []
-            t_last = int(events["t"][-1])
             if self._t_last is not None:
                 t_last = max(t_last, self._t_last)
             # the window of the newest event stays open; every window before it is closed
             close_to = int(self._window_of(np.array([t_last]))[0])
-            out = self._close(self._merged(events), close_to, started)
-            self._t_last = t_last
+            try:
+                out = self._close(self._merged(events), close_to, started)
+            except LocalizerOverload:  # the packet is not consumed: state as before
+                if first_packet:
+                    self._t0 = None
+                raise
+            self._t_seen, self._t_last = t_seen, t_last
             return out
         finally:
             self._end_call(started)
