@@ -412,29 +412,25 @@ def files(tmp_path, db):
     return db_path, ev_path, ev
 
 
+def _localize(db_path, ev_path, out):
+    from flash_jax.cli import main
+
+    argv = ["localize", str(db_path), str(ev_path), "--window", "1ms", "--speed", "max"]
+    return main([*argv, "--out", str(out)])
+
+
 def _rows(path):
     with open(path) as f:
         return list(csv.DictReader(f))
 
 
-def test_cli_localize_writes_the_offline_matches(files, tmp_path, db, capsys):
-    from flash_jax.cli import main
+def test_cli_localize_writes_the_offline_matches(files, tmp_path, db, capsys, monkeypatch):
+    import sys
 
     db_path, ev_path, ev = files
     out = tmp_path / "est.csv"
-    rc = main(
-        [
-            "localize",
-            str(db_path),
-            str(ev_path),
-            "--window",
-            "1ms",
-            "--speed",
-            "max",
-            "--out",
-            str(out),
-        ]
-    )
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)  # the live status line
+    rc = _localize(db_path, ev_path, out)
     assert rc == 0
     rows = _rows(out)
     packed, starts = _offline(db, ev, "1ms")
@@ -447,32 +443,17 @@ def test_cli_localize_writes_the_offline_matches(files, tmp_path, db, capsys):
     assert [float(r["position_0"]) for r in rows if r["empty"] == "0"] == db.positions[
         idx, 0
     ].tolist()
-    text = capsys.readouterr().out
+    captured = capsys.readouterr()
+    text = captured.out
     assert f"{len(packed):,} windows" in text and "real-time factor" in text
+    assert "\r" in captured.err and "windows/s" in captured.err and "ref " in captured.err
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
 def test_cli_localize_ctrl_c_keeps_what_was_computed(files, tmp_path, monkeypatch, capsys):
-    from flash_jax.cli import main
-
     db_path, ev_path, _ = files
     full = tmp_path / "full.csv"
-    assert (
-        main(
-            [
-                "localize",
-                str(db_path),
-                str(ev_path),
-                "--window",
-                "1ms",
-                "--speed",
-                "max",
-                "--out",
-                str(full),
-            ]
-        )
-        == 0
-    )
+    assert _localize(db_path, ev_path, full) == 0
     calls = {"n": 0}
     push = Localizer.push
 
@@ -484,19 +465,7 @@ def test_cli_localize_ctrl_c_keeps_what_was_computed(files, tmp_path, monkeypatc
 
     monkeypatch.setattr(Localizer, "push", interrupted)
     part = tmp_path / "part.csv"
-    rc = main(
-        [
-            "localize",
-            str(db_path),
-            str(ev_path),
-            "--window",
-            "1ms",
-            "--speed",
-            "max",
-            "--out",
-            str(part),
-        ]
-    )
+    rc = _localize(db_path, ev_path, part)
     assert rc == 130
     got, want = _rows(part), _rows(full)
     assert 0 < len(got) < len(want)
