@@ -250,6 +250,28 @@ def test_a_gap_of_an_hour_is_bounded(db):
     assert ests[-1].t_start_us == float(hour)
 
 
+@pytest.mark.parametrize("cuts", [[], [2]])
+def test_gaps_longer_than_a_start_grid_keep_exact_starts(db, cuts):
+    # 15.625 us = 125/8: starts are whole microseconds every 8 windows only; the gap
+    # spans more than SPAN_WINDOWS windows, so starts come from several rebased grids
+    ev = _ev([3, 40, 2_100_003, 2_100_004, 2_500_000])
+    assert (2_500_000 * 8) // 125 > 2 * fj.online.SPAN_WINDOWS
+    loc = Localizer(
+        db, "15.625us", frame_config=_config("15.625us"), keep_frames=True, max_empty_run=None
+    )
+    ests = _run(loc, ev, cuts)
+    _check_against_offline(db, ests, ev, "15.625us")
+
+
+def test_localize_help_has_an_example(capsys):
+    from flash_jax.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["localize", "--help"])
+    assert exc.value.code == 0
+    assert "flash-vpr localize" in capsys.readouterr().out.split("Example:")[1]
+
+
 def test_overload_raise_keeps_the_packet_and_drop_oldest_counts(db):
     ev = _stream(np.random.default_rng(8), 200, 5_000)  # ~all 0.125 ms windows busy
     loc = Localizer(db, "125us", frame_config=_config("125us"), max_pending=5)
