@@ -42,10 +42,11 @@ windows emits at most ``max_empty_run`` estimates (the rest are counted in
 jump), so a gap of hours takes O(1) time and memory. ``max_empty_run=None``
 emits every empty window (O(gap) estimates, built in bounded chunks).
 
-Memory: the events of the open window, plus per push O(closed non-empty
-windows x words) for frames (at most ``max_batch`` at a time, in spans of at
-``SPAN_WINDOWS`` start times) and the returned estimates; the statistics are
-a fixed-size histogram.
+Memory: the events of the open window, plus per search batch (at most
+``max_batch`` windows) a bool scratch of ``W x H`` bytes and the packed frame
+of each window (23 MB at the default 4,096 windows of 86x65), start times in
+grids of at most ``SPAN_WINDOWS``, and the returned estimates; the
+statistics are a fixed-size histogram.
 """
 
 from __future__ import annotations
