@@ -215,9 +215,9 @@ def cmd_localize(args) -> int:
             write(f, loc.flush())
         except KeyboardInterrupt:
             interrupted = True
-    if live:
-        print(file=sys.stderr)
     s = loc.stats()
+    if live:  # the final status, then a newline
+        print("\r" + _localize_status(s, last), file=sys.stderr)
     if interrupted:
         print(f"interrupted: kept the {s.estimates:,} estimates computed so far")
     if s.windows == 0:
