@@ -220,8 +220,9 @@ class Localizer:
 
     Args:
       index_or_database: a :class:`flash_jax.ReferenceDatabase` (positions
-        and frame config come with it; its dense and transposed layouts are
-        built once and cached) or a :class:`flash_jax.HybridIndex`.
+        and frame config come with it; the layouts ``layout`` needs are
+        built here, once, and cached in the database: ~10 s per 10^6
+        references for the transposed one) or a :class:`flash_jax.HybridIndex`.
       window: window duration (µs or a string such as ``"0.125ms"``); None =
         the database's (or ``frame_config``'s) window.
       frame_config: sensor and frame size of the queries; None = the
@@ -313,6 +314,10 @@ class Localizer:
         self.keep_frames = bool(keep_frames)
         self._clock = clock
         self._positions = None if self._database is None else self._database.positions
+        if self._database is not None:  # build the layouts now, not in the first push
+            self._database.prepared()
+            if layout != "dense":
+                self._database.transposed()
         num, den = self.config.window_us.numerator, self.config.window_us.denominator
         self._num, self._den = num, den
         self._t0 = None if t_start is None else _whole_us("t_start", t_start)
