@@ -114,6 +114,7 @@ def streams(draw):
     return ev, cuts, window, t_start
 
 
+@pytest.mark.slow  # ~30 s: 60 packetisations, the first compiles each batch shape
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(case=streams())
 def test_any_packetisation_gives_the_offline_frames_and_matches(db, case):
@@ -157,7 +158,7 @@ def test_layouts_and_batches_give_the_same_estimates(db, layout):
 
 def test_top_k_and_positions(db):
     ev = _stream(np.random.default_rng(6), 300, 20_000)
-    loc = Localizer(db, "1ms", frame_config=_config("1ms"), top_k=3, layout="dense")
+    loc = Localizer(db, "1ms", frame_config=_config("1ms"), top_k=3, layout="transposed")
     ests = _run(loc, ev, [50, 51, 200])
     packed, _ = _offline(db, ev, "1ms")
     busy = np.bitwise_count(packed).sum(axis=1) > 0
