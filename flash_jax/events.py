@@ -16,13 +16,19 @@ slices a time range in O(log n).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
     "DAVIS346",
     "EVENT_DTYPE",
+    "check_bool",
+    "check_int",
+    "check_sensor_size",
     "events_between",
     "make_events",
+    "time_bound_us",
     "validate_events",
 ]
 
@@ -33,88 +39,174 @@ DAVIS346: tuple[int, int] = (346, 260)
 EVENT_DTYPE = np.dtype([("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "i1")])
 
 _UINT16_MAX = np.iinfo(np.uint16).max
+_INT64_MAX = np.iinfo(np.int64).max
 
 
-def _check_sensor_size(sensor_size) -> tuple[int, int]:
+def check_int(name: str, value, *, minimum=None) -> int:
+    """``value`` as a Python int, or a TypeError/ValueError naming ``name``.
+
+    Accepts Python and numpy integers only: ``True``, ``2.0``, ``2.5``,
+    ``"2"`` and NaN are refused (never truncated).
+    """
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
+        raise TypeError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return value
+
+
+def check_bool(name: str, value) -> bool:
+    """``value`` as a bool, or a TypeError naming ``name`` (0/1/"yes" are refused)."""
+    if not isinstance(value, bool | np.bool_):
+        raise TypeError(f"{name} must be True or False, got {value!r} ({type(value).__name__})")
+    return bool(value)
+
+
+def check_sensor_size(sensor_size, *, name: str = "sensor_size") -> tuple[int, int]:
+    """``(width, height)`` as two positive ints that fit uint16 coordinates.
+
+    Raises:
+      TypeError: not a pair, or an element that is not an integer (bools,
+        floats such as ``346.7`` or ``346.0`` and strings are refused, not
+        truncated).
+      ValueError: non-positive or wider than 65536.
+    """
+    if isinstance(sensor_size, str | bytes) or not hasattr(sensor_size, "__len__"):
+        raise TypeError(f"{name} must be a pair (width, height) of integers, got {sensor_size!r}")
     try:
-        width, height = (int(v) for v in sensor_size)
+        width, height = sensor_size
     except (TypeError, ValueError):
         raise TypeError(
-            f"sensor_size must be a pair (width, height) of integers, got {sensor_size!r}"
+            f"{name} must be a pair (width, height) of integers, got {sensor_size!r}"
         ) from None
+    for v in (width, height):
+        if isinstance(v, bool | np.bool_) or not isinstance(v, int | np.integer):
+            raise TypeError(
+                f"{name} must be a pair (width, height) of integers, got {sensor_size!r} "
+                f"({type(v).__name__} {v!r})"
+            )
+    width, height = int(width), int(height)
     if not (0 < width <= _UINT16_MAX + 1 and 0 < height <= _UINT16_MAX + 1):
         raise ValueError(
-            f"sensor_size must be positive and fit uint16 coordinates, got {(width, height)}"
+            f"{name} must be positive and fit uint16 coordinates, got {(width, height)}"
         )
     return width, height
 
 
+def _first(mask: np.ndarray) -> int:
+    return int(np.argmax(mask))
+
+
 def _as_integer_array(name: str, values) -> np.ndarray:
+    """A 1-D integer (or whole-valued float) array, checked in O(n) without copies."""
     arr = np.asarray(values)
     if arr.ndim != 1:
         raise ValueError(f"{name} must be a 1-D array, got shape {arr.shape}")
-    if arr.dtype == bool or not (
-        np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
-    ):
-        if arr.size == 0:
-            return arr.astype(np.int64)
+    if arr.size == 0:
+        if arr.dtype.kind in "iuf" or arr.dtype == object or arr.dtype.kind in "USV":
+            return np.empty(0, np.int64)
+    if arr.dtype.kind not in "iuf":
         raise TypeError(f"{name} must hold integers, got dtype {arr.dtype}")
-    if np.issubdtype(arr.dtype, np.floating):
-        if not np.all(np.isfinite(arr)):
-            bad = int(np.flatnonzero(~np.isfinite(arr))[0])
+    if arr.dtype.kind == "f":
+        lo, hi = arr.min(), arr.max()
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            bad = _first(~np.isfinite(arr))
             raise ValueError(f"{name} holds a non-finite value at index {bad}: {arr[bad]}")
-        if not np.all(arr == np.round(arr)):
-            bad = int(np.flatnonzero(arr != np.round(arr))[0])
+        if lo < -(2.0**63) or hi >= 2.0**63:
+            raise ValueError(f"{name} overflows int64: values span [{lo}, {hi}]")
+        whole = np.equal(np.floor(arr), arr)
+        if not whole.all():
+            bad = _first(~whole)
             raise ValueError(
                 f"{name} must hold whole numbers, got {arr[bad]} at index {bad}"
                 + (" (timestamps are integer microseconds)" if name == "t" else "")
             )
-        if np.any(np.abs(arr) > 2**62):
-            raise ValueError(f"{name} overflows int64")
+    elif arr.dtype == np.uint64 and arr.size and arr.max() > _INT64_MAX:
+        raise ValueError(f"{name} overflows int64: max {arr.max()}")
     return arr
 
 
 def _polarity(p) -> np.ndarray:
+    """bool / 0,1 / -1,+1 polarities, checked in O(n) with min/max (no np.unique)."""
     arr = np.asarray(p)
     if arr.ndim != 1:
         raise ValueError(f"p must be a 1-D array, got shape {arr.shape}")
-    if arr.dtype == bool:
-        return arr.astype(np.int8)
-    if arr.size == 0:
-        return arr.astype(np.int8)
-    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+    if arr.dtype == bool or arr.size == 0:
+        return arr
+    if arr.dtype.kind not in "iuf":
         raise TypeError(f"p must be bool, 0/1 or -1/+1, got dtype {arr.dtype}")
-    values = np.unique(arr)
-    allowed_01 = np.isin(values, [0, 1]).all()
-    allowed_pm = np.isin(values, [-1, 1]).all()
-    if not (allowed_01 or allowed_pm):
+    lo, hi = arr.min(), arr.max()
+    if lo >= 0 and hi <= 1:
+        ok = True if arr.dtype.kind in "iu" else bool(((arr == 0) | (arr == 1)).all())
+    elif lo == -1 and hi <= 1:
+        ok = not (arr == 0).any()
+        if ok and arr.dtype.kind == "f":
+            ok = bool(((arr == -1) | (arr == 1)).all())
+    else:
+        ok = False
+    if not ok:
+        values = np.unique(arr)  # only on the error path
         raise ValueError(f"p must be bool, 0/1 or -1/+1, got values {values[:8].tolist()}")
-    return (arr > 0).astype(np.int8)
+    return arr
+
+
+def _first_decrease(t: np.ndarray) -> int | None:
+    """Index ``i`` of the first ``t[i] < t[i-1]``, or None; exact for any int64 range.
+
+    Compares neighbours instead of ``np.diff`` (which overflows int64 when
+    the values span more than 2**63), in blocks so the temporary mask stays
+    small.
+    """
+    block = 1 << 20
+    n = len(t)
+    for start in range(1, n, block):
+        stop = min(n, start + block)
+        dec = t[start:stop] < t[start - 1 : stop - 1]
+        if dec.any():
+            return start + _first(dec)
+    return None
+
+
+def _check_coordinates(name, arr, limit, width, height):
+    if arr.size and (arr.min() < 0 or arr.max() >= limit):
+        bad = _first((arr < 0) | (arr >= limit))
+        raise ValueError(
+            f"{name}[{bad}] = {arr[bad]} is outside the sensor "
+            f"{width}x{height} (need 0 <= {name} < {limit})"
+        )
 
 
 def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False) -> np.ndarray:
     """Build a validated event stream from separate arrays.
 
+    Validation is O(n): min/max and one comparison per element per check (no
+    ``np.unique``, no ``np.diff``); the only allocation of event size is the
+    result itself, plus boolean masks of at most 2**20 elements, and for
+    ``sort=True`` on unsorted input one permutation.
+
     Args:
       t: timestamps in microseconds, shape ``(n,)``; any integer dtype, or
-        floats holding whole numbers.
+        floats holding whole numbers (within int64).
       x: pixel columns, shape ``(n,)``, ``0 <= x < width``.
       y: pixel rows, shape ``(n,)``, ``0 <= y < height``.
       p: polarities, shape ``(n,)``: bool, 0/1 or -1/+1 (``p > 0`` is ON).
-      sensor_size: ``(width, height)`` of the sensor.
+      sensor_size: ``(width, height)`` of the sensor, two integers (bools and
+        floats are refused, not truncated).
       sort: if True, unsorted timestamps are sorted (stable, so events with
-        equal timestamps keep their order); if False they raise.
+        equal timestamps keep their order); if False they raise. Must be a bool.
 
     Returns:
       A structured array of dtype :data:`EVENT_DTYPE`, shape ``(n,)``.
 
     Raises:
       ValueError: unequal lengths, coordinates outside the sensor, negative
-        coordinates, unsorted timestamps (naming the first offending index)
-        or invalid polarity values.
-      TypeError: non-numeric inputs.
+        coordinates, unsorted timestamps (naming the first offending index),
+        values overflowing int64 or invalid polarity values.
+      TypeError: non-numeric inputs, a non-integer sensor size, a non-bool ``sort``.
     """
-    width, height = _check_sensor_size(sensor_size)
+    width, height = check_sensor_size(sensor_size)
+    sort = check_bool("sort", sort)
     t = _as_integer_array("t", t)
     x = _as_integer_array("x", x)
     y = _as_integer_array("y", y)
@@ -122,30 +214,25 @@ def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False) -> np.n
     lengths = {"t": len(t), "x": len(x), "y": len(y), "p": len(p)}
     if len(set(lengths.values())) != 1:
         raise ValueError(f"event arrays must have equal lengths, got {lengths}")
-    for name, arr, limit in (("x", x, width), ("y", y, height)):
-        if arr.size and (arr.min() < 0 or arr.max() >= limit):
-            bad = int(np.flatnonzero((arr < 0) | (arr >= limit))[0])
-            raise ValueError(
-                f"{name}[{bad}] = {arr[bad]} is outside the sensor "
-                f"{width}x{height} (need 0 <= {name} < {limit})"
-            )
-    if t.dtype == np.uint64 and t.size and t.max() > np.iinfo(np.int64).max:
-        raise ValueError("t overflows int64 microseconds")
+    _check_coordinates("x", x, width, width, height)
+    _check_coordinates("y", y, height, width, height)
     events = np.empty(len(t), dtype=EVENT_DTYPE)
     events["t"] = t
     events["x"] = x
     events["y"] = y
-    events["p"] = p
-    if events.size > 1:
-        decreasing = np.flatnonzero(np.diff(events["t"]) < 0)
-        if decreasing.size:
-            if not sort:
-                i = int(decreasing[0]) + 1
-                raise ValueError(
-                    f"timestamps are not sorted: t[{i}] = {events['t'][i]} < "
-                    f"t[{i - 1}] = {events['t'][i - 1]} (pass sort=True to sort them)"
-                )
-            events = events[np.argsort(events["t"], kind="stable")]
+    if p.dtype == bool or (p.size and p.min() >= 0):
+        events["p"] = p
+    else:
+        np.greater(p, 0, out=events["p"], casting="unsafe")
+    bad = _first_decrease(events["t"])
+    if bad is not None:
+        if not sort:
+            i = bad
+            raise ValueError(
+                f"timestamps are not sorted: t[{i}] = {events['t'][i]} < "
+                f"t[{i - 1}] = {events['t'][i - 1]} (pass sort=True to sort them)"
+            )
+        events = events[np.argsort(events["t"], kind="stable")]
     return events
 
 
@@ -176,26 +263,19 @@ def validate_events(events, *, sensor_size=DAVIS346) -> np.ndarray:
         raise TypeError(f"events lack the field(s) {missing}; they have {list(names)}")
     if events.ndim != 1:
         raise ValueError(f"events must be 1-D, got shape {events.shape}")
-    width, height = _check_sensor_size(sensor_size)
+    width, height = check_sensor_size(sensor_size)
     if events.dtype == EVENT_DTYPE:
         if events.size:
-            for name, limit in (("x", width), ("y", height)):
-                arr = events[name]
-                if arr.max() >= limit:
-                    bad = int(np.flatnonzero(arr >= limit)[0])
-                    raise ValueError(
-                        f"{name}[{bad}] = {arr[bad]} is outside the sensor "
-                        f"{width}x{height} (need 0 <= {name} < {limit})"
-                    )
+            _check_coordinates("x", events["x"], width, width, height)
+            _check_coordinates("y", events["y"], height, width, height)
             t = events["t"]
-            if events.size > 1:
-                decreasing = np.flatnonzero(t[1:] < t[:-1])
-                if decreasing.size:
-                    i = int(decreasing[0]) + 1
-                    raise ValueError(
-                        f"timestamps are not sorted: t[{i}] = {t[i]} < t[{i - 1}] = {t[i - 1]}"
-                    )
-            if not np.isin(events["p"], [0, 1]).all():
+            bad = _first_decrease(t)
+            if bad is not None:
+                raise ValueError(
+                    f"timestamps are not sorted: t[{bad}] = {t[bad]} < t[{bad - 1}] = {t[bad - 1]}"
+                )
+            p = events["p"]
+            if p.min() < 0 or p.max() > 1:
                 raise ValueError("p must be 0 (OFF) or 1 (ON) in an EVENT_DTYPE stream")
         return events
     return make_events(
@@ -212,10 +292,12 @@ def events_between(events: np.ndarray, t0, t1) -> np.ndarray:
       t1: end time in microseconds (exclusive); ``None`` = to the end.
 
     Returns:
-      A view of ``events``; O(log n), no mask over the stream.
+      A view of ``events``; O(log n), no mask over the stream. Fractional
+      bounds are exact (see :func:`time_bound_us`).
 
     Raises:
       TypeError: ``events`` is not an event stream, or a bound is not a number.
+      ValueError: a bound is NaN or infinite.
     """
     names = getattr(getattr(events, "dtype", None), "names", None)
     if names is None or "t" not in names:
@@ -223,14 +305,40 @@ def events_between(events: np.ndarray, t0, t1) -> np.ndarray:
             "events must be an event stream (structured array with a 't' field, see "
             f"flash_jax.make_events), got {type(events).__name__}"
         )
-    for name, bound in (("t0", t0), ("t1", t1)):
-        if bound is not None and (
-            isinstance(bound, bool)
-            or not np.isscalar(bound)
-            or not np.issubdtype(np.asarray(bound).dtype, np.number)
-        ):
-            raise TypeError(f"{name} must be a number of microseconds or None, got {bound!r}")
+    t0 = time_bound_us("t0", t0)
+    t1 = time_bound_us("t1", t1)
     t = events["t"]
     lo = 0 if t0 is None else int(np.searchsorted(t, t0, side="left"))
     hi = len(t) if t1 is None else int(np.searchsorted(t, t1, side="left"))
     return events[lo : max(lo, hi)]
+
+
+def time_bound_us(name: str, bound) -> int | None:
+    """A time bound in µs as the exact integer bound for integer timestamps.
+
+    For integer ``t``, ``t >= b`` and ``t < b`` equal ``t >= ceil(b)`` and
+    ``t < ceil(b)``, so a fractional bound (``t0 + 0.7``) is rounded up
+    exactly (``math.ceil`` of the float), never truncated.
+
+    Args:
+      name: the argument's name, for error messages.
+      bound: an int, numpy integer, finite float, or None.
+
+    Returns:
+      ``None`` or a Python int.
+
+    Raises:
+      TypeError: a bool, string or other non-number.
+      ValueError: NaN or infinite.
+    """
+    if bound is None:
+        return None
+    if isinstance(bound, bool | np.bool_) or not isinstance(
+        bound, int | np.integer | float | np.floating
+    ):
+        raise TypeError(f"{name} must be a number of microseconds or None, got {bound!r}")
+    if isinstance(bound, int | np.integer):
+        return int(bound)
+    if not math.isfinite(bound):
+        raise ValueError(f"{name} must be a finite number of microseconds, got {bound!r}")
+    return math.ceil(bound)

@@ -364,3 +364,109 @@ def test_events_between_rejects_non_streams_and_bad_bounds():
         events_between([1, 2, 3], 0, 1)
     with pytest.raises(TypeError, match="t0"):
         events_between(ev, "a", 1)
+
+
+# --- issue 15: values that used to be truncated or misreported -------------------------------
+
+
+@pytest.mark.parametrize(
+    "sensor, error",
+    [
+        ((346.7, 260), TypeError),
+        ((346.0, 260), TypeError),
+        ((True, 260), TypeError),
+        ((346, False), TypeError),
+        (("346", 260), TypeError),
+        ("346x260", TypeError),
+        ((np.float64(346), 260), TypeError),
+    ],
+)
+def test_non_integer_sensor_sizes_are_refused_not_truncated(sensor, error):
+    with pytest.raises(error, match="sensor_size"):
+        make_events([0], [0], [0], [1], sensor_size=sensor)
+
+
+def test_numpy_integer_sensor_size_is_accepted():
+    ev = make_events([0], [345], [259], [1], sensor_size=np.array([346, 260]))
+    assert ev["x"].tolist() == [345]
+
+
+def test_sorted_stream_spanning_more_than_int64_range_is_sorted():
+    # np.diff overflows here (2**63 + 5 wraps negative): the old check called this unsorted.
+    t = [-(2**62) - 5, 2**62]
+    ev = make_events(t, [0, 1], [0, 1], [0, 1])
+    assert ev["t"].tolist() == t
+    with pytest.raises(ValueError, match=r"t\[1\] = -4611686018427387909"):
+        make_events(t[::-1], [0, 1], [0, 1], [0, 1])
+    assert validate_events(ev) is ev
+
+
+@pytest.mark.parametrize("sort", [1, 0, "yes", None, np.int64(1)])
+def test_sort_must_be_a_bool(sort):
+    with pytest.raises(TypeError, match="sort"):
+        make_events([0], [0], [0], [1], sort=sort)
+
+
+def test_float_timestamps_beyond_int64_rejected():
+    with pytest.raises(ValueError, match="overflows int64"):
+        make_events([0.0, 2.0**63], [0, 0], [0, 0], [0, 1])
+
+
+@settings(max_examples=200, deadline=None, phases=PHASES)
+@given(
+    st.lists(st.integers(-(2**63), 2**63 - 1), min_size=2, max_size=30),
+    st.booleans(),
+)
+def test_sortedness_check_matches_python_for_any_int64(values, presort):
+    """Property: unsorted is reported exactly when Python finds a decrease (any int64 span)."""
+    if presort:
+        values = sorted(values)
+    n = len(values)
+    t = np.array(values, dtype=np.int64)
+    decreases = [i for i in range(1, n) if values[i] < values[i - 1]]
+    if decreases:
+        with pytest.raises(ValueError, match=rf"t\[{decreases[0]}\] = "):
+            make_events(t, np.zeros(n), np.zeros(n), np.ones(n))
+        ev = make_events(t, np.zeros(n), np.zeros(n), np.ones(n), sort=True)
+        assert ev["t"].tolist() == sorted(values)
+    else:
+        assert make_events(t, np.zeros(n), np.zeros(n), np.ones(n))["t"].tolist() == values
+
+
+@settings(max_examples=100, deadline=None, phases=PHASES)
+@given(
+    st.one_of(
+        st.booleans(),
+        st.text(max_size=3),
+        st.floats(allow_nan=False).filter(lambda v: v != int(v) if abs(v) < 1e300 else True),
+    ),
+    st.integers(1, 5000),
+)
+def test_sensor_size_property_non_integers_never_accepted(bad, good):
+    for size in ((bad, good), (good, bad)):
+        with pytest.raises(TypeError, match="sensor_size"):
+            make_events([], [], [], [], sensor_size=size)
+
+
+@pytest.mark.parametrize("bound", [float("nan"), float("inf")])
+def test_events_between_rejects_non_finite_bounds(bound):
+    ev = make_events([0, 1, 2], [0, 0, 0], [0, 0, 0], [0, 1, 0])
+    with pytest.raises(ValueError, match="t0"):
+        events_between(ev, bound, None)
+
+
+@settings(max_examples=150, deadline=None, phases=PHASES)
+@given(
+    st.lists(st.integers(0, 50), max_size=30).map(sorted),
+    st.floats(-5, 60, allow_nan=False),
+    st.floats(-5, 60, allow_nan=False),
+)
+def test_events_between_fractional_bounds_are_exact(ts, t0, t1):
+    """Property: fractional bounds keep exactly the events with t0 <= t < t1 (real numbers)."""
+    from fractions import Fraction
+
+    n = len(ts)
+    ev = make_events(ts, np.zeros(n), np.zeros(n), np.ones(n))
+    got = events_between(ev, t0, t1)["t"].tolist()
+    want = [t for t in ts if Fraction(t0) <= t < Fraction(t1)]
+    assert got == want

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..events import _check_sensor_size, events_between, make_events
+from ..events import check_sensor_size, events_between, make_events, time_bound_us
 
 __all__ = ["EventFile"]
 
@@ -46,9 +46,9 @@ def check_path(path) -> Path:
 def resolve_sensor_size(requested, declared, *, fmt: str, path) -> tuple[int, int]:
     """The sensor size to validate against: the file's, the caller's, or an error."""
     if requested is not None:
-        requested = _check_sensor_size(requested)
+        requested = check_sensor_size(requested)
     if declared is not None:
-        declared = _check_sensor_size(declared)
+        declared = check_sensor_size(declared)
     if requested is not None and declared is not None and requested != declared:
         raise ValueError(
             f"{path}: the file declares a {declared[0]}x{declared[1]} sensor but "
@@ -64,15 +64,21 @@ def resolve_sensor_size(requested, declared, *, fmt: str, path) -> tuple[int, in
 
 
 def check_t_range(t_range_us):
-    """Normalise ``t_range_us`` to ``(t0 | None, t1 | None)`` integers."""
+    """Normalise ``t_range_us`` to ``(t0 | None, t1 | None)`` exact integers.
+
+    Fractional bounds are rounded up (exact for integer timestamps, see
+    :func:`flash_jax.events.time_bound_us`); bools, strings and NaN raise.
+    """
     if t_range_us is None:
         return None, None
+    if isinstance(t_range_us, str | bytes) or not hasattr(t_range_us, "__len__"):
+        raise TypeError(f"t_range_us must be a pair (t0, t1), got {t_range_us!r}")
     try:
         t0, t1 = t_range_us
     except (TypeError, ValueError):
         raise TypeError(f"t_range_us must be a pair (t0, t1), got {t_range_us!r}") from None
-    t0 = None if t0 is None else int(t0)
-    t1 = None if t1 is None else int(t1)
+    t0 = time_bound_us("t_range_us[0]", t0)
+    t1 = time_bound_us("t_range_us[1]", t1)
     if t0 is not None and t1 is not None and t1 < t0:
         raise ValueError(f"t_range_us must have t0 <= t1, got ({t0}, {t1})")
     return t0, t1
