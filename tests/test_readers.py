@@ -179,7 +179,7 @@ def test_aedat4_errors(aedat_clip, tmp_path):
         load_events(cut)
     wrong = tmp_path / "wrong.aedat4"
     wrong.write_bytes(b"#!AER-DAT2.0\r\n" + b"\x00" * 64)
-    with pytest.raises(ValueError, match="aedat4 signature"):
+    with pytest.raises(ValueError, match=r"AEDAT 2\.0 \(jAER.*does not read"):
         load_events(wrong)
     with pytest.raises(ValueError, match="is not an AEDAT4 file"):
         load_events(wrong, format="aedat4")

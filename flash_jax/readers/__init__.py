@@ -34,21 +34,46 @@ the sensor size (parquet, DSEC, text, npy) need ``sensor_size=``.
 
 from __future__ import annotations
 
+import numpy as np
+
+from ..events import check_bool, check_int
 from ._common import EventFile, check_path
 from .hdf5 import FORMAT_NAME, FORMAT_VERSION, save_events
 
-__all__ = ["FORMATS", "FORMAT_NAME", "FORMAT_VERSION", "EventFile", "load_events", "save_events"]
+__all__ = [
+    "FORMATS",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "EventFile",
+    "iter_events",
+    "load_events",
+    "save_events",
+    "sniff_format",
+]
 
-FORMATS = ("aedat4", "parquet", "rosbag", "hdf5", "dsec", "text", "npy", "npz")
+FORMATS = (
+    "aedat4",
+    "parquet",
+    "rosbag",
+    "hdf5",
+    "dsec",
+    "text",
+    "npy",
+    "npz",
+    "evt",
+    "dat",
+    "es",
+)
 
 _SIGNATURES = (
     (b"#!AER-DAT4.0", "aedat4"),
     (b"\x89HDF\r\n\x1a\n", "hdf5"),
     (b"PAR1", "parquet"),
     (b"#ROSBAG V2.0", "rosbag"),
+    (b"SQLite format 3\x00", "rosbag"),
+    (b"\x89MCAP", "rosbag"),
     (b"\x93NUMPY", "npy"),
-    (b"PK\x03\x04", "npz"),
-    (b"PK\x05\x06", "npz"),
+    (b"Event Stream", "es"),
 )
 
 _EXTENSIONS = {
@@ -56,40 +81,152 @@ _EXTENSIONS = {
     ".parquet": "parquet",
     ".pq": "parquet",
     ".bag": "rosbag",
+    ".db3": "rosbag",
+    ".mcap": "rosbag",
     ".h5": "hdf5",
     ".hdf5": "hdf5",
     ".txt": "text",
     ".csv": "text",
-    ".dat": "text",
     ".npy": "npy",
     ".npz": "npz",
+    ".zip": "text",
+    ".raw": "evt",
+    ".dat": "dat",
+    ".es": "es",
 }
+
+#: Formats that are recognised by their header but not read, with what reads them.
+UNSUPPORTED = {
+    b"#!AER-DAT2": "AEDAT 2.0 (jAER, e.g. DVS128 Gesture)",
+    b"#!AER-DAT3": "AEDAT 3.1 (cAER / jAER)",
+}
+_UNSUPPORTED_ADVICE = (
+    "no maintained Python decoder for it is a dependency here; convert it to AEDAT4 "
+    "(e.g. with DV's file converter) or decode it with a jAER-compatible reader and pass "
+    "the arrays to flash_jax.make_events"
+)
+
+
+def _percent_header(head: bytes) -> list[str]:
+    lines = []
+    for raw in head.split(b"\n"):
+        if not raw.startswith(b"%"):
+            break
+        lines.append(raw.decode("latin-1").strip().lower())
+    return lines
 
 
 def sniff_format(path) -> str:
     """The format of ``path`` from its first bytes, else from its extension.
 
+    Recognised contents: AEDAT4, HDF5, parquet, ROS1 bag, ROS2 bag (SQLite
+    ``.db3`` / ``.mcap``), ``.npy``, zip (``.npz`` arrays or a zipped text
+    file as rpg_e2vid writes), Event Stream (``Event Stream``), Prophesee
+    ``.raw`` (a ``%`` header with ``% evt 2.0``/``% evt 3.0`` or ``% format
+    EVT2``/``EVT3``) and ``.dat`` (``% Data file containing ...`` or a ``%``
+    header with ``% Version`` in a ``.dat`` file); AEDAT 2/3 are named and refused.
+
     Raises:
       FileNotFoundError: missing file.
-      ValueError: neither the content nor the extension is recognised.
+      ValueError: the content or extension is not recognised, or the format
+        is recognised but not supported (naming it and what reads it).
     """
     path = check_path(path)
     with open(path, "rb") as fh:
-        head = fh.read(16)
+        head = fh.read(4096)
     for magic, fmt in _SIGNATURES:
         if head.startswith(magic):
             return fmt
-    fmt = _EXTENSIONS.get(path.suffix.lower())
+    for magic, name in UNSUPPORTED.items():
+        if head.startswith(magic):
+            raise ValueError(
+                f"{path} is an {name} file, which flash_jax does not read: {_UNSUPPORTED_ADVICE}"
+            )
+    ext = path.suffix.lower()
+    if head.startswith(b"PK\x03\x04") or head.startswith(b"PK\x05\x06"):
+        return "npz" if ext == ".npz" or _zip_holds_npy(path) else "text"
+    if head.startswith(b"%"):
+        lines = _percent_header(head)
+        if any(ln.startswith("% evt ") or ln.startswith("% format evt") for ln in lines):
+            return "evt"
+        if any(ln.startswith("% data file containing") for ln in lines):
+            return "dat"
+        if ext in (".raw", ".dat"):
+            return _EXTENSIONS[ext]
+        raise ValueError(
+            f"{path}: a '%' header ({lines[:3]}) that names neither a Prophesee EVT format "
+            f"(% evt / % format) nor DAT (% Data file containing); pass format='evt' or 'dat'"
+        )
+    fmt = _EXTENSIONS.get(ext)
     if fmt is None:
         raise ValueError(
-            f"cannot tell the format of {path}: no known signature (first bytes {head!r}) "
+            f"cannot tell the format of {path}: no known signature (first bytes {head[:16]!r}) "
             f"and unknown extension {path.suffix!r}; pass format= one of {FORMATS}"
         )
-    if fmt not in ("text",):
+    if fmt != "text" and not (fmt == "evt" and ext == ".raw"):
         raise ValueError(
             f"{path} has the extension {path.suffix!r} but does not start with the "
-            f"{fmt} signature (first bytes {head!r}): wrong format, truncated or corrupt"
+            f"{fmt} signature (first bytes {head[:16]!r}): wrong format, truncated or corrupt"
         )
+    return fmt
+
+
+def _zip_holds_npy(path) -> bool:
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = zf.namelist()
+    except zipfile.BadZipFile:
+        return True  # let the npz reader report the corruption
+    return bool(names) and all(n.endswith(".npy") for n in names)
+
+
+def _reader(fmt):
+    """The reader function for a format name and the options it takes beyond the common ones."""
+    if fmt == "aedat4":
+        from .aedat import read_aedat4
+
+        return read_aedat4
+    if fmt == "parquet":
+        from .parquet import read_parquet
+
+        return read_parquet
+    if fmt == "rosbag":
+        from .rosbag import read_rosbag
+
+        return read_rosbag
+    if fmt == "hdf5":
+        from .hdf5 import read_hdf5
+
+        return read_hdf5
+    if fmt == "dsec":
+        from .hdf5 import read_dsec_hdf5
+
+        return read_dsec_hdf5
+    if fmt == "text":
+        from .text import read_text
+
+        return read_text
+    if fmt in ("evt", "dat", "es"):
+        from functools import partial
+
+        from .prophesee import read_prophesee
+
+        return partial(read_prophesee, format=fmt)
+    from .numpy_files import read_numpy
+
+    return read_numpy
+
+
+def _format_of(path, format) -> str:
+    if format is None:
+        return sniff_format(path)
+    if not isinstance(format, str):
+        raise TypeError(f"format must be a string, one of {FORMATS}, got {format!r}")
+    fmt = format.lower()
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown event format {format!r}; expected one of {FORMATS}")
     return fmt
 
 
@@ -122,34 +259,120 @@ def load_events(
       ImportError: the optional package for the format is not installed.
     """
     path = check_path(path)
-    fmt = sniff_format(path) if format is None else str(format).lower()
-    if fmt not in FORMATS:
-        raise ValueError(f"unknown event format {format!r}; expected one of {FORMATS}")
-    common = dict(sensor_size=sensor_size, sort=sort, t_range_us=t_range_us, **reader_options)
+    fmt = _format_of(path, format)
+    check_bool("sort", sort)
+    return _reader(fmt)(
+        path, sensor_size=sensor_size, sort=sort, t_range_us=t_range_us, **reader_options
+    )
+
+
+def _streaming(fmt):
+    """The chunk generator of a format that streams, else None (load, then slice)."""
     if fmt == "aedat4":
-        from .aedat import read_aedat4
+        from .aedat import iter_aedat4
 
-        return read_aedat4(path, **common)
+        return iter_aedat4
     if fmt == "parquet":
-        from .parquet import read_parquet
+        from .parquet import iter_parquet
 
-        return read_parquet(path, **common)
-    if fmt == "rosbag":
-        from .rosbag import read_rosbag
+        return iter_parquet
+    if fmt in ("evt", "dat", "es"):
+        from functools import partial
 
-        return read_rosbag(path, **common)
-    if fmt == "hdf5":
-        from .hdf5 import read_hdf5
+        from .prophesee import iter_prophesee
 
-        return read_hdf5(path, **common)
-    if fmt == "dsec":
-        from .hdf5 import read_dsec_hdf5
+        return partial(iter_prophesee, format=fmt)
+    if fmt in ("hdf5", "dsec"):
+        from functools import partial
 
-        return read_dsec_hdf5(path, **common)
+        from .hdf5 import iter_hdf5
+
+        return partial(iter_hdf5, dsec=fmt == "dsec")
     if fmt == "text":
-        from .text import read_text
+        from .text import iter_text
 
-        return read_text(path, **common)
-    from .numpy_files import read_numpy
+        return iter_text
+    if fmt == "npy":
+        from .numpy_files import iter_npy
 
-    return read_numpy(path, **common)
+        return iter_npy
+    return None
+
+
+def iter_events(
+    path,
+    *,
+    chunk_events: int = 1_000_000,
+    format=None,
+    sensor_size=None,
+    sort=False,
+    t_range_us=None,
+    **reader_options,
+):
+    """Yield the events of a file in chunks, in bounded memory where the format allows.
+
+    Concatenating the chunks gives exactly ``load_events(path, ...).events``
+    with the same arguments (tested per format). Every chunk except the last
+    has exactly ``chunk_events`` events; an empty file yields nothing.
+
+    How each format streams (memory beyond the current chunk):
+
+    * ``aedat4``: one AEDAT4 packet at a time (``aedat`` decoder).
+    * ``parquet``: one row group at a time.
+    * ``hdf5`` / ``dsec``: ``chunk_events`` rows sliced from the datasets;
+      a time range is found by binary search on ``/events/t`` (or DSEC's
+      ``ms_to_idx``), which assumes the file is sorted outside the range.
+    * ``evt`` / ``dat`` / ``es``: one faery chunk at a time.
+    * ``text``: ``chunk_lines`` lines at a time.
+    * ``npy``: memory-mapped slices.
+    * ``npz``, ``rosbag``: the whole file is loaded, then sliced (compressed
+      archives and bags are not indexed by event).
+    * any format with ``sort=True``: loaded, sorted, then sliced.
+
+    Order across chunk boundaries is checked as in :func:`load_events`, so an
+    unsorted file raises when the first out-of-order event is reached (after
+    the chunks before it were yielded).
+
+    Args:
+      path: the file.
+      chunk_events: events per yielded chunk, a positive integer.
+      format, sensor_size, sort, t_range_us, **reader_options: as :func:`load_events`.
+
+    Returns:
+      A generator of :data:`flash_jax.EVENT_DTYPE` arrays (each owns its memory).
+
+    Raises:
+      As :func:`load_events`; argument errors (bad ``chunk_events``, format,
+      missing file) are raised at the call, not at the first ``next``.
+    """
+    chunk_events = check_int("chunk_events", chunk_events, minimum=1)
+    path = check_path(path)
+    fmt = _format_of(path, format)
+    check_bool("sort", sort)
+    stream = None if sort else _streaming(fmt)
+    kwargs = dict(sensor_size=sensor_size, sort=sort, t_range_us=t_range_us, **reader_options)
+    if stream is None:
+        return _slices(_reader(fmt)(path, **kwargs).events, chunk_events)
+    return _rechunk(stream(path, **kwargs), chunk_events)
+
+
+def _slices(events, chunk_events):
+    for start in range(0, len(events), chunk_events):
+        yield events[start : start + chunk_events].copy()
+
+
+def _rechunk(chunks, chunk_events):
+    """Regroup validated chunks into pieces of exactly ``chunk_events`` (last may be short)."""
+    pending: list = []
+    held = 0
+    for chunk in chunks:
+        while len(chunk):
+            take = min(len(chunk), chunk_events - held)
+            pending.append(chunk[:take])
+            held += take
+            chunk = chunk[take:]
+            if held == chunk_events:
+                yield pending[0].copy() if len(pending) == 1 else np.concatenate(pending)
+                pending, held = [], 0
+    if held:
+        yield pending[0].copy() if len(pending) == 1 else np.concatenate(pending)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..events import check_sensor_size, events_between, make_events, time_bound_us
+from ..events import EVENT_DTYPE, check_sensor_size, events_between, make_events, time_bound_us
 
 __all__ = ["EventFile"]
 
@@ -110,3 +110,57 @@ def sorted_or_raise(events: np.ndarray, *, sort: bool, path) -> np.ndarray:
                 )
             events = events[np.argsort(t, kind="stable")]
     return events
+
+
+class ChunkAssembler:
+    """Validates a stream chunk by chunk: each chunk through :func:`make_events`,
+    the order across chunk boundaries, and the time range.
+
+    Used by the streaming readers; :meth:`concatenate` joins the chunks once
+    (the only copy of event size beyond the chunks themselves).
+    """
+
+    def __init__(self, *, sensor_size, sort, t_range_us, path):
+        self.sensor_size = sensor_size
+        self.sort = sort
+        self.t0, self.t1 = check_t_range(t_range_us)
+        self.path = path
+        self.seen = 0
+        self.last_t = None
+        self.past_end = False
+
+    def add(self, t, x, y, p) -> np.ndarray:
+        """One validated chunk (already cut to the time range)."""
+        try:
+            chunk = make_events(t, x, y, p, sensor_size=self.sensor_size, sort=self.sort)
+        except (ValueError, TypeError) as err:
+            raise type(err)(
+                f"{self.path}: in the chunk starting at event {self.seen}: {err}"
+            ) from None
+        if len(chunk):
+            first = int(chunk["t"][0])
+            if not self.sort and self.last_t is not None and first < self.last_t:
+                raise ValueError(
+                    f"{self.path}: timestamps are not sorted: t[{self.seen}] = {first} < "
+                    f"t[{self.seen - 1}] = {self.last_t} (pass sort=True to sort them)"
+                )
+            self.last_t = int(chunk["t"][-1])
+        self.seen += len(chunk)
+        if self.t0 is not None or self.t1 is not None:
+            if not self.sort and self.t1 is not None and self.last_t is not None:
+                self.past_end = self.last_t >= self.t1
+            chunk = events_between(chunk, self.t0, self.t1)
+        return chunk
+
+    @staticmethod
+    def concatenate(chunks, *, sort, path) -> np.ndarray:
+        """Join validated chunks; with ``sort`` sort the whole stream (stable)."""
+        if not chunks:
+            return np.empty(0, EVENT_DTYPE)
+        if len(chunks) == 1:
+            events = chunks[0] if chunks[0].base is None else chunks[0].copy()
+        else:
+            events = np.concatenate(chunks)
+        if sort:
+            events = sorted_or_raise(events, sort=True, path=path)
+        return events

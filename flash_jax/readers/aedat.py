@@ -7,35 +7,14 @@ size. Timestamps are the file's (Unix) microseconds.
 
 from __future__ import annotations
 
-import numpy as np
+from ._common import ChunkAssembler, EventFile, check_path, resolve_sensor_size
 
-from ._common import EventFile, check_path, finish, resolve_sensor_size
-
-__all__ = ["read_aedat4"]
+__all__ = ["iter_aedat4", "read_aedat4"]
 
 MAGIC = b"#!AER-DAT4.0"
 
 
-def read_aedat4(
-    path, *, sensor_size=None, sort=False, t_range_us=None, stream_id=None
-) -> EventFile:
-    """Read the events of an AEDAT4 file.
-
-    Args:
-      path: the ``.aedat4`` file.
-      sensor_size: optional ``(width, height)``; must equal the stream's.
-      sort: sort unsorted timestamps instead of raising.
-      t_range_us: optional ``(t0, t1)`` µs, keeps ``t0 <= t < t1``.
-      stream_id: which event stream when the file has several (default: the
-        only one).
-
-    Returns:
-      An :class:`EventFile`; ``metadata["stream_id"]`` names the stream.
-
-    Raises:
-      FileNotFoundError, ValueError (not AEDAT4, no/ambiguous event stream,
-      truncated or corrupt, invalid events), ImportError (no ``aedat``).
-    """
+def _open_aedat4(path, sensor_size, stream_id):
     try:
         import aedat
     except ImportError as err:  # pragma: no cover - aedat is in the test extra
@@ -67,22 +46,60 @@ def read_aedat4(
     info = event_streams[stream_id]
     declared = (int(info["width"]), int(info["height"]))
     size = resolve_sensor_size(sensor_size, declared, fmt="AEDAT4", path=path)
-    chunks = []
-    try:
-        for packet in decoder:
-            if packet["stream_id"] == stream_id and "events" in packet:
-                chunks.append(packet["events"])
-    except Exception as err:
-        raise ValueError(f"{path}: AEDAT4 file is truncated or corrupt ({err})") from None
-    if chunks:
-        raw = np.concatenate(chunks)
-        t = raw["t"]
-        if t.size and t.max() > np.iinfo(np.int64).max:
-            raise ValueError(f"{path}: timestamps overflow int64")
-        t, x, y, p = t.astype(np.int64), raw["x"], raw["y"], raw["on"]
-    else:
-        t = x = y = np.empty(0, np.int64)
-        p = np.empty(0, bool)
-    events = finish(t, x, y, p, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+    return path, decoder, streams, stream_id, size
+
+
+def iter_aedat4(path, *, sensor_size=None, sort=False, t_range_us=None, stream_id=None):
+    """Yield validated chunks, one per event packet of the stream (arguments as
+    :func:`read_aedat4`). Memory: one packet at a time; order across packets is checked."""
+    path, decoder, _, stream_id, size = _open_aedat4(path, sensor_size, stream_id)
+    assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+    it = iter(decoder)
+    while True:
+        try:
+            packet = next(it)
+        except StopIteration:
+            break
+        except Exception as err:
+            raise ValueError(f"{path}: AEDAT4 file is truncated or corrupt ({err})") from None
+        if packet["stream_id"] != stream_id or "events" not in packet:
+            continue
+        raw = packet["events"]
+        chunk = assembler.add(raw["t"], raw["x"], raw["y"], raw["on"])
+        if len(chunk):
+            yield chunk
+        if assembler.past_end:
+            break
+
+
+def read_aedat4(
+    path, *, sensor_size=None, sort=False, t_range_us=None, stream_id=None
+) -> EventFile:
+    """Read the events of an AEDAT4 file.
+
+    Packets are decoded by ``aedat`` and validated one by one
+    (:func:`iter_aedat4`); decoding stops at the first packet past
+    ``t_range_us[1]``.
+
+    Args:
+      path: the ``.aedat4`` file.
+      sensor_size: optional ``(width, height)``; must equal the stream's.
+      sort: sort unsorted timestamps instead of raising.
+      t_range_us: optional ``(t0, t1)`` µs, keeps ``t0 <= t < t1``.
+      stream_id: which event stream when the file has several (default: the
+        only one).
+
+    Returns:
+      An :class:`EventFile`; ``metadata["stream_id"]`` names the stream.
+
+    Raises:
+      FileNotFoundError, ValueError (not AEDAT4, no/ambiguous event stream,
+      truncated or corrupt, invalid events), ImportError (no ``aedat``).
+    """
+    path, _, streams, stream_id, size = _open_aedat4(path, sensor_size, stream_id)
+    chunks = list(
+        iter_aedat4(path, sensor_size=size, sort=sort, t_range_us=t_range_us, stream_id=stream_id)
+    )
+    events = ChunkAssembler.concatenate(chunks, sort=sort, path=path)
     meta = {"format": "aedat4", "path": str(path), "stream_id": stream_id, "streams": streams}
     return EventFile(events, size, meta)

@@ -16,7 +16,10 @@
     /ms_to_idx             (k,) index of the first event with t >= i * 1000 µs
 
 DSEC files do not store the sensor size (DSEC's cameras are 640x480), so
-``sensor_size`` must be passed. Returned timestamps are ``t + t_offset``
+``sensor_size`` must be passed. The DSEC release compresses the event
+datasets with the Blosc filter (HDF5 filter 32001): reading them needs the
+``hdf5plugin`` package (in ``flash-jax[readers]``), which is imported when
+installed; without it the error names the filter and the package. Returned timestamps are ``t + t_offset``
 (absolute µs) unless ``apply_t_offset=False``.
 """
 
@@ -65,7 +68,7 @@ def save_events(path, events, *, sensor_size, attrs=None, compression=None) -> P
     Raises:
       ValueError / TypeError: invalid events, sensor size or attrs.
     """
-    import h5py
+    h5py = _import_h5py()
 
     width, height = check_sensor_size(sensor_size)
     events = validate_events(events, sensor_size=(width, height))
@@ -94,8 +97,47 @@ def save_events(path, events, *, sensor_size, attrs=None, compression=None) -> P
     return path
 
 
-def _open(path):
+#: HDF5 filters that released event files use and the package that provides each.
+FILTER_PACKAGES = {
+    32001: ("Blosc", "hdf5plugin"),
+    32004: ("LZ4", "hdf5plugin"),
+    32008: ("Bitshuffle", "hdf5plugin"),
+    32015: ("Zstandard", "hdf5plugin"),
+    307: ("bzip2", "hdf5plugin"),
+}
+
+
+def _import_h5py():
+    """h5py, with the hdf5plugin filters (Blosc for DSEC, ...) registered when installed."""
     import h5py
+
+    try:
+        import hdf5plugin  # noqa: F401  (importing registers the filters)
+    except ImportError:
+        pass
+    return h5py
+
+
+def _missing_filters(dset) -> list[str]:
+    """Names of the filters ``dset`` needs that this HDF5 library cannot decode."""
+    import h5py
+
+    missing = []
+    try:
+        plist = dset.id.get_create_plist()
+        for i in range(plist.get_nfilters()):
+            code = plist.get_filter(i)[0]
+            if not h5py.h5z.filter_avail(code):
+                name, package = FILTER_PACKAGES.get(code, (f"filter {code}", None))
+                hint = f"pip install {package}" if package else "install its HDF5 plugin"
+                missing.append(f"HDF5 filter {code} ({name}; {hint})")
+    except Exception:  # pragma: no cover - property lists of odd files
+        pass
+    return missing
+
+
+def _open(path):
+    h5py = _import_h5py()
 
     with open(path, "rb") as fh:
         head = fh.read(8)
@@ -113,6 +155,12 @@ def _read_dataset(f, name, path, sl=slice(None)):
     except KeyError:
         raise ValueError(f"{path}: missing dataset /{name}; found {_listing(f)}") from None
     except OSError as err:
+        missing = _missing_filters(f[name])
+        if missing:
+            raise ValueError(
+                f"{path}: /{name} is compressed with {', '.join(missing)}; DSEC releases use "
+                "Blosc: pip install hdf5plugin (in flash-jax[readers])"
+            ) from None
         raise ValueError(f"{path}: cannot read /{name}, truncated or corrupt ({err})") from None
 
 
@@ -231,7 +279,7 @@ def read_dsec_hdf5(
     with _open(path) as f:
         names = [f"events/{c}" for c in "xytp"]
         n = _check_lengths(f, names, path)
-        offset = int(np.asarray(f["t_offset"][()]).item()) if "t_offset" in f else 0
+        offset = _t_offset(f, path)
         shift = offset if apply_t_offset else 0
         lo, hi = 0, n
         pushed = False
@@ -267,6 +315,18 @@ def read_dsec_hdf5(
         "read_slice": (lo, hi) if pushed else None,
     }
     return EventFile(events, size, meta)
+
+
+def _t_offset(f, path) -> int:
+    """/t_offset as int µs (0 when absent); any non-integer value is an error naming it."""
+    if "t_offset" not in f:
+        return 0
+    value = np.asarray(f["t_offset"][()])
+    if value.size != 1 or value.dtype.kind not in "iu":
+        raise ValueError(
+            f"{path}: /t_offset must be one integer (µs), got {value!r} of dtype {value.dtype}"
+        )
+    return int(value.reshape(()))
 
 
 def _checked_index(ms_to_idx, k, tds, n, path) -> int:

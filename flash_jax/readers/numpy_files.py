@@ -4,7 +4,7 @@
   dtypes; ``t`` in microseconds; extra fields are ignored).
 * ``.npz``: either one structured array under the key ``events``, or four
   1-D arrays ``t, x, y, p``; an optional ``sensor_size`` array
-  ``[width, height]`` declares the sensor.
+  ``[width, height]`` (integer dtype) declares the sensor.
 
 Files are loaded with ``allow_pickle=False``: object arrays are rejected.
 """
@@ -37,6 +37,15 @@ def _fields_of(arr, path, what):
     return [arr[f] for f in _FIELDS]
 
 
+def _declared_size(value, path):
+    if value.shape != (2,) or value.dtype.kind not in "iu":
+        raise ValueError(
+            f"{path}: the 'sensor_size' array must hold two integers [width, height], "
+            f"got {value.tolist()!r} (dtype {value.dtype}, shape {value.shape})"
+        )
+    return tuple(int(v) for v in value)
+
+
 def read_numpy(path, *, sensor_size=None, sort=False, t_range_us=None) -> EventFile:
     """Read a ``.npy`` or ``.npz`` event file (layouts in the module docstring).
 
@@ -66,7 +75,7 @@ def read_numpy(path, *, sensor_size=None, sort=False, t_range_us=None) -> EventF
             keys = list(loaded.files)
             try:
                 if "sensor_size" in keys:
-                    declared = tuple(int(v) for v in loaded["sensor_size"])
+                    declared = _declared_size(loaded["sensor_size"], path)
                 if "events" in keys:
                     arrays = _fields_of(loaded["events"], path, "'events'")
                 else:

@@ -2,20 +2,18 @@
 
 Columns ``t, x, y, p`` (other columns are ignored); ``t`` is integer
 microseconds (absolute Unix µs in those releases) or an Arrow timestamp.
-The file is read one row group at a time into a preallocated result, so the
-memory beyond the result is one row group. A time range is pushed down: row
+The file is read one row group at a time (:func:`iter_parquet`), so the
+memory beyond the result is the row groups' validated chunks and one row
+group of Arrow data. A time range is pushed down: row
 groups whose ``t`` statistics lie outside it are never read, the rest are
 filtered exactly.
 """
 
 from __future__ import annotations
 
-import numpy as np
+from ._common import ChunkAssembler, EventFile, check_path, check_t_range, resolve_sensor_size
 
-from ..events import EVENT_DTYPE, events_between, make_events
-from ._common import EventFile, check_path, check_t_range, resolve_sensor_size, sorted_or_raise
-
-__all__ = ["read_parquet"]
+__all__ = ["iter_parquet", "read_parquet"]
 
 _COLUMNS = ("t", "x", "y", "p")
 
@@ -39,27 +37,7 @@ def _to_numpy(pa, column, name, path):
     return column.to_numpy(zero_copy_only=False)
 
 
-def read_parquet(path, *, sensor_size=None, sort=False, t_range_us=None, columns=None) -> EventFile:
-    """Read a parquet event table.
-
-    Args:
-      path: the ``.parquet`` file.
-      sensor_size: ``(width, height)``, required (parquet records none; the
-        Brisbane/QCR DAVIS346 is ``(346, 260)``).
-      sort: sort unsorted timestamps (stable) instead of raising.
-      t_range_us: optional ``(t0, t1)`` µs, keeps ``t0 <= t < t1``; row groups
-        entirely outside are skipped using their statistics.
-      columns: optional mapping from ``t, x, y, p`` to the file's column
-        names, e.g. ``{"t": "timestamp", "p": "polarity"}``.
-
-    Returns:
-      An :class:`EventFile`; ``metadata`` has ``row_groups`` (in the file) and
-      ``row_groups_read``.
-
-    Raises:
-      FileNotFoundError, ValueError (not parquet, corrupt, missing column,
-      nulls, unsorted, outside the sensor), ImportError (no pyarrow).
-    """
+def _open_parquet(path, sensor_size, t_range_us, columns):
     pa, pq = _import_pyarrow()
     path = check_path(path)
     size = resolve_sensor_size(sensor_size, None, fmt="parquet", path=path)
@@ -91,28 +69,58 @@ def read_parquet(path, *, sensor_size=None, sort=False, t_range_us=None, columns
                 continue
         keep.append(g)
         total += rg.num_rows
-    out = np.empty(total, dtype=EVENT_DTYPE)
-    n = 0
+    return pa, pf, path, size, names, keep, total
+
+
+def iter_parquet(path, *, sensor_size=None, sort=False, t_range_us=None, columns=None):
+    """Yield validated chunks, one per row group read (arguments as :func:`read_parquet`).
+
+    Memory: one row group at a time. Order across row groups is checked.
+    """
+    pa, pf, path, size, names, keep, _ = _open_parquet(path, sensor_size, t_range_us, columns)
+    assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
     for g in keep:
         try:
             table = pf.read_row_group(g, columns=[names[c] for c in _COLUMNS])
         except (pa.ArrowException, OSError) as err:
             raise ValueError(f"{path}: row group {g} is truncated or corrupt ({err})") from None
         arrays = [_to_numpy(pa, table.column(names[c]), names[c], path) for c in _COLUMNS]
+        del table
         try:
-            chunk = make_events(*arrays, sensor_size=size, sort=sort)
+            chunk = assembler.add(*arrays)
         except (ValueError, TypeError) as err:
-            raise type(err)(f"{path}, row group {g}: {err}") from None
-        if t0 is not None or t1 is not None:
-            if sort or np.all(chunk["t"][1:] >= chunk["t"][:-1]):
-                chunk = events_between(chunk, t0, t1)
-            else:  # pragma: no cover - make_events already raised
-                chunk = chunk[(chunk["t"] >= (t0 or 0)) & (chunk["t"] < (t1 or 2**63 - 1))]
-        out[n : n + len(chunk)] = chunk
-        n += len(chunk)
-    events = sorted_or_raise(out[:n] if n < total else out, sort=sort, path=path)
-    if n < total:
-        events = events.copy()
+            raise type(err)(f"{err} (row group {g})") from None
+        if len(chunk):
+            yield chunk
+
+
+def read_parquet(path, *, sensor_size=None, sort=False, t_range_us=None, columns=None) -> EventFile:
+    """Read a parquet event table.
+
+    Args:
+      path: the ``.parquet`` file.
+      sensor_size: ``(width, height)``, required (parquet records none; the
+        Brisbane/QCR DAVIS346 is ``(346, 260)``).
+      sort: sort unsorted timestamps (stable) instead of raising.
+      t_range_us: optional ``(t0, t1)`` µs, keeps ``t0 <= t < t1``; row groups
+        entirely outside are skipped using their statistics.
+      columns: optional mapping from ``t, x, y, p`` to the file's column
+        names, e.g. ``{"t": "timestamp", "p": "polarity"}``.
+
+    Returns:
+      An :class:`EventFile`; ``metadata`` has ``row_groups`` (in the file) and
+      ``row_groups_read``.
+
+    Raises:
+      FileNotFoundError, ValueError (not parquet, corrupt, missing column,
+      nulls, unsorted, outside the sensor), ImportError (no pyarrow).
+    """
+    _, pf, path, size, _, keep, _ = _open_parquet(path, sensor_size, t_range_us, columns)
+    chunks = list(
+        iter_parquet(path, sensor_size=size, sort=sort, t_range_us=t_range_us, columns=columns)
+    )
+    events = ChunkAssembler.concatenate(chunks, sort=sort, path=path)
+    meta = pf.metadata
     info = {
         "format": "parquet",
         "path": str(path),

@@ -1,0 +1,219 @@
+"""Prophesee EVT2/EVT3 ``.raw`` and ``.dat`` files, and Event Stream ``.es``, via ``faery``.
+
+The bytes are decoded by `faery <https://github.com/aestream/faery>`_ (Rust,
+LGPL-3.0, maintained; install ``flash-jax[prophesee]``). faery was chosen
+over ``expelliarmus`` because it is maintained (expelliarmus' last release is
+from 2023), it also reads Event Stream ``.es``, and it decodes EVT3 time
+wrap-around (the 24-bit µs counter that rolls over every 16.78 s) on
+camera-rate streams, which expelliarmus 1.1.12 does not: on a 40 s EVT3 file
+written by faery, expelliarmus returns timestamps off by multiples of 2**24
+µs. No Prophesee decoder is written here.
+
+Formats and where the sensor size comes from:
+
+* **EVT 2.0 / 3.0 ``.raw``** (Metavision/OpenEB cameras: Gen3, Gen4,
+  IMX636): the ``% format EVT3;width=..;height=..`` or ``% geometry WxH``
+  header line. Gen3 headers carry neither; then ``sensor_size=`` is
+  required (never a default: faery's own fallback is 1280x720). The EVT
+  version comes from the ``% evt`` / ``% format`` line, else
+  ``evt_version=`` (``"evt2"`` or ``"evt3"``). Trigger words are skipped.
+  Timestamps are the camera's µs since its start.
+* **DAT** (``% Data file containing CD events``, versions 1 and 2, event
+  types ``cd`` and ``2d``): the ``% Width`` / ``% Height`` header lines,
+  else ``sensor_size=``. The 4-bit payload is the polarity (must be 0/1).
+* **Event Stream ``.es``** (``Event Stream`` magic, v2): the header's
+  width and height. DVS streams are read as they are; ATIS streams keep
+  their change-detection events (exposure-measurement events are dropped);
+  generic and colour streams are refused.
+
+Decoding speed is faery's (``experiments/reader_speed.py`` measures both);
+events are validated chunk by chunk as faery yields them.
+"""
+
+from __future__ import annotations
+
+from ._common import ChunkAssembler, EventFile, check_path, resolve_sensor_size
+
+__all__ = ["iter_prophesee", "read_prophesee", "PROPHESEE_FORMATS"]
+
+#: format name -> what it is.
+PROPHESEE_FORMATS = {
+    "evt": "Prophesee EVT 2.0 / 3.0 .raw",
+    "dat": "Prophesee DAT (cd / 2d events)",
+    "es": "Event Stream .es",
+}
+_EVT_VERSIONS = ("evt2", "evt3")
+
+
+def _import_faery():
+    try:
+        import faery
+    except ImportError as err:
+        raise ImportError(
+            "reading Prophesee .raw/.dat and Event Stream .es files needs faery: "
+            "pip install flash-jax[prophesee]  (or pip install faery)"
+        ) from err
+    return faery
+
+
+def _open(fmt, path, sensor_size, evt_version):
+    """(faery decoder, declared size or None)."""
+    faery = _import_faery()
+    if fmt == "es":
+        try:
+            decoder = faery.es.Decoder(str(path), 0)
+        except Exception as err:
+            raise ValueError(f"{path}: not a readable Event Stream file ({err})") from None
+        if decoder.event_type not in ("dvs", "atis"):
+            raise ValueError(
+                f"{path}: Event Stream type {decoder.event_type!r} has no DVS polarity events; "
+                "only 'dvs' and 'atis' streams are read"
+            )
+        return decoder, decoder.dimensions
+    module = faery.evt if fmt == "evt" else faery.dat
+    if evt_version is not None and fmt == "evt" and evt_version not in _EVT_VERSIONS:
+        raise ValueError(f"evt_version must be one of {_EVT_VERSIONS}, got {evt_version!r}")
+    version = evt_version if fmt == "evt" else None
+    try:
+        decoder = module.Decoder(str(path), None, version)
+        return decoder, decoder.dimensions
+    except Exception as err:
+        message = str(err)
+        if "no size information" not in message:
+            if "no version information" in message:
+                raise ValueError(
+                    f"{path}: the header does not say whether this is EVT 2.0 or 3.0; "
+                    "pass evt_version='evt2' or 'evt3'"
+                ) from None
+            raise ValueError(
+                f"{path}: not a readable {PROPHESEE_FORMATS[fmt]} file ({err})"
+            ) from None
+    if sensor_size is None:
+        raise ValueError(
+            f"{path}: the {PROPHESEE_FORMATS[fmt]} header records no sensor size "
+            "(Gen3 files do not); pass sensor_size=(width, height), e.g. (640, 480) for Gen3 VGA"
+        )
+    try:
+        decoder = module.Decoder(str(path), tuple(sensor_size), version)
+    except Exception as err:
+        if "no version information" in str(err):
+            raise ValueError(
+                f"{path}: the header does not say whether this is EVT 2.0 or 3.0; "
+                "pass evt_version='evt2' or 'evt3'"
+            ) from None
+        raise ValueError(f"{path}: not a readable {PROPHESEE_FORMATS[fmt]} file ({err})") from None
+    return decoder, None
+
+
+def _columns(fmt, packet, path):
+    """faery packet -> (t, x, y, p) arrays (views where possible), or None to skip."""
+    if fmt == "evt":
+        packet = packet.get("events")
+        if packet is None or len(packet) == 0:
+            return None
+        return packet["t"], packet["x"], packet["y"], packet["on"]
+    if len(packet) == 0:
+        return None
+    if fmt == "dat":
+        payload = packet["payload"]
+        if payload.max() > 1:
+            raise ValueError(
+                f"{path}: DAT payload (polarity) must be 0/1, found {int(payload.max())}"
+            )
+        return packet["t"], packet["x"], packet["y"], payload
+    names = packet.dtype.names
+    if "exposure" in names:  # ATIS: keep change-detection events only
+        packet = packet[~packet["exposure"]]
+        if len(packet) == 0:
+            return None
+        return packet["t"], packet["x"], packet["y"], packet["polarity"]
+    return packet["t"], packet["x"], packet["y"], packet["on"]
+
+
+def iter_prophesee(
+    path, *, format, sensor_size=None, sort=False, t_range_us=None, evt_version=None, info=None
+):
+    """Yield validated event chunks (:data:`flash_jax.EVENT_DTYPE`) as faery decodes them.
+
+    Arguments as :func:`read_prophesee`; ``info`` (a dict) receives
+    ``sensor_size`` and ``declared_size`` before the first chunk. With
+    ``sort=True`` only each chunk is sorted (use :func:`read_prophesee`).
+    """
+    path = check_path(path)
+    fmt = format
+    if fmt not in PROPHESEE_FORMATS:
+        raise ValueError(f"format must be one of {tuple(PROPHESEE_FORMATS)}, got {fmt!r}")
+    decoder, declared = _open(fmt, path, sensor_size, evt_version)
+    size = resolve_sensor_size(sensor_size, declared, fmt=PROPHESEE_FORMATS[fmt], path=path)
+    if info is not None:
+        info.update(sensor_size=size, declared_size=declared)
+        if fmt == "evt":
+            info["evt_version"] = decoder.version
+        elif fmt in ("dat", "es"):
+            info["version"] = decoder.version
+            info["event_type"] = decoder.event_type
+    assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+    with decoder:
+        while True:
+            try:
+                packet = next(decoder)
+            except StopIteration:
+                break
+            except Exception as err:
+                raise ValueError(
+                    f"{path}: faery cannot decode the events ({err}): truncated or corrupt "
+                    "file, or a sensor_size smaller than the recording"
+                ) from None
+            cols = _columns(fmt, packet, path)
+            if cols is None:
+                continue
+            chunk = assembler.add(*cols)
+            if chunk is not None and len(chunk):
+                yield chunk
+            if assembler.past_end:
+                break
+
+
+def read_prophesee(
+    path, *, format, sensor_size=None, sort=False, t_range_us=None, evt_version=None
+) -> EventFile:
+    """Read a Prophesee ``.raw`` (EVT 2.0/3.0), ``.dat`` or Event Stream ``.es`` file.
+
+    Args:
+      path: the file.
+      format: ``"evt"``, ``"dat"`` or ``"es"`` (:func:`flash_jax.load_events`
+        detects it from the header).
+      sensor_size: ``(width, height)``; must equal the header's size when the
+        header has one, required when it has none (module docstring).
+      sort: sort unsorted timestamps (stable) instead of raising.
+      t_range_us: optional ``(t0, t1)`` µs, keeps ``t0 <= t < t1``; decoding
+        stops at the first chunk past ``t1`` when the stream is sorted.
+      evt_version: ``"evt2"``/``"evt3"`` for ``.raw`` headers that do not say.
+
+    Returns:
+      An :class:`EventFile`; ``metadata`` has ``declared_size`` (None when
+      the size came from ``sensor_size=``) and the version/event type.
+
+    Raises:
+      FileNotFoundError, ValueError (unreadable header, no size and no
+      ``sensor_size``, corrupt data, unsorted, outside the sensor),
+      ImportError (no faery).
+    """
+    if evt_version is not None and not isinstance(evt_version, str):
+        raise TypeError(f"evt_version must be 'evt2' or 'evt3', got {evt_version!r}")
+    info: dict = {}
+    chunks = list(
+        iter_prophesee(
+            path,
+            format=format,
+            sensor_size=sensor_size,
+            sort=sort,
+            t_range_us=t_range_us,
+            evt_version=evt_version,
+            info=info,
+        )
+    )
+    path = check_path(path)
+    events = ChunkAssembler.concatenate(chunks, sort=sort, path=path)
+    meta = {"format": format, "path": str(path), **info}
+    return EventFile(events, info["sensor_size"], meta)

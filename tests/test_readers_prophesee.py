@@ -1,0 +1,187 @@
+"""Prophesee EVT2/EVT3 .raw, DAT and Event Stream .es, against faery's own writers/readers.
+
+Every file is written by faery's encoder into tmp_path; the events handed to
+the encoder are the reference (and faery's decoder output is checked to
+agree, so a failure tells which side moved).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import Phase, given, settings
+from hypothesis import strategies as st
+
+from flash_jax.events import EVENT_DTYPE
+from flash_jax.readers import iter_events, load_events
+
+faery = pytest.importorskip(
+    "faery", reason="faery (flash-jax[prophesee]) is not installed: Prophesee/ES readers untested"
+)
+
+PHASES = [Phase.explicit, Phase.reuse, Phase.generate, Phase.shrink]
+SIZE = (640, 480)
+
+
+def camera_like(n=30_000, seed=0, size=SIZE, t_start=16_000_000, span=2_000_000):
+    """A stream as dense as a camera's (gaps << 70 ms), crossing EVT3's 2**24 µs wrap."""
+    rng = np.random.default_rng(seed)
+    ev = np.zeros(n, faery.EVENTS_DTYPE)
+    ev["t"] = t_start + np.sort(rng.integers(0, span, n))
+    ev["x"] = rng.integers(0, size[0], n)
+    ev["y"] = rng.integers(0, size[1], n)
+    ev["on"] = rng.integers(0, 2, n).astype(bool)
+    return ev
+
+
+def as_reference(ev):
+    out = np.empty(len(ev), EVENT_DTYPE)
+    out["t"], out["x"], out["y"] = ev["t"], ev["x"], ev["y"]
+    out["p"] = ev["on"] if "on" in ev.dtype.names else ev["payload"]
+    return out
+
+
+def write_evt(path, ev, version, size=SIZE):
+    with faery.evt.Encoder(str(path), version, False, size, True) as enc:
+        enc.write({"events": ev})
+    return path
+
+
+def faery_decode_evt(path):
+    with faery.evt.Decoder(str(path), None, None) as dec:
+        return np.concatenate([p["events"] for p in dec if "events" in p])
+
+
+@pytest.mark.parametrize("version", ["evt2", "evt3"])
+def test_evt_raw_roundtrip_exact(tmp_path, version):
+    ev = camera_like()
+    assert ev["t"][0] < 2**24 < ev["t"][-1]  # the EVT3 time-high wrap is inside
+    path = write_evt(tmp_path / f"rec_{version}.raw", ev, version)
+    np.testing.assert_array_equal(faery_decode_evt(path), ev)  # the library agrees with itself
+    out = load_events(path)
+    assert out.metadata["format"] == "evt" and out.metadata["evt_version"] == version
+    assert out.sensor_size == SIZE and out.metadata["declared_size"] == SIZE
+    np.testing.assert_array_equal(out.events, as_reference(ev))
+
+
+def test_evt_header_without_size_needs_sensor_size(tmp_path):
+    ev = camera_like(2000)
+    full = write_evt(tmp_path / "a.raw", ev, "evt2").read_bytes()
+    body = full[full.index(b"% geometry") :].split(b"\n", 1)[1]
+    gen3 = tmp_path / "gen3.raw"
+    gen3.write_bytes(b"% Date 2020-01-01 00:00:00\n% evt 2.0\n% end\n" + body)
+    with pytest.raises(ValueError, match=r"records no sensor size.*sensor_size="):
+        load_events(gen3)
+    out = load_events(gen3, sensor_size=SIZE)
+    assert out.sensor_size == SIZE and out.metadata["declared_size"] is None
+    np.testing.assert_array_equal(out.events, as_reference(ev))
+    # A size too small for the events is caught, not clipped.
+    with pytest.raises(ValueError, match="x=330 must be strictly smaller than width=320"):
+        load_events(gen3, sensor_size=(320, 240))
+    # The header's size wins over the caller's when they disagree: an error.
+    with pytest.raises(ValueError, match="declares a 640x480 sensor"):
+        load_events(tmp_path / "a.raw", sensor_size=(1280, 720))
+    # No version line: evt_version= is required, and then used.
+    nover = tmp_path / "nover.raw"
+    nover.write_bytes(b"% geometry 640x480\n% end\n" + body)
+    with pytest.raises(ValueError, match="evt_version"):
+        load_events(nover, format="evt")
+    again = load_events(nover, format="evt", evt_version="evt2")
+    np.testing.assert_array_equal(again.events, as_reference(ev))
+
+
+def test_evt_time_range_and_unsorted(tmp_path):
+    ev = camera_like(20_000)
+    path = write_evt(tmp_path / "r.raw", ev, "evt3")
+    ref = as_reference(ev)
+    t0, t1 = int(ref["t"][5000]) + 0.5, int(ref["t"][15000])
+    got = load_events(path, t_range_us=(t0, t1)).events
+    np.testing.assert_array_equal(got, ref[(ref["t"] >= t0) & (ref["t"] < t1)])
+
+
+@pytest.mark.parametrize("event_type", ["cd", "2d"])
+def test_dat_roundtrip_exact(tmp_path, event_type):
+    src = camera_like(5000, size=(346, 260))
+    ev = np.zeros(len(src), [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("payload", "u1")])
+    ev["t"], ev["x"], ev["y"], ev["payload"] = src["t"], src["x"], src["y"], src["on"]
+    path = tmp_path / f"rec_{event_type}.dat"
+    with faery.dat.Encoder(str(path), "dat2", event_type, False, (346, 260)) as enc:
+        enc.write(ev)
+    out = load_events(path)
+    assert out.metadata["format"] == "dat" and out.metadata["event_type"] == event_type
+    assert out.sensor_size == (346, 260)
+    np.testing.assert_array_equal(out.events, as_reference(ev))
+    # A real DAT header line names the format even with a misleading extension.
+    renamed = tmp_path / "renamed.bin"
+    data = path.read_bytes()
+    renamed.write_bytes(b"% Data file containing CD events.\n" + data)
+    np.testing.assert_array_equal(load_events(renamed).events, as_reference(ev))
+
+
+def test_dat_payload_other_than_polarity_is_an_error(tmp_path):
+    ev = np.zeros(3, [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("payload", "u1")])
+    ev["t"] = [1, 2, 3]
+    ev["payload"] = [0, 5, 1]
+    path = tmp_path / "bad.dat"
+    with faery.dat.Encoder(str(path), "dat2", "cd", False, (346, 260)) as enc:
+        enc.write(ev)
+    with pytest.raises(ValueError, match="payload .*0/1, found 5"):
+        load_events(path)
+
+
+def test_es_dvs_and_atis(tmp_path):
+    src = camera_like(4000, size=(346, 260))
+    path = tmp_path / "rec.es"
+    with faery.es.Encoder(str(path), "dvs", False, (346, 260)) as enc:
+        enc.write(src)
+    out = load_events(path)
+    assert out.metadata["format"] == "es" and out.sensor_size == (346, 260)
+    np.testing.assert_array_equal(out.events, as_reference(src))
+    atis = np.zeros(
+        len(src),
+        [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("exposure", "?"), ("polarity", "?")],
+    )
+    atis["t"], atis["x"], atis["y"], atis["polarity"] = src["t"], src["x"], src["y"], src["on"]
+    atis["exposure"] = np.arange(len(src)) % 3 == 0
+    apath = tmp_path / "atis.es"
+    with faery.es.Encoder(str(apath), "atis", False, (346, 260)) as enc:
+        enc.write(atis)
+    keep = ~atis["exposure"]
+    got = load_events(apath).events
+    assert len(got) == int(keep.sum())
+    np.testing.assert_array_equal(got["t"], atis["t"][keep])
+    np.testing.assert_array_equal(got["p"], atis["polarity"][keep].astype(np.int8))
+    generic = tmp_path / "generic.es"
+    with faery.es.Encoder(str(generic), "generic", False, None):
+        pass
+    with pytest.raises(ValueError, match="'generic' has no DVS polarity events"):
+        load_events(generic)
+
+
+def test_content_sniffing_names_formats(tmp_path):
+    ev = camera_like(500)
+    raw = write_evt(tmp_path / "x.raw", ev, "evt3")
+    odd = tmp_path / "recording.bin"
+    odd.write_bytes(raw.read_bytes())
+    assert load_events(odd).metadata["format"] == "evt"
+    for magic, name in ((b"#!AER-DAT2.0\r\n", "AEDAT 2.0"), (b"#!AER-DAT3.1\r\n", "AEDAT 3.1")):
+        f = tmp_path / "old.aedat"
+        f.write_bytes(magic + b"\x00" * 32)
+        with pytest.raises(ValueError, match=rf"{name}.*does not read"):
+            load_events(f)
+    weird = tmp_path / "weird.txt"
+    weird.write_bytes(b"% something else\n1 2 3 4\n")
+    with pytest.raises(ValueError, match="names neither a Prophesee EVT"):
+        load_events(weird)
+
+
+@settings(max_examples=15, deadline=None, phases=PHASES)
+@given(st.integers(1, 7000), st.sampled_from(["evt2", "evt3"]))
+def test_iter_events_chunks_concatenate_to_load_events(tmp_path_factory, chunk, version):
+    path = tmp_path_factory.mktemp("it") / "r.raw"
+    if not path.exists():
+        write_evt(path, camera_like(6000, seed=3), version)
+    whole = load_events(path).events
+    parts = list(iter_events(path, chunk_events=chunk))
+    assert all(len(p) == chunk for p in parts[:-1]) and 0 < len(parts[-1]) <= chunk
+    np.testing.assert_array_equal(np.concatenate(parts), whole)
