@@ -19,8 +19,8 @@ DSEC files do not store the sensor size (DSEC's cameras are 640x480), so
 ``sensor_size`` must be passed. The DSEC release compresses the event
 datasets with the Blosc filter (HDF5 filter 32001): reading them needs the
 ``hdf5plugin`` package (in ``flash-jax[readers]``), which is imported when
-installed; without it the error names the filter and the package. Returned timestamps are ``t + t_offset``
-(absolute µs) unless ``apply_t_offset=False``.
+installed; without it the error names the filter and the package.
+Returned timestamps are ``t + t_offset`` (absolute µs) unless ``apply_t_offset=False``.
 """
 
 from __future__ import annotations

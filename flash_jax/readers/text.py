@@ -91,7 +91,7 @@ def parse_decimal_us(values, *, time_unit: str = "s") -> np.ndarray:
 
 
 def _parse_t_arrow(column):
-    """pyarrow string/binary column -> (whole int64, first-7-fraction-digits int64, has_dot) or None.
+    """pyarrow string/binary column -> (whole, first 7 fraction digits, has_dot) or None.
 
     None when a value is not a plain non-negative decimal with at most 18
     integer digits (the caller then reruns the exact line reader for its
