@@ -34,6 +34,9 @@ the sensor size (parquet, DSEC, text, npy) need ``sensor_size=``.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 
 from ..events import check_bool, check_int
@@ -219,6 +222,17 @@ def _reader(fmt):
     return read_numpy
 
 
+def _path_and_format(path, format):
+    """The checked path and its format; a ROS2 bag may be its folder."""
+    folder = Path(os.fspath(path))
+    if folder.is_dir() and (folder / "metadata.yaml").exists():
+        if format is not None and format != "rosbag":
+            raise ValueError(f"{folder} is a ROS2 bag folder, not format={format!r}")
+        return folder, "rosbag"
+    path = check_path(path)
+    return path, _format_of(path, format)
+
+
 def _format_of(path, format) -> str:
     if format is None:
         return sniff_format(path)
@@ -258,8 +272,7 @@ def load_events(
         the sensor, sensor size mismatch.
       ImportError: the optional package for the format is not installed.
     """
-    path = check_path(path)
-    fmt = _format_of(path, format)
+    path, fmt = _path_and_format(path, format)
     check_bool("sort", sort)
     return _reader(fmt)(
         path, sensor_size=sensor_size, sort=sort, t_range_us=t_range_us, **reader_options
@@ -346,8 +359,7 @@ def iter_events(
       missing file) are raised at the call, not at the first ``next``.
     """
     chunk_events = check_int("chunk_events", chunk_events, minimum=1)
-    path = check_path(path)
-    fmt = _format_of(path, format)
+    path, fmt = _path_and_format(path, format)
     check_bool("sort", sort)
     stream = None if sort else _streaming(fmt)
     kwargs = dict(sensor_size=sensor_size, sort=sort, t_range_us=t_range_us, **reader_options)
