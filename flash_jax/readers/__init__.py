@@ -300,7 +300,7 @@ def _streaming(fmt):
 
         from .hdf5 import iter_hdf5
 
-        return partial(iter_hdf5, dsec=fmt == "dsec")
+        return partial(iter_hdf5, dsec=True if fmt == "dsec" else None)
     if fmt == "text":
         from .text import iter_text
 

@@ -32,9 +32,23 @@ import numpy as np
 
 from ..atomic import atomic_path
 from ..events import check_sensor_size, validate_events
-from ._common import EventFile, check_path, check_t_range, finish, resolve_sensor_size
+from ._common import (
+    ChunkAssembler,
+    EventFile,
+    check_path,
+    check_t_range,
+    finish,
+    resolve_sensor_size,
+)
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "read_dsec_hdf5", "read_hdf5", "save_events"]
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "iter_hdf5",
+    "read_dsec_hdf5",
+    "read_hdf5",
+    "save_events",
+]
 
 #: Value of the ``format`` attribute of a flash_jax HDF5 event file.
 FORMAT_NAME = "flash_jax.events"
@@ -344,3 +358,80 @@ def _checked_index(ms_to_idx, k, tds, n, path) -> int:
             f"(need t[i-1] < {bound} <= t[i])"
         )
     return i
+
+
+def _bisect(dset, value, lo, hi) -> int:
+    """First index in [lo, hi) of a sorted on-disk dataset with ``dset[i] >= value``."""
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if int(dset[mid]) < value:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+def iter_hdf5(
+    path,
+    *,
+    dsec=None,
+    sensor_size=None,
+    sort=False,
+    t_range_us=None,
+    apply_t_offset=True,
+    chunk_events: int = 1 << 20,
+):
+    """Yield validated chunks of a flash_jax or DSEC HDF5 file, read slice by slice.
+
+    Memory: one slice of ``chunk_events`` rows per dataset. A time range is
+    located by binary search on ``/events/t`` (O(log n) single reads), which
+    assumes the file is sorted outside the range; inside it order is checked.
+
+    Args:
+      path: the file.
+      dsec: True for DSEC layout, False for flash_jax, None to detect.
+      sensor_size, sort, t_range_us: as :func:`read_hdf5` / :func:`read_dsec_hdf5`.
+      apply_t_offset: DSEC only, add ``/t_offset``.
+      chunk_events: rows per slice.
+    """
+    path = check_path(path)
+    t0, t1 = check_t_range(t_range_us)
+    with _open(path) as f:
+        fmt = f.attrs.get("format")
+        if isinstance(fmt, bytes):
+            fmt = fmt.decode()
+        if dsec is None:
+            dsec = fmt is None and "events" in f and "sensor_width" not in f.attrs
+        if dsec:
+            size = resolve_sensor_size(sensor_size, None, fmt="DSEC HDF5", path=path)
+            names = [f"events/{c}" for c in "xytp"]
+            shift = _t_offset(f, path) if apply_t_offset else 0
+        else:
+            if fmt != FORMAT_NAME:
+                raise ValueError(
+                    f"{path}: not a flash_jax event file (format attribute {fmt!r}, "
+                    f"expected {FORMAT_NAME!r}) and not DSEC-style (no /events group)"
+                )
+            declared = (int(f.attrs["sensor_width"]), int(f.attrs["sensor_height"]))
+            size = resolve_sensor_size(sensor_size, declared, fmt="flash_jax HDF5", path=path)
+            names = [f"events/{c}" for c in "txyp"]
+            shift = 0
+        n = _check_lengths(f, names, path)
+        tds = f["events/t"]
+        lo, hi = 0, n
+        if n and not sort:
+            if t0 is not None:
+                lo = _bisect(tds, t0 - shift, 0, n)
+            if t1 is not None:
+                hi = max(lo, _bisect(tds, t1 - shift, lo, n))
+        assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+        for start in range(lo, hi, chunk_events):
+            sl = slice(start, min(hi, start + chunk_events))
+            t, x, y, p = (_read_dataset(f, f"events/{c}", path, sl) for c in "txyp")
+            if shift:
+                if t.dtype.kind not in "iu":
+                    raise TypeError(f"{path}: /events/t must hold integers, has dtype {t.dtype}")
+                t = t.astype(np.int64) + shift
+            chunk = assembler.add(t, x, y, p)
+            if len(chunk):
+                yield chunk

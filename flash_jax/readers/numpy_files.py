@@ -15,9 +15,9 @@ import zipfile
 
 import numpy as np
 
-from ._common import EventFile, check_path, finish, resolve_sensor_size
+from ._common import ChunkAssembler, EventFile, check_path, finish, resolve_sensor_size
 
-__all__ = ["read_numpy"]
+__all__ = ["iter_npy", "read_numpy"]
 
 _FIELDS = ("t", "x", "y", "p")
 
@@ -95,3 +95,32 @@ def read_numpy(path, *, sensor_size=None, sort=False, t_range_us=None) -> EventF
     size = resolve_sensor_size(sensor_size, declared, fmt=fmt, path=path)
     events = finish(*arrays, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
     return EventFile(events, size, {"format": fmt, "path": str(path)})
+
+
+def iter_npy(path, *, sensor_size=None, sort=False, t_range_us=None, chunk_events=1 << 20):
+    """Yield validated chunks of a ``.npy`` structured array through a memory map.
+
+    Memory: one slice of ``chunk_events`` rows at a time (the file is mapped,
+    not read). ``.npz`` archives are compressed/zipped and cannot be mapped:
+    :func:`flash_jax.readers.iter_events` loads those whole.
+    """
+    path = check_path(path)
+    try:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (ValueError, OSError, EOFError) as err:
+        raise ValueError(
+            f"{path}: not a readable .npy file, truncated or corrupt ({err})"
+        ) from None
+    if isinstance(arr, np.lib.npyio.NpzFile):  # pragma: no cover - sniffed as npz
+        arr.close()
+        raise ValueError(f"{path} is an .npz archive; it cannot be memory-mapped")
+    _fields_of(arr, path, "the array")
+    size = resolve_sensor_size(sensor_size, None, fmt="npy", path=path)
+    assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+    for start in range(0, len(arr), chunk_events):
+        part = arr[start : start + chunk_events]
+        chunk = assembler.add(*(np.asarray(part[f]) for f in _FIELDS))
+        if len(chunk):
+            yield chunk
+        if assembler.past_end:
+            return
