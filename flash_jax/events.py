@@ -28,6 +28,7 @@ __all__ = [
     "check_sensor_size",
     "events_between",
     "make_events",
+    "make_events_from_records",
     "time_bound_us",
     "validate_events",
 ]
@@ -169,7 +170,7 @@ def _first_decrease(t: np.ndarray) -> int | None:
 
 
 def _check_coordinates(name, arr, limit, width, height):
-    if arr.size and (arr.min() < 0 or arr.max() >= limit):
+    if arr.size and ((arr.dtype.kind != "u" and arr.min() < 0) or arr.max() >= limit):
         bad = _first((arr < 0) | (arr >= limit))
         raise ValueError(
             f"{name}[{bad}] = {arr[bad]} is outside the sensor "
@@ -216,6 +217,17 @@ def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False) -> np.n
         raise ValueError(f"event arrays must have equal lengths, got {lengths}")
     _check_coordinates("x", x, width, width, height)
     _check_coordinates("y", y, height, width, height)
+    bad = _first_decrease(t)
+    if bad is not None and not sort:
+        t64 = t.astype(np.int64) if t.dtype.kind == "f" else t
+        raise ValueError(
+            f"timestamps are not sorted: t[{bad}] = {t64[bad]} < "
+            f"t[{bad - 1}] = {t64[bad - 1]} (pass sort=True to sort them)"
+        )
+    if t.dtype == np.uint64 and t.size:
+        top = t[-1] if bad is None else t.max()
+        if top > _INT64_MAX:
+            raise ValueError(f"t overflows int64: max {top}")
     events = np.empty(len(t), dtype=EVENT_DTYPE)
     events["t"] = t
     events["x"] = x
@@ -224,14 +236,80 @@ def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False) -> np.n
         events["p"] = p
     else:
         np.greater(p, 0, out=events["p"], casting="unsafe")
-    bad = _first_decrease(events["t"])
     if bad is not None:
-        if not sort:
-            i = bad
-            raise ValueError(
-                f"timestamps are not sorted: t[{i}] = {events['t'][i]} < "
-                f"t[{i - 1}] = {events['t'][i - 1]} (pass sort=True to sort them)"
-            )
+        events = events[np.argsort(events["t"], kind="stable")]
+    return events
+
+
+_VIEW_LAYOUT = {"t": 0, "x": 8, "y": 10}
+
+
+def make_events_from_records(records, *, sensor_size=DAVIS346, sort: bool = False, p="p"):
+    """:func:`make_events` for one structured array of records, zero-copy when it can be.
+
+    When ``records`` already has :data:`EVENT_DTYPE`'s byte layout (13-byte
+    records: 8-byte integer ``t`` at offset 0, uint16 ``x``/``y`` at 8/10, a
+    1-byte bool/int8/uint8 polarity at 12; what the ``aedat`` and ``faery``
+    decoders yield) the validated result is a *view* of it: no copy, checks
+    only (O(n): order of ``t``, max of ``x``/``y``, polarity 0/1). Any other
+    layout goes through :func:`make_events` (one copy).
+
+    Args:
+      records: 1-D structured array with fields ``t``, ``x``, ``y`` and ``p``.
+      sensor_size, sort: as :func:`make_events`.
+      p: name of the polarity field (e.g. ``"on"``, ``"payload"``).
+
+    Returns:
+      An :data:`EVENT_DTYPE` array (a view of ``records`` in the zero-copy case).
+    """
+    width, height = check_sensor_size(sensor_size)
+    sort = check_bool("sort", sort)
+    dt = records.dtype
+    fields = dt.fields or {}
+    layout_ok = (
+        records.ndim == 1
+        and dt.itemsize == EVENT_DTYPE.itemsize
+        and all(k in fields and fields[k][1] == off for k, off in _VIEW_LAYOUT.items())
+        and p in fields
+        and fields[p][1] == 12
+        and fields["t"][0] in (np.dtype("<i8"), np.dtype("<u8"))
+        and fields["x"][0] == np.dtype("<u2")
+        and fields["y"][0] == np.dtype("<u2")
+        and fields[p][0] in (np.dtype(bool), np.dtype("i1"), np.dtype("u1"))
+    )
+    if not layout_ok:
+        return make_events(
+            records["t"],
+            records["x"],
+            records["y"],
+            records[p],
+            sensor_size=(width, height),
+            sort=sort,
+        )
+    t = records["t"]
+    bad = _first_decrease(t)
+    if bad is not None and not sort:
+        raise ValueError(
+            f"timestamps are not sorted: t[{bad}] = {t[bad]} < t[{bad - 1}] = {t[bad - 1]} "
+            "(pass sort=True to sort them)"
+        )
+    if t.dtype == np.uint64 and t.size:
+        top = t[-1] if bad is None else t.max()
+        if top > _INT64_MAX:
+            raise ValueError(f"t overflows int64: max {top}")
+    _check_coordinates("x", records["x"], width, width, height)
+    _check_coordinates("y", records["y"], height, width, height)
+    pol = records[p]
+    if (
+        pol.dtype != bool
+        and pol.size
+        and (pol.max() > 1 or (pol.dtype.kind == "i" and pol.min() < 0))
+    ):
+        return make_events(
+            records["t"], records["x"], records["y"], pol, sensor_size=(width, height), sort=sort
+        )
+    events = records.view(EVENT_DTYPE)
+    if bad is not None:
         events = events[np.argsort(events["t"], kind="stable")]
     return events
 

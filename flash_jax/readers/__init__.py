@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from ..events import check_bool, check_int
-from ._common import EventFile, check_path
+from ._common import ChunkAssembler, EventFile, check_path
 from .hdf5 import FORMAT_NAME, FORMAT_VERSION, save_events
 
 __all__ = [
@@ -384,7 +384,12 @@ def _rechunk(chunks, chunk_events):
             held += take
             chunk = chunk[take:]
             if held == chunk_events:
-                yield pending[0].copy() if len(pending) == 1 else np.concatenate(pending)
+                yield _join(pending)
                 pending, held = [], 0
     if held:
-        yield pending[0].copy() if len(pending) == 1 else np.concatenate(pending)
+        yield _join(pending)
+
+
+def _join(pieces):
+    """One array owning its memory (a copy even of a single view: the caller may keep it)."""
+    return ChunkAssembler.concatenate(pieces, sort=False, path=None)

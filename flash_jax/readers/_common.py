@@ -8,7 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..events import EVENT_DTYPE, check_sensor_size, events_between, make_events, time_bound_us
+from ..events import (
+    EVENT_DTYPE,
+    check_sensor_size,
+    events_between,
+    make_events,
+    make_events_from_records,
+    time_bound_us,
+)
 
 __all__ = ["EventFile"]
 
@@ -96,6 +103,13 @@ def finish(t, x, y, p, *, sensor_size, sort, t_range_us, path) -> np.ndarray:
     return events
 
 
+def finish_records(records, *, sensor_size, sort, t_range_us, path, p="p") -> np.ndarray:
+    """:func:`finish` for one structured array: zero-copy when its layout is EVENT_DTYPE's."""
+    assembler = ChunkAssembler(sensor_size=sensor_size, sort=sort, t_range_us=t_range_us, path=path)
+    events = assembler.add_records(records, p=p)
+    return events.copy() if t_range_us is not None else events
+
+
 def sorted_or_raise(events: np.ndarray, *, sort: bool, path) -> np.ndarray:
     """Check global order of an already-validated stream (e.g. chunk boundaries)."""
     t = events["t"]
@@ -130,13 +144,29 @@ class ChunkAssembler:
         self.past_end = False
 
     def add(self, t, x, y, p) -> np.ndarray:
-        """One validated chunk (already cut to the time range)."""
+        """One validated chunk from columns (already cut to the time range)."""
         try:
             chunk = make_events(t, x, y, p, sensor_size=self.sensor_size, sort=self.sort)
         except (ValueError, TypeError) as err:
             raise type(err)(
                 f"{self.path}: in the chunk starting at event {self.seen}: {err}"
             ) from None
+        return self._accept(chunk)
+
+    def add_records(self, records, *, p="p") -> np.ndarray:
+        """One validated chunk from a structured array; a zero-copy view when its
+        layout is :data:`EVENT_DTYPE`'s (see :func:`flash_jax.events.make_events_from_records`)."""
+        try:
+            chunk = make_events_from_records(
+                records, sensor_size=self.sensor_size, sort=self.sort, p=p
+            )
+        except (ValueError, TypeError) as err:
+            raise type(err)(
+                f"{self.path}: in the chunk starting at event {self.seen}: {err}"
+            ) from None
+        return self._accept(chunk)
+
+    def _accept(self, chunk) -> np.ndarray:
         if len(chunk):
             first = int(chunk["t"][0])
             if not self.sort and self.last_t is not None and first < self.last_t:
@@ -157,10 +187,17 @@ class ChunkAssembler:
         """Join validated chunks; with ``sort`` sort the whole stream (stable)."""
         if not chunks:
             return np.empty(0, EVENT_DTYPE)
-        if len(chunks) == 1:
-            events = chunks[0] if chunks[0].base is None else chunks[0].copy()
+        if len(chunks) == 1 and chunks[0].base is None:
+            events = chunks[0]
         else:
-            events = np.concatenate(chunks)
+            # Byte copies: np.concatenate of structured arrays copies field by field.
+            events = np.empty(sum(len(c) for c in chunks), EVENT_DTYPE)
+            raw = events.view(np.uint8)
+            pos = 0
+            for c in chunks:
+                c = np.ascontiguousarray(c)
+                raw[pos : pos + c.nbytes] = c.view(np.uint8)
+                pos += c.nbytes
         if sort:
             events = sorted_or_raise(events, sort=True, path=path)
         return events

@@ -64,8 +64,7 @@ def iter_aedat4(path, *, sensor_size=None, sort=False, t_range_us=None, stream_i
             raise ValueError(f"{path}: AEDAT4 file is truncated or corrupt ({err})") from None
         if packet["stream_id"] != stream_id or "events" not in packet:
             continue
-        raw = packet["events"]
-        chunk = assembler.add(raw["t"], raw["x"], raw["y"], raw["on"])
+        chunk = assembler.add_records(packet["events"], p="on")
         if len(chunk):
             yield chunk
         if assembler.past_end:

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_path
-from ..events import check_sensor_size, validate_events
+from ..events import check_sensor_size, events_between, validate_events
 from ._common import (
     ChunkAssembler,
     EventFile,
@@ -319,8 +319,15 @@ def read_dsec_hdf5(
     if shift:
         if not np.issubdtype(t.dtype, np.integer):
             raise TypeError(f"{path}: /events/t must hold integers, has dtype {t.dtype}")
-        t = t.astype(np.int64) + shift
-    events = finish(t, x, y, p, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+        if t.size and int(t.max()) + shift > np.iinfo(np.int64).max:
+            raise ValueError(f"{path}: /events/t + /t_offset overflows int64 microseconds")
+    # The offset is added in place after validation (same order; no int64 temporary).
+    events = finish(t, x, y, p, sensor_size=size, sort=sort, t_range_us=None, path=path)
+    if shift:
+        events["t"] += shift
+    if t_range_us is not None:
+        t0r, t1r = check_t_range(t_range_us)
+        events = events_between(events, t0r, t1r).copy()
     meta = {
         "format": "dsec-hdf5",
         "path": str(path),

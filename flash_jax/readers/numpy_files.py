@@ -15,7 +15,14 @@ import zipfile
 
 import numpy as np
 
-from ._common import ChunkAssembler, EventFile, check_path, finish, resolve_sensor_size
+from ._common import (
+    ChunkAssembler,
+    EventFile,
+    check_path,
+    finish,
+    finish_records,
+    resolve_sensor_size,
+)
 
 __all__ = ["iter_npy", "read_numpy"]
 
@@ -90,8 +97,12 @@ def read_numpy(path, *, sensor_size=None, sort=False, t_range_us=None) -> EventF
                 raise ValueError(f"{path}: .npz is truncated or corrupt ({err})") from None
         fmt = "npz"
     else:
-        arrays = _fields_of(loaded, path, "the array")
-        fmt = "npy"
+        _fields_of(loaded, path, "the array")
+        size = resolve_sensor_size(sensor_size, None, fmt="npy", path=path)
+        events = finish_records(
+            loaded, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path
+        )
+        return EventFile(events, size, {"format": "npy", "path": str(path)})
     size = resolve_sensor_size(sensor_size, declared, fmt=fmt, path=path)
     events = finish(*arrays, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
     return EventFile(events, size, {"format": fmt, "path": str(path)})
@@ -118,8 +129,8 @@ def iter_npy(path, *, sensor_size=None, sort=False, t_range_us=None, chunk_event
     size = resolve_sensor_size(sensor_size, None, fmt="npy", path=path)
     assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
     for start in range(0, len(arr), chunk_events):
-        part = arr[start : start + chunk_events]
-        chunk = assembler.add(*(np.asarray(part[f]) for f in _FIELDS))
+        part = np.asarray(arr[start : start + chunk_events])
+        chunk = assembler.add_records(part)
         if len(chunk):
             yield chunk
         if assembler.past_end:

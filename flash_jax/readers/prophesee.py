@@ -105,13 +105,13 @@ def _open(fmt, path, sensor_size, evt_version):
     return decoder, None
 
 
-def _columns(fmt, packet, path):
-    """faery packet -> (t, x, y, p) arrays (views where possible), or None to skip."""
+def _records(fmt, packet, path):
+    """faery packet -> (structured records, polarity field name), or None to skip."""
     if fmt == "evt":
         packet = packet.get("events")
         if packet is None or len(packet) == 0:
             return None
-        return packet["t"], packet["x"], packet["y"], packet["on"]
+        return packet, "on"
     if len(packet) == 0:
         return None
     if fmt == "dat":
@@ -120,14 +120,13 @@ def _columns(fmt, packet, path):
             raise ValueError(
                 f"{path}: DAT payload (polarity) must be 0/1, found {int(payload.max())}"
             )
-        return packet["t"], packet["x"], packet["y"], payload
-    names = packet.dtype.names
-    if "exposure" in names:  # ATIS: keep change-detection events only
+        return packet, "payload"
+    if "exposure" in packet.dtype.names:  # ATIS: keep change-detection events only
         packet = packet[~packet["exposure"]]
         if len(packet) == 0:
             return None
-        return packet["t"], packet["x"], packet["y"], packet["polarity"]
-    return packet["t"], packet["x"], packet["y"], packet["on"]
+        return packet, "polarity"
+    return packet, "on"
 
 
 def iter_prophesee(
@@ -164,10 +163,10 @@ def iter_prophesee(
                     f"{path}: faery cannot decode the events ({err}): truncated or corrupt "
                     "file, or a sensor_size smaller than the recording"
                 ) from None
-            cols = _columns(fmt, packet, path)
-            if cols is None:
+            recs = _records(fmt, packet, path)
+            if recs is None:
                 continue
-            chunk = assembler.add(*cols)
+            chunk = assembler.add_records(recs[0], p=recs[1])
             if chunk is not None and len(chunk):
                 yield chunk
             if assembler.past_end:
