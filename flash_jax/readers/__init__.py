@@ -37,8 +37,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
-
 from ..events import check_bool, check_int
 from ._common import ChunkAssembler, EventFile, check_path
 from .hdf5 import FORMAT_NAME, FORMAT_VERSION, save_events
