@@ -64,6 +64,7 @@ from .pixel_selection import mean_sampling_pixels as mean_sampling_pixels
 from .pixel_selection import random_pixels as random_pixels
 from .pixel_selection import variance_pixels as variance_pixels
 from .readers import EventFile as EventFile
+from .readers import iter_events as iter_events
 from .readers import load_events as load_events
 from .readers import save_events as save_events
 from .search import PreparedRefs as PreparedRefs

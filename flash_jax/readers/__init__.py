@@ -4,32 +4,46 @@
 :class:`EventFile` (``events``, ``sensor_size``, ``metadata``), where
 ``events`` is the container of :mod:`flash_jax.events` (``t`` int64 µs,
 ``x``/``y`` uint16, ``p`` int8 0/1), validated against the sensor size.
-:func:`save_events` writes the project's own HDF5 event file.
+:func:`iter_events` yields the same events in chunks, in bounded memory
+where the format allows. :func:`save_events` writes the project's own HDF5
+event file.
 
-Formats (``format=`` name -> reader):
+Formats (``format=`` name, what it is, where the sensor size comes from):
 
-=============  =========================================  ===================
-``aedat4``     AEDAT4 (DV / DAVIS cameras)                :mod:`.aedat`
-``parquet``    tables with columns t, x, y, p             :mod:`.parquet`
-``rosbag``     ROS1 bags, dvs_msgs/EventArray             :mod:`.rosbag`
-``hdf5``       flash_jax HDF5 or DSEC-style (detected)    :mod:`.hdf5`
-``dsec``       DSEC-style HDF5                            :mod:`.hdf5`
-``text``       ``t x y p`` lines, t in seconds (UZH)      :mod:`.text`
-``npy``/``npz`` numpy structured arrays / t,x,y,p arrays  :mod:`.numpy_files`
-=============  =========================================  ===================
+===========  =================================================  =========================
+``aedat4``   AEDAT4 (DV / DAVIS cameras), :mod:`.aedat`         the event stream's info
+``evt``      Prophesee EVT 2.0/3.0 ``.raw``, :mod:`.prophesee`  header, else sensor_size=
+``dat``      Prophesee DAT (cd / 2d), :mod:`.prophesee`         header, else sensor_size=
+``es``       Event Stream ``.es``, :mod:`.prophesee`            the header
+``rosbag``   ROS1/ROS2 bags, dvs_msgs/EventArray or             messages (0x0 ignored),
+             event_camera_msgs/EventPacket, :mod:`.rosbag`      else sensor_size=
+``hdf5``     flash_jax or DSEC-style HDF5, :mod:`.hdf5`         attributes / sensor_size=
+``dsec``     DSEC HDF5 (Blosc: hdf5plugin), :mod:`.hdf5`        sensor_size= (640x480)
+``parquet``  columns t, x, y, p, :mod:`.parquet`                sensor_size=
+``text``     ``t x y p`` lines or a ``.zip`` of them            ``width height`` line,
+             (UZH, rpg_e2vid, µs CSV), :mod:`.text`             else sensor_size=
+``npy``      structured array, :mod:`.numpy_files`              sensor_size=
+``npz``      ``events`` or t,x,y,p arrays                       a ``sensor_size`` array
+===========  =================================================  =========================
 
-Detection: the file's first bytes are checked first (AEDAT4 ``#!AER-DAT4.0``,
-HDF5 signature, parquet ``PAR1``, ``#ROSBAG V2.0``, numpy ``\\x93NUMPY``, zip
-for ``.npz``), so a file whose extension lies is still read correctly; files
-without a known signature fall back to the extension, and text is assumed
-only for ``.txt``/``.csv``/``.dat`` or when ``format="text"`` is passed.
-A reader asked for a format the content contradicts raises ``ValueError``.
+A size read from the file is always used; a different ``sensor_size=`` is
+an error, and no format falls back to a default size.
+
+Detection (:func:`sniff_format`): the file's first bytes are checked first
+(AEDAT4 ``#!AER-DAT4.0``, HDF5 signature, parquet ``PAR1``, ``#ROSBAG
+V2.0``, SQLite / MCAP for ROS2, numpy ``\\x93NUMPY``, ``Event Stream``, zip,
+and Prophesee ``%`` headers: ``% evt``/``% format EVT`` -> ``evt``, ``% Data
+file containing`` -> ``dat``), so a file whose extension lies is still read
+correctly; AEDAT 2.0/3.1 (``#!AER-DAT2``/``3``) are named and refused.
+Files without a known signature fall back to the extension (text only for
+``.txt``/``.csv``). A reader asked for a format the content contradicts
+raises ``ValueError``.
 
 Every reader raises ``FileNotFoundError`` for a missing file and
-``ValueError`` (or ``TypeError`` for wrong dtypes) for a wrong format,
-missing column/field, truncated or corrupt file, unsorted timestamps (unless
-``sort=True``), or coordinates outside the sensor. Formats that do not record
-the sensor size (parquet, DSEC, text, npy) need ``sensor_size=``.
+``ValueError`` (or ``TypeError`` for wrong dtypes/argument types) for a wrong
+format, missing column/field, truncated or corrupt file, unsorted timestamps
+(unless ``sort=True``), or coordinates outside the sensor; ``ImportError``
+names the extra to install.
 """
 
 from __future__ import annotations
@@ -247,16 +261,37 @@ def load_events(
 ) -> EventFile:
     """Read an event file of any supported format.
 
+    Where the sensor size comes from, per format (the file's size is always
+    preferred; no format has a default):
+
+    * ``aedat4``: the event stream's width/height.
+    * ``evt`` (``.raw``): the ``% format``/``% geometry`` header line; Gen3
+      headers have none, then ``sensor_size=`` is required.
+    * ``dat``: the ``% Width``/``% Height`` header lines, else ``sensor_size=``.
+    * ``es``: the Event Stream header.
+    * ``rosbag``: the messages' width/height (messages declaring 0x0 are
+      ignored; if all do, ``sensor_size=`` is required).
+    * ``hdf5`` (flash_jax): the ``sensor_width``/``sensor_height`` attributes.
+    * ``dsec``, ``parquet``, ``npy``: not recorded; ``sensor_size=`` is required.
+    * ``text``: a ``width height`` first line, else ``sensor_size=``.
+    * ``npz``: an integer ``sensor_size`` array, else ``sensor_size=``.
+
     Args:
-      path: the file.
+      path: the file (a ROS2 bag may also be its folder).
       format: one of :data:`FORMATS`, or None to detect it (module docstring).
-      sensor_size: ``(width, height)``. None = the size the file declares;
-        required for formats that declare none; must match a declared size.
-      sort: sort unsorted timestamps (stable) instead of raising.
+      sensor_size: ``(width, height)`` integers. None = the size the file
+        declares; required for formats that declare none; must match a
+        declared size.
+      sort: sort unsorted timestamps (stable) instead of raising (a bool).
       t_range_us: optional ``(t0, t1)`` in µs (either may be None): keep
-        ``t0 <= t < t1``; pushed down to the read where the format allows
-        (parquet row groups, DSEC ``ms_to_idx``).
-      **reader_options: format-specific keyword options (see each reader).
+        ``t0 <= t < t1``; fractional bounds are exact (rounded up, as integer
+        timestamps need), NaN/strings/bools raise. Pushed down to the read
+        where the format allows (parquet row groups, DSEC ``ms_to_idx``,
+        AEDAT4/faery decoding stops past ``t1``).
+      **reader_options: format-specific keyword options (``time_unit=`` and
+        ``chunk_lines=`` for text, ``topic=`` for bags, ``evt_version=`` for
+        ``.raw``, ``stream_id=`` for AEDAT4, ``columns=`` for parquet,
+        ``apply_t_offset=`` for DSEC).
 
     Returns:
       An :class:`EventFile` with ``events`` (:data:`flash_jax.EVENT_DTYPE`,
@@ -265,9 +300,10 @@ def load_events(
 
     Raises:
       FileNotFoundError: missing file.
-      ValueError: unknown/wrong format, corrupt or truncated file, missing
-        field, unsorted timestamps with ``sort=False``, coordinates outside
-        the sensor, sensor size mismatch.
+      ValueError: unknown/wrong/unsupported format, corrupt or truncated
+        file, missing field, unsorted timestamps with ``sort=False``,
+        coordinates outside the sensor, sensor size mismatch or missing.
+      TypeError: arguments of the wrong type (``sort=1``, ``sensor_size=(346.7, 260)``).
       ImportError: the optional package for the format is not installed.
     """
     path, fmt = _path_and_format(path, format)

@@ -1,0 +1,295 @@
+"""Reader speed: load_events against each format's independent decoder alone, same process.
+
+For every format a synthetic stream of ``--events`` events (346x260, or
+640x480 for DSEC and Prophesee) is written with that format's own writer
+(h5py, hdf5plugin's Blosc, numpy, pyarrow, faery), then read ``--repeats``
+times by (a) the independent decoder alone, producing its own arrays
+(h5py datasets, ``pyarrow.parquet.read_table`` + ``to_numpy``, faery's
+decoder, ``pyarrow.csv`` with ``t`` as strings, ``np.load``), and (b)
+:func:`flash_jax.load_events`, which also validates, converts to
+``EVENT_DTYPE`` and checks order. The best time of each is kept; the table
+gives events/s, the file size and ``ratio = load_events time / decoder
+time`` (the issue's target: <= 1.5 for binary formats; text >= 5 M ev/s).
+Every load is checked to return the written events exactly.
+
+Peak memory of ``load_events`` is measured with :mod:`tracemalloc` (numpy
+buffers are traced; memory allocated inside Rust/C++ decoders is not) and
+given relative to the result's size.
+
+Usage::
+
+    python experiments/reader_speed.py [--events 2000000] [--repeats 3] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+import flash_jax as fj
+from flash_jax.atomic import atomic_path
+
+RESULTS = Path(__file__).resolve().parent.parent / "results"
+
+
+def synthetic(n, size, seed=0, t0=1_600_000_000_000_000):
+    rng = np.random.default_rng(seed)
+    # Camera-like density: n events over n / 5 MHz ... at least 20 s.
+    span = max(20_000_000, n // 5)
+    t = t0 + np.sort(rng.integers(0, span, n))
+    return fj.make_events(
+        t,
+        rng.integers(0, size[0], n),
+        rng.integers(0, size[1], n),
+        rng.integers(0, 2, n),
+        sensor_size=size,
+    )
+
+
+def best(fn, repeats):
+    times = []
+    out = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return min(times), out
+
+
+def peak_bytes(fn):
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def cases(tmp: Path, n: int):
+    """(name, path, load kwargs, expected events, independent decoder, decoder name)."""
+    import h5py
+
+    out = []
+    ev = synthetic(n, (346, 260))
+    path = fj.save_events(tmp / "flash.h5", ev, sensor_size=(346, 260))
+
+    def h5_alone(p=path):
+        with h5py.File(p, "r") as f:
+            return [f[f"events/{c}"][()] for c in "txyp"]
+
+    out.append(("flash hdf5", path, {}, ev, h5_alone, "h5py"))
+
+    dsec = synthetic(n, (640, 480))
+    offset = int(dsec["t"][0])
+    for label, comp in (("dsec", None), ("dsec blosc", "blosc")):
+        p = tmp / f"{label.replace(' ', '_')}.h5"
+        kw = {}
+        if comp:
+            try:
+                import hdf5plugin
+            except ImportError:
+                continue
+            kw = dict(chunks=(1 << 16,), **hdf5plugin.Blosc())
+        with h5py.File(p, "w") as f:
+            g = f.create_group("events")
+            g.create_dataset("t", data=(dsec["t"] - offset).astype(np.uint32), **kw)
+            for c in "xy":
+                g.create_dataset(c, data=dsec[c], **kw)
+            g.create_dataset("p", data=dsec["p"].astype(np.uint8), **kw)
+            f["t_offset"] = np.int64(offset)
+
+        def dsec_alone(p=p):
+            with h5py.File(p, "r") as f:
+                return [f[f"events/{c}"][()] for c in "txyp"]
+
+        out.append((label, p, {"sensor_size": (640, 480)}, dsec, dsec_alone, "h5py"))
+
+    np.save(tmp / "ev.npy", ev)
+    out.append(
+        (
+            "npy",
+            tmp / "ev.npy",
+            {"sensor_size": (346, 260)},
+            ev,
+            lambda: np.load(tmp / "ev.npy"),
+            "np.load",
+        )
+    )
+
+    try:
+        import pyarrow as pa
+        import pyarrow.csv as pcsv
+        import pyarrow.parquet as pq
+    except ImportError:
+        pa = None
+    if pa is not None:
+        pq.write_table(
+            pa.table({c: ev[c] for c in "txyp"}), tmp / "ev.parquet", row_group_size=1 << 20
+        )
+
+        def pq_alone():
+            table = pq.read_table(tmp / "ev.parquet")
+            return [table.column(c).to_numpy() for c in "txyp"]
+
+        out.append(
+            ("parquet", tmp / "ev.parquet", {"sensor_size": (346, 260)}, ev, pq_alone, "pyarrow")
+        )
+        txt = tmp / "ev.txt"
+        with open(txt, "w") as fh:
+            step = 1 << 18
+            for i in range(0, n, step):
+                part = ev[i : i + step]
+                sec, us = np.divmod(part["t"], 10**6)
+                cols = np.stack([sec, us, part["x"], part["y"], part["p"]], axis=1)
+                np.savetxt(fh, cols, fmt="%d.%06d %d %d %d")
+
+        def csv_alone():
+            table = pcsv.read_csv(
+                txt,
+                read_options=pcsv.ReadOptions(column_names=list("txyp")),
+                parse_options=pcsv.ParseOptions(delimiter=" "),
+                convert_options=pcsv.ConvertOptions(
+                    column_types={
+                        "t": pa.binary(),
+                        "x": pa.int64(),
+                        "y": pa.int64(),
+                        "p": pa.int64(),
+                    }
+                ),
+            )
+            return [table.column(c) for c in "txyp"]
+
+        out.append(
+            (
+                "text (UZH seconds)",
+                txt,
+                {"sensor_size": (346, 260)},
+                ev,
+                csv_alone,
+                "pyarrow.csv, t as bytes",
+            )
+        )
+
+    try:
+        import faery
+    except ImportError:
+        faery = None
+    if faery is not None:
+        pev = synthetic(n, (640, 480), t0=0)
+        src = np.zeros(n, faery.EVENTS_DTYPE)
+        src["t"], src["x"], src["y"], src["on"] = pev["t"], pev["x"], pev["y"], pev["p"] == 1
+        for version in ("evt2", "evt3"):
+            p = tmp / f"{version}.raw"
+            with faery.evt.Encoder(str(p), version, False, (640, 480), True) as enc:
+                for i in range(0, n, 1 << 20):
+                    enc.write({"events": src[i : i + (1 << 20)]})
+
+            def evt_alone(p=p):
+                with faery.evt.Decoder(str(p), None, None) as dec:
+                    return [q["events"] for q in dec if "events" in q]
+
+            out.append((f"prophesee {version}", p, {}, pev, evt_alone, "faery"))
+        dat = np.zeros(n, [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("payload", "u1")])
+        dat["t"], dat["x"], dat["y"], dat["payload"] = pev["t"], pev["x"], pev["y"], pev["p"]
+        p = tmp / "ev.dat"
+        with faery.dat.Encoder(str(p), "dat2", "cd", False, (640, 480)) as enc:
+            enc.write(dat)
+
+        def dat_alone(p=p):
+            with faery.dat.Decoder(str(p), None, None) as dec:
+                return list(dec)
+
+        out.append(("prophesee dat", p, {}, pev, dat_alone, "faery"))
+        p = tmp / "ev.es"
+        with faery.es.Encoder(str(p), "dvs", False, (640, 480)) as enc:
+            enc.write(src)
+
+        def es_alone(p=p):
+            with faery.es.Decoder(str(p), 0) as dec:
+                return list(dec)
+
+        out.append(("event stream es", p, {}, pev, es_alone, "faery"))
+    return out
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--events", type=int, default=2_000_000, help="events per file")
+    p.add_argument("--repeats", type=int, default=3, help="timed reads per reader (best kept)")
+    p.add_argument("--out", default=None, help="output folder (default results/reader_speed/)")
+    args = p.parse_args(argv)
+    if args.events < 10 or args.repeats < 1:
+        p.error(f"--events must be >= 10 and --repeats >= 1, got {args.events}, {args.repeats}")
+    out_dir = Path(args.out) if args.out else RESULTS / "reader_speed"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix="reader_speed_"))
+    rows = []
+    try:
+        for name, path, kwargs, expected, alone, decoder in cases(tmp, args.events):
+            t_alone, _ = best(alone, args.repeats)
+            t_ours, got = best(lambda: fj.load_events(path, **kwargs), args.repeats)
+            if not np.array_equal(got.events, expected):
+                raise SystemExit(f"{name}: load_events did not return the written events")
+            peak = peak_bytes(lambda: fj.load_events(path, **kwargs))
+            n = len(expected)
+            rows.append(
+                {
+                    "format": name,
+                    "events": n,
+                    "file_MB": round(os.path.getsize(path) / 1e6, 1),
+                    "decoder": decoder,
+                    "decoder_Mev_s": round(n / t_alone / 1e6, 2),
+                    "load_events_Mev_s": round(n / t_ours / 1e6, 2),
+                    "ratio": round(t_ours / t_alone, 2),
+                    "peak_over_result": round(peak / expected.nbytes, 2),
+                }
+            )
+            r = rows[-1]
+            print(
+                f"{name:22s} {r['file_MB']:7.1f} MB  {decoder:24s} {r['decoder_Mev_s']:7.2f}  "
+                f"load_events {r['load_events_Mev_s']:7.2f} M ev/s  ratio {r['ratio']:5.2f}  "
+                f"peak {r['peak_over_result']:.2f}x"
+            )
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    meta = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.python_version()}",
+        "load_average_at_end": os.getloadavg(),
+        "events": args.events,
+        "repeats": args.repeats,
+    }
+    with atomic_path(out_dir / "reader_speed.json") as tmp_json:
+        tmp_json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    lines = [
+        "# Reader speed: load_events vs the independent decoder alone",
+        "",
+        f"Machine: {meta['machine']}; {args.events:,} events per file, best of {args.repeats}; "
+        "shared noisy machine, load average at end "
+        f"{tuple(round(v, 2) for v in meta['load_average_at_end'])}.",
+        "ratio = load_events time / decoder time (target <= 1.5 for binary formats); "
+        "peak = tracemalloc peak of load_events / result bytes (numpy buffers only).",
+        "",
+        "| format | file MB | decoder | decoder M ev/s | load_events M ev/s | ratio | peak |",
+        "|---|---:|---|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['format']} | {r['file_MB']} | {r['decoder']} | {r['decoder_Mev_s']} | "
+            f"{r['load_events_Mev_s']} | {r['ratio']} | {r['peak_over_result']}x |"
+        )
+    with atomic_path(out_dir / "reader_speed.md") as tmp_md:
+        tmp_md.write_text("\n".join(lines) + "\n")
+    print(f"wrote reader_speed.json, reader_speed.md to {out_dir}/")
+
+
+if __name__ == "__main__":
+    main()
