@@ -43,8 +43,9 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
 
 def synthetic(n, size, seed=0, t0=1_600_000_000_000_000):
     rng = np.random.default_rng(seed)
-    # Camera-like density: n events over n / 5 MHz ... at least 20 s.
-    span = max(20_000_000, n // 5)
+    # Camera-like density (<= 50 µs apart, up to 20 s): faery 0.7.1 misdecodes EVT3 files
+    # with gaps of ~0.1 s or more across the 24-bit time wrap (see flash_jax.readers.prophesee).
+    span = max(1000, min(20_000_000, 50 * n))
     t = t0 + np.sort(rng.integers(0, span, n))
     return fj.make_events(
         t,
@@ -98,7 +99,7 @@ def cases(tmp: Path, n: int):
                 import hdf5plugin
             except ImportError:
                 continue
-            kw = dict(chunks=(1 << 16,), **hdf5plugin.Blosc())
+            kw = dict(chunks=(min(1 << 16, n),), **hdf5plugin.Blosc())
         with h5py.File(p, "w") as f:
             g = f.create_group("events")
             g.create_dataset("t", data=(dsec["t"] - offset).astype(np.uint32), **kw)

@@ -6,8 +6,15 @@ over ``expelliarmus`` because it is maintained (expelliarmus' last release is
 from 2023), it also reads Event Stream ``.es``, and it decodes EVT3 time
 wrap-around (the 24-bit µs counter that rolls over every 16.78 s) on
 camera-rate streams, which expelliarmus 1.1.12 does not: on a 40 s EVT3 file
-written by faery, expelliarmus returns timestamps off by multiples of 2**24
-µs. No Prophesee decoder is written here.
+written by faery (2 M events), expelliarmus returns wrong timestamps after
+the first wrap. No Prophesee decoder is written here.
+
+Known limit of faery 0.7.1, measured on faery-written EVT3 files with
+events every 100 µs and one silent gap: a gap of 70 ms across a wrap decodes
+exactly, gaps of 100 ms or more that straddle a wrap do not (later
+timestamps come back clamped), while such gaps away from a wrap are fine.
+Recordings with long silences (very sparse EVT3 streams) may therefore be
+misread by the decoder; EVT2, DAT and ES are not affected.
 
 Formats and where the sensor size comes from:
 
