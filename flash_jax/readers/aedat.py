@@ -7,6 +7,7 @@ size. Timestamps are the file's (Unix) microseconds.
 
 from __future__ import annotations
 
+from ..events import check_int
 from ._common import ChunkAssembler, EventFile, check_path, resolve_sensor_size
 
 __all__ = ["iter_aedat4", "read_aedat4"]
@@ -39,7 +40,7 @@ def _open_aedat4(path, sensor_size, stream_id):
                 f"(pass stream_id=); streams: {streams}"
             )
         stream_id = next(iter(event_streams))
-    elif stream_id not in event_streams:
+    elif check_int("stream_id", stream_id) not in event_streams:
         raise ValueError(
             f"{path}: no event stream {stream_id}; event streams: {sorted(event_streams)}"
         )

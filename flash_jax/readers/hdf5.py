@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_path
-from ..events import check_sensor_size, events_between, validate_events
+from ..events import check_bool, check_sensor_size, events_between, validate_events
 from ._common import (
     ChunkAssembler,
     EventFile,
@@ -227,19 +227,7 @@ def read_hdf5(path, *, sensor_size=None, sort=False, t_range_us=None, **options)
             )
         if options:
             raise TypeError(f"unexpected options for a flash_jax HDF5 file: {sorted(options)}")
-        if fmt != FORMAT_NAME:
-            raise ValueError(
-                f"{path}: not a flash_jax event file (format attribute {fmt!r}, "
-                f"expected {FORMAT_NAME!r}) and not DSEC-style (no /events group)"
-            )
-        version = int(f.attrs.get("format_version", -1))
-        if not 1 <= version <= FORMAT_VERSION:
-            raise ValueError(
-                f"{path}: format_version {version} is not supported (this flash_jax "
-                f"reads versions 1..{FORMAT_VERSION})"
-            )
-        declared = (int(f.attrs["sensor_width"]), int(f.attrs["sensor_height"]))
-        size = resolve_sensor_size(sensor_size, declared, fmt="flash_jax HDF5", path=path)
+        version, size = _flash_header(f, fmt, sensor_size, path)
         names = [f"events/{c}" for c in "txyp"]
         n = _check_lengths(f, names, path)
         t0, t1 = check_t_range(t_range_us)
@@ -257,6 +245,23 @@ def read_hdf5(path, *, sensor_size=None, sort=False, t_range_us=None, **options)
     events = finish(t, x, y, p, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
     meta = {"format": "flash-hdf5", "path": str(path), "format_version": version, "attrs": attrs}
     return EventFile(events, size, meta)
+
+
+def _flash_header(f, fmt, sensor_size, path):
+    """(format_version, sensor size) of a flash_jax event file, checked."""
+    if fmt != FORMAT_NAME:
+        raise ValueError(
+            f"{path}: not a flash_jax event file (format attribute {fmt!r}, "
+            f"expected {FORMAT_NAME!r}) and not DSEC-style (no /events group)"
+        )
+    version = int(f.attrs.get("format_version", -1))
+    if not 1 <= version <= FORMAT_VERSION:
+        raise ValueError(
+            f"{path}: format_version {version} is not supported (this flash_jax "
+            f"reads versions 1..{FORMAT_VERSION})"
+        )
+    declared = (int(f.attrs["sensor_width"]), int(f.attrs["sensor_height"]))
+    return version, resolve_sensor_size(sensor_size, declared, fmt="flash_jax HDF5", path=path)
 
 
 def _plain(value):
@@ -288,6 +293,7 @@ def read_dsec_hdf5(
       An :class:`EventFile`; ``metadata["t_offset_us"]`` holds the offset.
     """
     path = check_path(path)
+    check_bool("apply_t_offset", apply_t_offset)
     size = resolve_sensor_size(sensor_size, None, fmt="DSEC HDF5", path=path)
     t0, t1 = check_t_range(t_range_us)
     with _open(path) as f:
@@ -414,13 +420,7 @@ def iter_hdf5(
             names = [f"events/{c}" for c in "xytp"]
             shift = _t_offset(f, path) if apply_t_offset else 0
         else:
-            if fmt != FORMAT_NAME:
-                raise ValueError(
-                    f"{path}: not a flash_jax event file (format attribute {fmt!r}, "
-                    f"expected {FORMAT_NAME!r}) and not DSEC-style (no /events group)"
-                )
-            declared = (int(f.attrs["sensor_width"]), int(f.attrs["sensor_height"]))
-            size = resolve_sensor_size(sensor_size, declared, fmt="flash_jax HDF5", path=path)
+            _, size = _flash_header(f, fmt, sensor_size, path)
             names = [f"events/{c}" for c in "txyp"]
             shift = 0
         n = _check_lengths(f, names, path)

@@ -207,6 +207,8 @@ def read_rosbag(
       ImportError (no rosbags, or no faery for EventPacket).
     """
     _import_rosbags()
+    if topic is not None and not isinstance(topic, str):
+        raise TypeError(f"topic must be a string such as '/dvs/events', got {topic!r}")
     location, ros2 = _bag_location(path)
     path = Path(os.fspath(path))
     store = event_typestore(ros2=ros2)
