@@ -184,6 +184,19 @@ def cases(tmp: Path, n: int):
         import faery
     except ImportError:
         faery = None
+    try:
+        import aedat
+    except ImportError:
+        aedat = None
+    if faery is not None and aedat is not None:
+        rec = np.zeros(n, faery.EVENTS_DTYPE)
+        rec["t"], rec["x"], rec["y"], rec["on"] = ev["t"], ev["x"], ev["y"], ev["p"] == 1
+        faery.events_stream_from_array(rec, dimensions=(346, 260)).to_file(tmp / "ev.aedat4")
+
+        def aedat_alone():
+            return [q["events"] for q in aedat.Decoder(str(tmp / "ev.aedat4")) if "events" in q]
+
+        out.append(("aedat4 (faery-written)", tmp / "ev.aedat4", {}, ev, aedat_alone, "aedat"))
     if faery is not None:
         pev = synthetic(n, (640, 480), t0=0)
         src = np.zeros(n, faery.EVENTS_DTYPE)

@@ -185,3 +185,18 @@ def test_iter_events_chunks_concatenate_to_load_events(tmp_path_factory, chunk, 
     parts = list(iter_events(path, chunk_events=chunk))
     assert all(len(p) == chunk for p in parts[:-1]) and 0 < len(parts[-1]) <= chunk
     np.testing.assert_array_equal(np.concatenate(parts), whole)
+
+
+def test_aedat4_written_by_faery_roundtrips_and_streams(tmp_path):
+    pytest.importorskip("aedat", reason="aedat (flash-jax[aedat]) is not installed")
+    ev = camera_like(5000, size=(346, 260), t_start=1_600_000_000_000_000)
+    path = tmp_path / "rec.aedat4"
+    faery.events_stream_from_array(ev, dimensions=(346, 260)).to_file(path)
+    out = load_events(path)
+    assert out.sensor_size == (346, 260)
+    np.testing.assert_array_equal(out.events, as_reference(ev))
+    parts = list(iter_events(path, chunk_events=777))
+    np.testing.assert_array_equal(np.concatenate(parts), out.events)
+    t0 = int(ev["t"][1000]) + 0.25
+    part = load_events(path, t_range_us=(t0, None)).events
+    np.testing.assert_array_equal(part, as_reference(ev)[ev["t"] > int(ev["t"][1000])])
