@@ -121,46 +121,49 @@ def _parse_t_arrow(column):
         else:
             rows = np.flatnonzero(lengths == length)
             mat = data[offsets[rows][:, None] + np.arange(length)]
-        dots = mat == _DOT
-        dot_count = dots.sum(axis=1)
-        if dot_count.max() > 1:
+        parsed = _parse_fixed_width(mat)
+        if parsed is None:
             return None
-        dotpos = np.where(dot_count == 1, np.argmax(dots, axis=1), length)
-        del dots
-        for dp in np.flatnonzero(np.bincount(dotpos)).tolist():
-            sub = mat if len(np.unique(dotpos)) == 1 else mat[dotpos == dp]
-            if dp > 18 or (dp == 0 and length == 1):
-                return None
-            w = np.zeros(len(sub), np.int64)
-            for j in range(dp):
-                digit = sub[:, j] - np.uint8(_ZERO)
-                if (digit > 9).any():
-                    return None
-                w *= 10
-                w += digit
-            f = np.zeros(len(sub), np.int64)
-            for j in range(7):
-                f *= 10
-                col = dp + 1 + j
-                if col < length:
-                    digit = sub[:, col] - np.uint8(_ZERO)
-                    if (digit > 9).any():
-                        return None
-                    f += digit
-            for col in range(dp + 8, length):  # the rest must still be digits
-                if ((sub[:, col] - np.uint8(_ZERO)) > 9).any():
-                    return None
-            if dp < length:
-                has_dot = True
-            if rows is None and sub is mat:
-                whole, first7 = w, f
-            else:
-                target = rows if rows is not None else np.arange(n)
-                if sub is not mat:
-                    target = target[dotpos == dp]
-                whole[target] = w
-                first7[target] = f
+        w, f, dot = parsed
+        has_dot |= dot
+        if rows is None:
+            whole, first7 = w, f
+        else:
+            whole[rows] = w
+            first7[rows] = f
     return whole, first7, has_dot
+
+
+def _parse_fixed_width(mat):
+    """Rows of equal length -> (integer part, first 7 fraction digits, has a dot) or None.
+
+    All rows must have their decimal point in the same column (or none) and
+    digits everywhere else; then each column is one vector operation.
+    """
+    m, length = mat.shape
+    first = mat[0].tobytes()
+    k = first.find(b".")
+    digits = mat - np.uint8(_ZERO)  # one pass; '.' becomes 254
+    bad = digits > 9
+    if k >= 0:
+        if not (mat[:, k] == _DOT).all():
+            return None
+        bad[:, k] = False
+    if bad.any():
+        return None
+    dp = length if k < 0 else k
+    if dp > 18 or (k == 0 and length == 1):
+        return None
+    w = np.zeros(m, np.int64)
+    for j in range(dp):
+        w *= 10
+        w += digits[:, j]
+    f = np.zeros(m, np.int64)
+    for j in range(7):
+        f *= 10
+        if dp + 1 + j < length:
+            f += digits[:, dp + 1 + j]
+    return w, f, k >= 0
 
 
 def _sniff_unit(has_dot, whole, path, time_unit):
