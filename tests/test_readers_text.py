@@ -147,3 +147,11 @@ def test_fast_path_equals_line_reader_and_fraction_reference(tmp_path_factory, c
 def test_parse_decimal_us_accepts_many_decimals():
     got = text_reader.parse_decimal_us(["1.0000004999999", "1.0000005", "0.000000500"])
     assert got.tolist() == [1000000, 1000001, 1]
+
+
+def test_dat_extension_without_a_percent_header_is_text(tmp_path):
+    path = tmp_path / "events.dat"
+    path.write_text("0.5 1 2 1\n0.75 3 4 0\n")
+    out = load_events(path, sensor_size=(10, 10))
+    assert out.metadata["format"] == "text"
+    assert out.events["t"].tolist() == [500000, 750000]

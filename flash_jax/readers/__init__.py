@@ -106,7 +106,7 @@ _EXTENSIONS = {
     ".npz": "npz",
     ".zip": "text",
     ".raw": "evt",
-    ".dat": "dat",
+    ".dat": "text",  # Prophesee DAT files start with a '%' header (sniffed above)
     ".es": "es",
 }
 
@@ -138,8 +138,9 @@ def sniff_format(path) -> str:
     ``.db3`` / ``.mcap``), ``.npy``, zip (``.npz`` arrays or a zipped text
     file as rpg_e2vid writes), Event Stream (``Event Stream``), Prophesee
     ``.raw`` (a ``%`` header with ``% evt 2.0``/``% evt 3.0`` or ``% format
-    EVT2``/``EVT3``) and ``.dat`` (``% Data file containing ...`` or a ``%``
-    header with ``% Version`` in a ``.dat`` file); AEDAT 2/3 are named and refused.
+    EVT2``/``EVT3``; any ``%`` header in a ``.raw`` file) and DAT (``% Data
+    file containing ...``, or any ``%`` header in a ``.dat`` file; a ``.dat``
+    without one is read as text); AEDAT 2/3 are named and refused.
 
     Raises:
       FileNotFoundError: missing file.
@@ -167,7 +168,7 @@ def sniff_format(path) -> str:
         if any(ln.startswith("% data file containing") for ln in lines):
             return "dat"
         if ext in (".raw", ".dat"):
-            return _EXTENSIONS[ext]
+            return {".raw": "evt", ".dat": "dat"}[ext]
         raise ValueError(
             f"{path}: a '%' header ({lines[:3]}) that names neither a Prophesee EVT format "
             f"(% evt / % format) nor DAT (% Data file containing); pass format='evt' or 'dat'"

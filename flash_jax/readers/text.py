@@ -317,9 +317,11 @@ def _fast_blocks(path, skip, first, chunk_lines, state):
                 convert_options=pcsv.ConvertOptions(
                     column_types={
                         "t": pa.binary(),  # digits are checked here; no UTF-8 pass
-                        "x": pa.int64(),
-                        "y": pa.int64(),
-                        "p": pa.int64(),
+                        # Narrow types: out-of-range values fail here and the line
+                        # reader then reports them exactly.
+                        "x": pa.uint16(),
+                        "y": pa.uint16(),
+                        "p": pa.int8(),
                     }
                 ),
             )
