@@ -200,3 +200,18 @@ def test_aedat4_written_by_faery_roundtrips_and_streams(tmp_path):
     t0 = int(ev["t"][1000]) + 0.25
     part = load_events(path, t_range_us=(t0, None)).events
     np.testing.assert_array_equal(part, as_reference(ev)[ev["t"] > int(ev["t"][1000])])
+
+
+def test_sniffing_by_format_line_and_event_stream_magic(tmp_path):
+    ev = camera_like(1500)
+    full = write_evt(tmp_path / "a.raw", ev, "evt3").read_bytes()
+    body = full[full.index(b"% geometry") :].split(b"\n", 1)[1]
+    only_format = tmp_path / "only_format.bin"  # no '% evt' line, no .raw extension
+    only_format.write_bytes(b"% format EVT3;height=480;width=640\n% end\n" + body)
+    out = load_events(only_format)
+    assert out.metadata["format"] == "evt" and out.sensor_size == SIZE
+    np.testing.assert_array_equal(out.events, as_reference(ev))
+    es = tmp_path / "stream.bin"
+    with faery.es.Encoder(str(es), "dvs", False, SIZE) as enc:
+        enc.write(ev)
+    assert load_events(es).metadata["format"] == "es"

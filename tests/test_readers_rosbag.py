@@ -229,3 +229,17 @@ def test_ros2_event_packet_evt3(tmp_path, storage):
     out = load_events(folder)
     assert out.metadata["ros2"] and out.metadata["messages"] == 2
     np.testing.assert_array_equal(out.events, ev)
+
+
+def test_iter_events_on_a_bag_equals_load_events(tmp_path):
+    from flash_jax.readers import iter_events
+
+    ev = random_events(500)
+    path = write_ros1(
+        tmp_path / "it.bag",
+        "dvs_msgs/msg/EventArray",
+        lambda s: [dvs_message(s, ev[:200], 0, *SENSOR), dvs_message(s, ev[200:], 1, *SENSOR)],
+    )
+    parts = list(iter_events(path, chunk_events=123))
+    assert [len(p) for p in parts] == [123, 123, 123, 123, 8]
+    np.testing.assert_array_equal(np.concatenate(parts), load_events(path).events)
