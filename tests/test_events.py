@@ -470,3 +470,50 @@ def test_events_between_fractional_bounds_are_exact(ts, t0, t1):
     got = events_between(ev, t0, t1)["t"].tolist()
     want = [t for t in ts if Fraction(t0) <= t < Fraction(t1)]
     assert got == want
+
+
+def test_make_events_allocates_little_beyond_its_result():
+    """Validation is O(n) with no temporary copy of the events (tracemalloc traces numpy)."""
+    import tracemalloc
+
+    n = 400_000
+    rng = np.random.default_rng(0)
+    t = np.sort(rng.integers(0, 10**9, n))
+    x = rng.integers(0, 346, n).astype(np.uint16)
+    y = rng.integers(0, 260, n).astype(np.uint16)
+    p = rng.integers(0, 2, n).astype(np.int8)
+    tracemalloc.start()
+    try:
+        ev = make_events(t, x, y, p)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    # The result (13 B/event) plus masks of at most 2**20 booleans and small scalars.
+    assert peak <= ev.nbytes + (1 << 20) + 65536, (peak, ev.nbytes)
+
+
+def test_records_with_the_container_layout_are_validated_in_place():
+    from flash_jax.events import make_events_from_records
+
+    rec = np.zeros(5, [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("on", "?")])
+    rec["t"] = [1, 2, 2, 5, 9]
+    rec["x"] = [0, 345, 3, 4, 5]
+    rec["on"] = [True, False, True, True, False]
+    ev = make_events_from_records(rec, p="on")
+    assert ev.dtype == EVENT_DTYPE and np.shares_memory(ev, rec)
+    assert ev["t"].tolist() == [1, 2, 2, 5, 9] and ev["p"].tolist() == [1, 0, 1, 1, 0]
+    with pytest.raises(ValueError, match=r"x\[1\] = 345 is outside the sensor 300x260"):
+        make_events_from_records(rec, p="on", sensor_size=(300, 260))
+    rec["t"][3] = 2**63  # beyond int64 though sorted as uint64
+    rec["t"][4] = 2**63 + 1
+    with pytest.raises(ValueError, match="overflows int64"):
+        make_events_from_records(rec, p="on")
+    rec["t"] = [5, 1, 2, 3, 4]
+    with pytest.raises(ValueError, match=r"t\[1\] = 1 < t\[0\] = 5"):
+        make_events_from_records(rec, p="on")
+    assert make_events_from_records(rec, p="on", sort=True)["t"].tolist() == [1, 2, 3, 4, 5]
+    other = np.zeros(2, [("x", "<i4"), ("y", "<i4"), ("t", "<f8"), ("p", "<i2")])
+    other["t"] = [1.0, 2.0]
+    other["p"] = [-1, 1]
+    got = make_events_from_records(other)
+    assert not np.shares_memory(got, other) and got["p"].tolist() == [0, 1]
