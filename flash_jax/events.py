@@ -178,7 +178,7 @@ def _check_coordinates(name, arr, limit, width, height):
         )
 
 
-def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False) -> np.ndarray:
+def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False, out=None) -> np.ndarray:
     """Build a validated event stream from separate arrays.
 
     Validation is O(n): min/max and one comparison per element per check (no
@@ -196,9 +196,13 @@ def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False) -> np.n
         floats are refused, not truncated).
       sort: if True, unsorted timestamps are sorted (stable, so events with
         equal timestamps keep their order); if False they raise. Must be a bool.
+      out: optional preallocated :data:`EVENT_DTYPE` array of shape ``(n,)``
+        to write into (readers fill one result chunk by chunk this way);
+        it is returned, sorted in place when ``sort`` needs it.
 
     Returns:
-      A structured array of dtype :data:`EVENT_DTYPE`, shape ``(n,)``.
+      A structured array of dtype :data:`EVENT_DTYPE`, shape ``(n,)``
+      (``out`` when given).
 
     Raises:
       ValueError: unequal lengths, coordinates outside the sensor, negative
@@ -228,7 +232,15 @@ def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False) -> np.n
         top = t[-1] if bad is None else t.max()
         if top > _INT64_MAX:
             raise ValueError(f"t overflows int64: max {top}")
-    events = np.empty(len(t), dtype=EVENT_DTYPE)
+    if out is None:
+        events = np.empty(len(t), dtype=EVENT_DTYPE)
+    elif not (isinstance(out, np.ndarray) and out.dtype == EVENT_DTYPE and out.shape == (len(t),)):
+        raise TypeError(
+            f"out must be an EVENT_DTYPE array of shape ({len(t)},), got "
+            f"{getattr(out, 'dtype', type(out).__name__)} {getattr(out, 'shape', '')}"
+        )
+    else:
+        events = out
     events["t"] = t
     events["x"] = x
     events["y"] = y
@@ -237,7 +249,11 @@ def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False) -> np.n
     else:
         np.greater(p, 0, out=events["p"], casting="unsafe")
     if bad is not None:
-        events = events[np.argsort(events["t"], kind="stable")]
+        order = np.argsort(events["t"], kind="stable")
+        if out is None:
+            events = events[order]
+        else:
+            events[...] = events[order]
     return events
 
 

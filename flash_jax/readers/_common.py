@@ -143,10 +143,11 @@ class ChunkAssembler:
         self.last_t = None
         self.past_end = False
 
-    def add(self, t, x, y, p) -> np.ndarray:
-        """One validated chunk from columns (already cut to the time range)."""
+    def add(self, t, x, y, p, *, out=None) -> np.ndarray:
+        """One validated chunk from columns (already cut to the time range; written
+        into ``out`` when given, see :func:`flash_jax.make_events`)."""
         try:
-            chunk = make_events(t, x, y, p, sensor_size=self.sensor_size, sort=self.sort)
+            chunk = make_events(t, x, y, p, sensor_size=self.sensor_size, sort=self.sort, out=out)
         except (ValueError, TypeError) as err:
             raise type(err)(
                 f"{self.path}: in the chunk starting at event {self.seen}: {err}"

@@ -2,16 +2,25 @@
 
 Columns ``t, x, y, p`` (other columns are ignored); ``t`` is integer
 microseconds (absolute Unix µs in those releases) or an Arrow timestamp.
-The file is read one row group at a time (:func:`iter_parquet`), so the
-memory beyond the result is the row groups' validated chunks and one row
-group of Arrow data. A time range is pushed down: row
-groups whose ``t`` statistics lie outside it are never read, the rest are
-filtered exactly.
+The file is read one row group at a time, each validated straight into the
+preallocated result (:func:`read_parquet`) or yielded (:func:`iter_parquet`).
+A time range is pushed down: row groups whose ``t`` statistics lie outside
+it are never read, the rest are filtered exactly.
 """
 
 from __future__ import annotations
 
-from ._common import ChunkAssembler, EventFile, check_path, check_t_range, resolve_sensor_size
+import numpy as np
+
+from ..events import EVENT_DTYPE
+from ._common import (
+    ChunkAssembler,
+    EventFile,
+    check_path,
+    check_t_range,
+    resolve_sensor_size,
+    sorted_or_raise,
+)
 
 __all__ = ["iter_parquet", "read_parquet"]
 
@@ -72,6 +81,23 @@ def _open_parquet(path, sensor_size, t_range_us, columns):
     return pa, pf, path, size, names, keep, total
 
 
+def _row_groups(pa, pf, path, names, keep):
+    """(row group index, [t, x, y, p] numpy columns) for each kept row group."""
+    for g in keep:
+        try:
+            table = pf.read_row_group(g, columns=[names[c] for c in _COLUMNS])
+        except (pa.ArrowException, OSError) as err:
+            raise ValueError(f"{path}: row group {g} is truncated or corrupt ({err})") from None
+        yield g, [_to_numpy(pa, table.column(names[c]), names[c], path) for c in _COLUMNS]
+
+
+def _add(assembler, g, arrays, out=None):
+    try:
+        return assembler.add(*arrays, out=out)
+    except (ValueError, TypeError) as err:
+        raise type(err)(f"{err} (row group {g})") from None
+
+
 def iter_parquet(path, *, sensor_size=None, sort=False, t_range_us=None, columns=None):
     """Yield validated chunks, one per row group read (arguments as :func:`read_parquet`).
 
@@ -79,23 +105,18 @@ def iter_parquet(path, *, sensor_size=None, sort=False, t_range_us=None, columns
     """
     pa, pf, path, size, names, keep, _ = _open_parquet(path, sensor_size, t_range_us, columns)
     assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
-    for g in keep:
-        try:
-            table = pf.read_row_group(g, columns=[names[c] for c in _COLUMNS])
-        except (pa.ArrowException, OSError) as err:
-            raise ValueError(f"{path}: row group {g} is truncated or corrupt ({err})") from None
-        arrays = [_to_numpy(pa, table.column(names[c]), names[c], path) for c in _COLUMNS]
-        del table
-        try:
-            chunk = assembler.add(*arrays)
-        except (ValueError, TypeError) as err:
-            raise type(err)(f"{err} (row group {g})") from None
+    for g, arrays in _row_groups(pa, pf, path, names, keep):
+        chunk = _add(assembler, g, arrays)
         if len(chunk):
             yield chunk
 
 
 def read_parquet(path, *, sensor_size=None, sort=False, t_range_us=None, columns=None) -> EventFile:
     """Read a parquet event table.
+
+    The row groups are validated one by one straight into one preallocated
+    result (the row count is in the footer), so the memory beyond the result
+    is one row group of Arrow and numpy columns.
 
     Args:
       path: the ``.parquet`` file.
@@ -115,11 +136,22 @@ def read_parquet(path, *, sensor_size=None, sort=False, t_range_us=None, columns
       FileNotFoundError, ValueError (not parquet, corrupt, missing column,
       nulls, unsorted, outside the sensor), ImportError (no pyarrow).
     """
-    _, pf, path, size, _, keep, _ = _open_parquet(path, sensor_size, t_range_us, columns)
-    chunks = list(
-        iter_parquet(path, sensor_size=size, sort=sort, t_range_us=t_range_us, columns=columns)
-    )
-    events = ChunkAssembler.concatenate(chunks, sort=sort, path=path)
+    pa, pf, path, size, names, keep, total = _open_parquet(path, sensor_size, t_range_us, columns)
+    assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+    result = np.empty(total, EVENT_DTYPE)
+    n = 0
+    for g, arrays in _row_groups(pa, pf, path, names, keep):
+        k = len(arrays[0])
+        if n + k > total:
+            raise ValueError(f"{path}: row group {g} has more rows than the footer declares")
+        chunk = _add(assembler, g, arrays, out=result[n : n + k])
+        m = len(chunk)
+        if m and chunk.ctypes.data != result[n:].ctypes.data:
+            result[n : n + m] = chunk.copy()  # a time range kept a later sub-slice
+        n += m
+    events = result if n == total else result[:n].copy()
+    if sort:
+        events = sorted_or_raise(events, sort=True, path=path)
     meta = pf.metadata
     info = {
         "format": "parquet",
