@@ -517,3 +517,14 @@ def test_records_with_the_container_layout_are_validated_in_place():
     other["p"] = [-1, 1]
     got = make_events_from_records(other)
     assert not np.shares_memory(got, other) and got["p"].tolist() == [0, 1]
+
+
+def test_make_events_out_is_filled_and_checked():
+    out = np.zeros(4, EVENT_DTYPE)
+    got = make_events([3, 1, 2, 2], [0, 1, 2, 3], [0, 0, 0, 0], [1, 0, 1, 0], sort=True, out=out)
+    assert got is out
+    assert out["t"].tolist() == [1, 2, 2, 3] and out["x"].tolist() == [1, 2, 3, 0]
+    with pytest.raises(TypeError, match=r"out must be an EVENT_DTYPE array of shape \(2,\)"):
+        make_events([0, 1], [0, 0], [0, 0], [0, 1], out=np.zeros(3, EVENT_DTYPE))
+    with pytest.raises(TypeError, match="out must be"):
+        make_events([0, 1], [0, 0], [0, 0], [0, 1], out=np.zeros(2, np.int64))
