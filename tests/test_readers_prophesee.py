@@ -215,3 +215,25 @@ def test_sniffing_by_format_line_and_event_stream_magic(tmp_path):
     with faery.es.Encoder(str(es), "dvs", False, SIZE) as enc:
         enc.write(ev)
     assert load_events(es).metadata["format"] == "es"
+
+
+def test_evt3_silence_across_a_wrap_is_refused_not_misread(tmp_path):
+    """faery 0.7.1 loses the time wrap after a long silence: the reader detects it."""
+    from flash_jax.readers.prophesee import evt3_wraps_before_last_event
+
+    base = np.arange(15_000_000, 19_000_000, 100, dtype=np.uint64)
+    gapped = np.concatenate([base[base < 16_700_000], base[base >= 16_700_000] + 200_000])
+    ev = np.zeros(len(gapped), faery.EVENTS_DTYPE)
+    ev["t"] = gapped
+    ev["x"] = np.arange(len(ev)) % 640
+    ev["y"] = np.arange(len(ev)) % 480
+    ev["on"] = np.arange(len(ev)) % 2 == 0
+    path = write_evt(tmp_path / "gap.raw", ev, "evt3")
+    assert evt3_wraps_before_last_event(path) == 1
+    assert faery_decode_evt(path)["t"][-1] < 2**24  # the library's own result is wrong
+    with pytest.raises(ValueError, match="wrap 1 time"):
+        load_events(path)
+    # The same stream without the silence decodes and passes the check.
+    dense = write_evt(tmp_path / "dense.raw", camera_like(), "evt3")
+    assert evt3_wraps_before_last_event(dense) == 1
+    assert len(load_events(dense)) == 30_000

@@ -13,8 +13,11 @@ Known limit of faery 0.7.1, measured on faery-written EVT3 files with
 events every 100 µs and one silent gap: a gap of 70 ms across a wrap decodes
 exactly, gaps of 100 ms or more that straddle a wrap do not (later
 timestamps come back clamped), while such gaps away from a wrap are fine.
-Recordings with long silences (very sparse EVT3 streams) may therefore be
-misread by the decoder; EVT2, DAT and ES are not affected.
+Recordings with long silences (very sparse EVT3 streams) are misread by
+the decoder; the reader therefore counts the wraps of the raw time-high
+words itself (:func:`evt3_wraps_before_last_event`, one extra pass over the
+file) and raises ``ValueError`` instead of returning such a result. EVT2,
+DAT and ES are not affected.
 
 Formats and where the sensor size comes from:
 
@@ -39,9 +42,16 @@ events are validated chunk by chunk as faery yields them.
 
 from __future__ import annotations
 
+import numpy as np
+
 from ._common import ChunkAssembler, EventFile, check_path, resolve_sensor_size
 
-__all__ = ["iter_prophesee", "read_prophesee", "PROPHESEE_FORMATS"]
+__all__ = [
+    "PROPHESEE_FORMATS",
+    "evt3_wraps_before_last_event",
+    "iter_prophesee",
+    "read_prophesee",
+]
 
 #: format name -> what it is.
 PROPHESEE_FORMATS = {
@@ -159,6 +169,8 @@ def iter_prophesee(
             info["version"] = decoder.version
             info["event_type"] = decoder.event_type
     assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+    version = decoder.version if fmt == "evt" else None
+    top = -1
     with decoder:
         while True:
             try:
@@ -173,11 +185,93 @@ def iter_prophesee(
             recs = _records(fmt, packet, path)
             if recs is None:
                 continue
+            if sort and version == "evt3":  # chunks are sorted one by one: track the max
+                top = max(top, int(recs[0]["t"].max()))
             chunk = assembler.add_records(recs[0], p=recs[1])
             if chunk is not None and len(chunk):
                 yield chunk
             if assembler.past_end:
+                return
+    if version == "evt3" and assembler.last_t is not None:
+        _check_evt3_wraps(path, top if sort else assembler.last_t)
+
+
+_WRAP = 1 << 24  # EVT3 timestamps are 24-bit µs counters
+
+
+def evt3_wraps_before_last_event(path) -> int:
+    """How often the EVT3 time-high words wrap before the file's last CD event word.
+
+    An independent count from the raw 16-bit words (type ``0x8`` = TIME_HIGH,
+    12 bits; ``0x2``/``0x4``/``0x5`` = event words), read in 16 MiB blocks.
+    The ``%`` header lines are skipped.
+    """
+    wraps = 0
+    last_th = None
+    at_last_event = 0
+    with open(path, "rb") as fh:
+        while True:
+            pos = fh.tell()
+            line = fh.readline()
+            if not line.startswith(b"%"):
+                fh.seek(pos)
                 break
+            if line.strip() == b"% end":
+                break
+        carry = b""
+        while True:
+            block = fh.read(1 << 24)
+            if not block:
+                break
+            block = carry + block
+            even = len(block) // 2 * 2
+            carry = block[even:]
+            words = np.frombuffer(block[:even], "<u2")
+            kinds = words >> 12
+            th_idx = np.flatnonzero(kinds == 0x8)
+            cumulative = None
+            if th_idx.size:
+                th = (words[th_idx] & 0xFFF).astype(np.int32)
+                prev = np.empty_like(th)
+                prev[0] = th[0] if last_th is None else last_th
+                prev[1:] = th[:-1]
+                cumulative = wraps + np.cumsum(th < prev)
+                last_th = int(th[-1])
+            last_event = _last_event_word(kinds)
+            if last_event is not None:
+                k = int(np.searchsorted(th_idx, last_event)) - 1
+                at_last_event = int(cumulative[k]) if k >= 0 else wraps
+            if cumulative is not None:
+                wraps = int(cumulative[-1])
+    return at_last_event
+
+
+def _last_event_word(kinds):
+    """Index of the last CD event word (types 0x2, 0x4, 0x5) in a block, searched from
+    its end in growing windows (events are dense, so this reads only the tail)."""
+    n = len(kinds)
+    width = 1024
+    while True:
+        lo = max(0, n - width)
+        tail = kinds[lo:]
+        hits = np.flatnonzero((tail == 0x2) | (tail == 0x4) | (tail == 0x5))
+        if hits.size:
+            return lo + int(hits[-1])
+        if lo == 0:
+            return None
+        width *= 8
+
+
+def _check_evt3_wraps(path, last_t: int) -> None:
+    """Refuse faery's result when it lost EVT3 time wraps (its known 0.7.1 limit)."""
+    expected = evt3_wraps_before_last_event(path)
+    if last_t // _WRAP < expected:
+        raise ValueError(
+            f"{path}: faery decoded the EVT3 stream up to t = {last_t} µs, but its time-high "
+            f"words wrap {expected} time(s) before the last event (so t >= {expected * _WRAP} "
+            "µs): faery 0.7.1 misdecodes silences of ~0.1 s or more across a 2**24 µs wrap; "
+            "this file cannot be read exactly with it"
+        )
 
 
 def read_prophesee(
