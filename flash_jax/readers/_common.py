@@ -8,7 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..events import _check_sensor_size, events_between, make_events
+from ..events import (
+    EVENT_DTYPE,
+    check_sensor_size,
+    events_between,
+    make_events,
+    make_events_from_records,
+    time_bound_us,
+)
 
 __all__ = ["EventFile"]
 
@@ -46,9 +53,9 @@ def check_path(path) -> Path:
 def resolve_sensor_size(requested, declared, *, fmt: str, path) -> tuple[int, int]:
     """The sensor size to validate against: the file's, the caller's, or an error."""
     if requested is not None:
-        requested = _check_sensor_size(requested)
+        requested = check_sensor_size(requested)
     if declared is not None:
-        declared = _check_sensor_size(declared)
+        declared = check_sensor_size(declared)
     if requested is not None and declared is not None and requested != declared:
         raise ValueError(
             f"{path}: the file declares a {declared[0]}x{declared[1]} sensor but "
@@ -64,15 +71,21 @@ def resolve_sensor_size(requested, declared, *, fmt: str, path) -> tuple[int, in
 
 
 def check_t_range(t_range_us):
-    """Normalise ``t_range_us`` to ``(t0 | None, t1 | None)`` integers."""
+    """Normalise ``t_range_us`` to ``(t0 | None, t1 | None)`` exact integers.
+
+    Fractional bounds are rounded up (exact for integer timestamps, see
+    :func:`flash_jax.events.time_bound_us`); bools, strings and NaN raise.
+    """
     if t_range_us is None:
         return None, None
+    if isinstance(t_range_us, str | bytes) or not hasattr(t_range_us, "__len__"):
+        raise TypeError(f"t_range_us must be a pair (t0, t1), got {t_range_us!r}")
     try:
         t0, t1 = t_range_us
     except (TypeError, ValueError):
         raise TypeError(f"t_range_us must be a pair (t0, t1), got {t_range_us!r}") from None
-    t0 = None if t0 is None else int(t0)
-    t1 = None if t1 is None else int(t1)
+    t0 = time_bound_us("t_range_us[0]", t0)
+    t1 = time_bound_us("t_range_us[1]", t1)
     if t0 is not None and t1 is not None and t1 < t0:
         raise ValueError(f"t_range_us must have t0 <= t1, got ({t0}, {t1})")
     return t0, t1
@@ -90,6 +103,13 @@ def finish(t, x, y, p, *, sensor_size, sort, t_range_us, path) -> np.ndarray:
     return events
 
 
+def finish_records(records, *, sensor_size, sort, t_range_us, path, p="p") -> np.ndarray:
+    """:func:`finish` for one structured array: zero-copy when its layout is EVENT_DTYPE's."""
+    assembler = ChunkAssembler(sensor_size=sensor_size, sort=sort, t_range_us=t_range_us, path=path)
+    events = assembler.add_records(records, p=p)
+    return events.copy() if t_range_us is not None else events
+
+
 def sorted_or_raise(events: np.ndarray, *, sort: bool, path) -> np.ndarray:
     """Check global order of an already-validated stream (e.g. chunk boundaries)."""
     t = events["t"]
@@ -104,3 +124,81 @@ def sorted_or_raise(events: np.ndarray, *, sort: bool, path) -> np.ndarray:
                 )
             events = events[np.argsort(t, kind="stable")]
     return events
+
+
+class ChunkAssembler:
+    """Validates a stream chunk by chunk: each chunk through :func:`make_events`,
+    the order across chunk boundaries, and the time range.
+
+    Used by the streaming readers; :meth:`concatenate` joins the chunks once
+    (the only copy of event size beyond the chunks themselves).
+    """
+
+    def __init__(self, *, sensor_size, sort, t_range_us, path):
+        self.sensor_size = sensor_size
+        self.sort = sort
+        self.t0, self.t1 = check_t_range(t_range_us)
+        self.path = path
+        self.seen = 0
+        self.last_t = None
+        self.past_end = False
+
+    def add(self, t, x, y, p, *, out=None) -> np.ndarray:
+        """One validated chunk from columns (already cut to the time range; written
+        into ``out`` when given, see :func:`flash_jax.make_events`)."""
+        try:
+            chunk = make_events(t, x, y, p, sensor_size=self.sensor_size, sort=self.sort, out=out)
+        except (ValueError, TypeError) as err:
+            raise type(err)(
+                f"{self.path}: in the chunk starting at event {self.seen}: {err}"
+            ) from None
+        return self._accept(chunk)
+
+    def add_records(self, records, *, p="p") -> np.ndarray:
+        """One validated chunk from a structured array; a zero-copy view when its
+        layout is :data:`EVENT_DTYPE`'s (see :func:`flash_jax.events.make_events_from_records`)."""
+        try:
+            chunk = make_events_from_records(
+                records, sensor_size=self.sensor_size, sort=self.sort, p=p
+            )
+        except (ValueError, TypeError) as err:
+            raise type(err)(
+                f"{self.path}: in the chunk starting at event {self.seen}: {err}"
+            ) from None
+        return self._accept(chunk)
+
+    def _accept(self, chunk) -> np.ndarray:
+        if len(chunk):
+            first = int(chunk["t"][0])
+            if not self.sort and self.last_t is not None and first < self.last_t:
+                raise ValueError(
+                    f"{self.path}: timestamps are not sorted: t[{self.seen}] = {first} < "
+                    f"t[{self.seen - 1}] = {self.last_t} (pass sort=True to sort them)"
+                )
+            self.last_t = int(chunk["t"][-1])
+        self.seen += len(chunk)
+        if self.t0 is not None or self.t1 is not None:
+            if not self.sort and self.t1 is not None and self.last_t is not None:
+                self.past_end = self.last_t >= self.t1
+            chunk = events_between(chunk, self.t0, self.t1)
+        return chunk
+
+    @staticmethod
+    def concatenate(chunks, *, sort, path) -> np.ndarray:
+        """Join validated chunks; with ``sort`` sort the whole stream (stable)."""
+        if not chunks:
+            return np.empty(0, EVENT_DTYPE)
+        if len(chunks) == 1 and chunks[0].base is None:
+            events = chunks[0]
+        else:
+            # Byte copies: np.concatenate of structured arrays copies field by field.
+            events = np.empty(sum(len(c) for c in chunks), EVENT_DTYPE)
+            raw = events.view(np.uint8)
+            pos = 0
+            for c in chunks:
+                c = np.ascontiguousarray(c)
+                raw[pos : pos + c.nbytes] = c.view(np.uint8)
+                pos += c.nbytes
+        if sort:
+            events = sorted_or_raise(events, sort=True, path=path)
+        return events

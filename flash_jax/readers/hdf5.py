@@ -16,8 +16,11 @@
     /ms_to_idx             (k,) index of the first event with t >= i * 1000 µs
 
 DSEC files do not store the sensor size (DSEC's cameras are 640x480), so
-``sensor_size`` must be passed. Returned timestamps are ``t + t_offset``
-(absolute µs) unless ``apply_t_offset=False``.
+``sensor_size`` must be passed. The DSEC release compresses the event
+datasets with the Blosc filter (HDF5 filter 32001): reading them needs the
+``hdf5plugin`` package (in ``flash-jax[readers]``), which is imported when
+installed; without it the error names the filter and the package.
+Returned timestamps are ``t + t_offset`` (absolute µs) unless ``apply_t_offset=False``.
 """
 
 from __future__ import annotations
@@ -28,10 +31,24 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_path
-from ..events import _check_sensor_size, validate_events
-from ._common import EventFile, check_path, check_t_range, finish, resolve_sensor_size
+from ..events import check_bool, check_sensor_size, events_between, validate_events
+from ._common import (
+    ChunkAssembler,
+    EventFile,
+    check_path,
+    check_t_range,
+    finish,
+    resolve_sensor_size,
+)
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "read_dsec_hdf5", "read_hdf5", "save_events"]
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "iter_hdf5",
+    "read_dsec_hdf5",
+    "read_hdf5",
+    "save_events",
+]
 
 #: Value of the ``format`` attribute of a flash_jax HDF5 event file.
 FORMAT_NAME = "flash_jax.events"
@@ -65,9 +82,9 @@ def save_events(path, events, *, sensor_size, attrs=None, compression=None) -> P
     Raises:
       ValueError / TypeError: invalid events, sensor size or attrs.
     """
-    import h5py
+    h5py = _import_h5py()
 
-    width, height = _check_sensor_size(sensor_size)
+    width, height = check_sensor_size(sensor_size)
     events = validate_events(events, sensor_size=(width, height))
     attrs = dict(attrs or {})
     clash = [k for k in attrs if k in _RESERVED_ATTRS]
@@ -94,8 +111,47 @@ def save_events(path, events, *, sensor_size, attrs=None, compression=None) -> P
     return path
 
 
-def _open(path):
+#: HDF5 filters that released event files use and the package that provides each.
+FILTER_PACKAGES = {
+    32001: ("Blosc", "hdf5plugin"),
+    32004: ("LZ4", "hdf5plugin"),
+    32008: ("Bitshuffle", "hdf5plugin"),
+    32015: ("Zstandard", "hdf5plugin"),
+    307: ("bzip2", "hdf5plugin"),
+}
+
+
+def _import_h5py():
+    """h5py, with the hdf5plugin filters (Blosc for DSEC, ...) registered when installed."""
     import h5py
+
+    try:
+        import hdf5plugin  # noqa: F401  (importing registers the filters)
+    except ImportError:
+        pass
+    return h5py
+
+
+def _missing_filters(dset) -> list[str]:
+    """Names of the filters ``dset`` needs that this HDF5 library cannot decode."""
+    import h5py
+
+    missing = []
+    try:
+        plist = dset.id.get_create_plist()
+        for i in range(plist.get_nfilters()):
+            code = plist.get_filter(i)[0]
+            if not h5py.h5z.filter_avail(code):
+                name, package = FILTER_PACKAGES.get(code, (f"filter {code}", None))
+                hint = f"pip install {package}" if package else "install its HDF5 plugin"
+                missing.append(f"HDF5 filter {code} ({name}; {hint})")
+    except Exception:  # pragma: no cover - property lists of odd files
+        pass
+    return missing
+
+
+def _open(path):
+    h5py = _import_h5py()
 
     with open(path, "rb") as fh:
         head = fh.read(8)
@@ -113,6 +169,12 @@ def _read_dataset(f, name, path, sl=slice(None)):
     except KeyError:
         raise ValueError(f"{path}: missing dataset /{name}; found {_listing(f)}") from None
     except OSError as err:
+        missing = _missing_filters(f[name])
+        if missing:
+            raise ValueError(
+                f"{path}: /{name} is compressed with {', '.join(missing)}; DSEC releases use "
+                "Blosc: pip install hdf5plugin (in flash-jax[readers])"
+            ) from None
         raise ValueError(f"{path}: cannot read /{name}, truncated or corrupt ({err})") from None
 
 
@@ -165,19 +227,7 @@ def read_hdf5(path, *, sensor_size=None, sort=False, t_range_us=None, **options)
             )
         if options:
             raise TypeError(f"unexpected options for a flash_jax HDF5 file: {sorted(options)}")
-        if fmt != FORMAT_NAME:
-            raise ValueError(
-                f"{path}: not a flash_jax event file (format attribute {fmt!r}, "
-                f"expected {FORMAT_NAME!r}) and not DSEC-style (no /events group)"
-            )
-        version = int(f.attrs.get("format_version", -1))
-        if not 1 <= version <= FORMAT_VERSION:
-            raise ValueError(
-                f"{path}: format_version {version} is not supported (this flash_jax "
-                f"reads versions 1..{FORMAT_VERSION})"
-            )
-        declared = (int(f.attrs["sensor_width"]), int(f.attrs["sensor_height"]))
-        size = resolve_sensor_size(sensor_size, declared, fmt="flash_jax HDF5", path=path)
+        version, size = _flash_header(f, fmt, sensor_size, path)
         names = [f"events/{c}" for c in "txyp"]
         n = _check_lengths(f, names, path)
         t0, t1 = check_t_range(t_range_us)
@@ -195,6 +245,23 @@ def read_hdf5(path, *, sensor_size=None, sort=False, t_range_us=None, **options)
     events = finish(t, x, y, p, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
     meta = {"format": "flash-hdf5", "path": str(path), "format_version": version, "attrs": attrs}
     return EventFile(events, size, meta)
+
+
+def _flash_header(f, fmt, sensor_size, path):
+    """(format_version, sensor size) of a flash_jax event file, checked."""
+    if fmt != FORMAT_NAME:
+        raise ValueError(
+            f"{path}: not a flash_jax event file (format attribute {fmt!r}, "
+            f"expected {FORMAT_NAME!r}) and not DSEC-style (no /events group)"
+        )
+    version = int(f.attrs.get("format_version", -1))
+    if not 1 <= version <= FORMAT_VERSION:
+        raise ValueError(
+            f"{path}: format_version {version} is not supported (this flash_jax "
+            f"reads versions 1..{FORMAT_VERSION})"
+        )
+    declared = (int(f.attrs["sensor_width"]), int(f.attrs["sensor_height"]))
+    return version, resolve_sensor_size(sensor_size, declared, fmt="flash_jax HDF5", path=path)
 
 
 def _plain(value):
@@ -226,12 +293,13 @@ def read_dsec_hdf5(
       An :class:`EventFile`; ``metadata["t_offset_us"]`` holds the offset.
     """
     path = check_path(path)
+    check_bool("apply_t_offset", apply_t_offset)
     size = resolve_sensor_size(sensor_size, None, fmt="DSEC HDF5", path=path)
     t0, t1 = check_t_range(t_range_us)
     with _open(path) as f:
         names = [f"events/{c}" for c in "xytp"]
         n = _check_lengths(f, names, path)
-        offset = int(np.asarray(f["t_offset"][()]).item()) if "t_offset" in f else 0
+        offset = _t_offset(f, path)
         shift = offset if apply_t_offset else 0
         lo, hi = 0, n
         pushed = False
@@ -257,8 +325,15 @@ def read_dsec_hdf5(
     if shift:
         if not np.issubdtype(t.dtype, np.integer):
             raise TypeError(f"{path}: /events/t must hold integers, has dtype {t.dtype}")
-        t = t.astype(np.int64) + shift
-    events = finish(t, x, y, p, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+        if t.size and int(t.max()) + shift > np.iinfo(np.int64).max:
+            raise ValueError(f"{path}: /events/t + /t_offset overflows int64 microseconds")
+    # The offset is added in place after validation (same order; no int64 temporary).
+    events = finish(t, x, y, p, sensor_size=size, sort=sort, t_range_us=None, path=path)
+    if shift:
+        events["t"] += shift
+    if t_range_us is not None:
+        t0r, t1r = check_t_range(t_range_us)
+        events = events_between(events, t0r, t1r).copy()
     meta = {
         "format": "dsec-hdf5",
         "path": str(path),
@@ -267,6 +342,18 @@ def read_dsec_hdf5(
         "read_slice": (lo, hi) if pushed else None,
     }
     return EventFile(events, size, meta)
+
+
+def _t_offset(f, path) -> int:
+    """/t_offset as int µs (0 when absent); any non-integer value is an error naming it."""
+    if "t_offset" not in f:
+        return 0
+    value = np.asarray(f["t_offset"][()])
+    if value.size != 1 or value.dtype.kind not in "iu":
+        raise ValueError(
+            f"{path}: /t_offset must be one integer (µs), got {value!r} of dtype {value.dtype}"
+        )
+    return int(value.reshape(()))
 
 
 def _checked_index(ms_to_idx, k, tds, n, path) -> int:
@@ -284,3 +371,74 @@ def _checked_index(ms_to_idx, k, tds, n, path) -> int:
             f"(need t[i-1] < {bound} <= t[i])"
         )
     return i
+
+
+def _bisect(dset, value, lo, hi) -> int:
+    """First index in [lo, hi) of a sorted on-disk dataset with ``dset[i] >= value``."""
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if int(dset[mid]) < value:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+def iter_hdf5(
+    path,
+    *,
+    dsec=None,
+    sensor_size=None,
+    sort=False,
+    t_range_us=None,
+    apply_t_offset=True,
+    chunk_events: int = 1 << 20,
+):
+    """Yield validated chunks of a flash_jax or DSEC HDF5 file, read slice by slice.
+
+    Memory: one slice of ``chunk_events`` rows per dataset. A time range is
+    located by binary search on ``/events/t`` (O(log n) single reads), which
+    assumes the file is sorted outside the range; inside it order is checked.
+
+    Args:
+      path: the file.
+      dsec: True for DSEC layout, False for flash_jax, None to detect.
+      sensor_size, sort, t_range_us: as :func:`read_hdf5` / :func:`read_dsec_hdf5`.
+      apply_t_offset: DSEC only, add ``/t_offset``.
+      chunk_events: rows per slice.
+    """
+    path = check_path(path)
+    t0, t1 = check_t_range(t_range_us)
+    with _open(path) as f:
+        fmt = f.attrs.get("format")
+        if isinstance(fmt, bytes):
+            fmt = fmt.decode()
+        if dsec is None:
+            dsec = fmt is None and "events" in f and "sensor_width" not in f.attrs
+        if dsec:
+            size = resolve_sensor_size(sensor_size, None, fmt="DSEC HDF5", path=path)
+            names = [f"events/{c}" for c in "xytp"]
+            shift = _t_offset(f, path) if apply_t_offset else 0
+        else:
+            _, size = _flash_header(f, fmt, sensor_size, path)
+            names = [f"events/{c}" for c in "txyp"]
+            shift = 0
+        n = _check_lengths(f, names, path)
+        tds = f["events/t"]
+        lo, hi = 0, n
+        if n and not sort:
+            if t0 is not None:
+                lo = _bisect(tds, t0 - shift, 0, n)
+            if t1 is not None:
+                hi = max(lo, _bisect(tds, t1 - shift, lo, n))
+        assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+        for start in range(lo, hi, chunk_events):
+            sl = slice(start, min(hi, start + chunk_events))
+            t, x, y, p = (_read_dataset(f, f"events/{c}", path, sl) for c in "txyp")
+            if shift:
+                if t.dtype.kind not in "iu":
+                    raise TypeError(f"{path}: /events/t must hold integers, has dtype {t.dtype}")
+                t = t.astype(np.int64) + shift
+            chunk = assembler.add(t, x, y, p)
+            if len(chunk):
+                yield chunk

@@ -4,7 +4,7 @@
   dtypes; ``t`` in microseconds; extra fields are ignored).
 * ``.npz``: either one structured array under the key ``events``, or four
   1-D arrays ``t, x, y, p``; an optional ``sensor_size`` array
-  ``[width, height]`` declares the sensor.
+  ``[width, height]`` (integer dtype) declares the sensor.
 
 Files are loaded with ``allow_pickle=False``: object arrays are rejected.
 """
@@ -15,9 +15,16 @@ import zipfile
 
 import numpy as np
 
-from ._common import EventFile, check_path, finish, resolve_sensor_size
+from ._common import (
+    ChunkAssembler,
+    EventFile,
+    check_path,
+    finish,
+    finish_records,
+    resolve_sensor_size,
+)
 
-__all__ = ["read_numpy"]
+__all__ = ["iter_npy", "read_numpy"]
 
 _FIELDS = ("t", "x", "y", "p")
 
@@ -35,6 +42,15 @@ def _fields_of(arr, path, what):
     if arr.ndim != 1:
         raise ValueError(f"{path}: {what} must be 1-D, has shape {arr.shape}")
     return [arr[f] for f in _FIELDS]
+
+
+def _declared_size(value, path):
+    if value.shape != (2,) or value.dtype.kind not in "iu":
+        raise ValueError(
+            f"{path}: the 'sensor_size' array must hold two integers [width, height], "
+            f"got {value.tolist()!r} (dtype {value.dtype}, shape {value.shape})"
+        )
+    return tuple(int(v) for v in value)
 
 
 def read_numpy(path, *, sensor_size=None, sort=False, t_range_us=None) -> EventFile:
@@ -66,7 +82,7 @@ def read_numpy(path, *, sensor_size=None, sort=False, t_range_us=None) -> EventF
             keys = list(loaded.files)
             try:
                 if "sensor_size" in keys:
-                    declared = tuple(int(v) for v in loaded["sensor_size"])
+                    declared = _declared_size(loaded["sensor_size"], path)
                 if "events" in keys:
                     arrays = _fields_of(loaded["events"], path, "'events'")
                 else:
@@ -81,8 +97,41 @@ def read_numpy(path, *, sensor_size=None, sort=False, t_range_us=None) -> EventF
                 raise ValueError(f"{path}: .npz is truncated or corrupt ({err})") from None
         fmt = "npz"
     else:
-        arrays = _fields_of(loaded, path, "the array")
-        fmt = "npy"
+        _fields_of(loaded, path, "the array")
+        size = resolve_sensor_size(sensor_size, None, fmt="npy", path=path)
+        events = finish_records(
+            loaded, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path
+        )
+        return EventFile(events, size, {"format": "npy", "path": str(path)})
     size = resolve_sensor_size(sensor_size, declared, fmt=fmt, path=path)
     events = finish(*arrays, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
     return EventFile(events, size, {"format": fmt, "path": str(path)})
+
+
+def iter_npy(path, *, sensor_size=None, sort=False, t_range_us=None, chunk_events=1 << 20):
+    """Yield validated chunks of a ``.npy`` structured array through a memory map.
+
+    Memory: one slice of ``chunk_events`` rows at a time (the file is mapped,
+    not read). ``.npz`` archives are compressed/zipped and cannot be mapped:
+    :func:`flash_jax.readers.iter_events` loads those whole.
+    """
+    path = check_path(path)
+    try:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (ValueError, OSError, EOFError) as err:
+        raise ValueError(
+            f"{path}: not a readable .npy file, truncated or corrupt ({err})"
+        ) from None
+    if isinstance(arr, np.lib.npyio.NpzFile):  # pragma: no cover - sniffed as npz
+        arr.close()
+        raise ValueError(f"{path} is an .npz archive; it cannot be memory-mapped")
+    _fields_of(arr, path, "the array")
+    size = resolve_sensor_size(sensor_size, None, fmt="npy", path=path)
+    assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
+    for start in range(0, len(arr), chunk_events):
+        part = np.asarray(arr[start : start + chunk_events])
+        chunk = assembler.add_records(part)
+        if len(chunk):
+            yield chunk
+        if assembler.past_end:
+            return
