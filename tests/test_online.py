@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 from reference import reference_match, reference_top1
 
 import flash_jax as fj
+from flash_jax.online import event_chunks
 from flash_jax import EVENT_DTYPE, FrameConfig, Localizer, LocalizerOverload
 from flash_jax.online import CameraSource, paced_packets
 
@@ -390,6 +391,23 @@ def test_replay_of_a_file_equals_the_array(tmp_path):
     assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     with pytest.raises(ValueError, match="speed"):
         next(fj.replay(ev, speed=0))
+
+
+def test_event_chunks_stream_a_file_when_the_sensor_size_is_known(tmp_path):
+    ev = _stream(np.random.default_rng(13), 500, 9_000)
+    path = fj.save_events(tmp_path / "ev.h5", ev, sensor_size=SENSOR)
+    chunks, size = event_chunks(path, sensor_size=SENSOR, chunk_events=64)
+    chunks = list(chunks)
+    assert size == tuple(SENSOR)
+    assert len(chunks) == -(-len(ev) // 64) and max(len(c) for c in chunks) == 64
+    assert np.array_equal(np.concatenate(chunks), ev)
+    whole, size = event_chunks(path)
+    assert size == tuple(SENSOR) and np.array_equal(np.concatenate(list(whole)), ev)
+    a = list(fj.replay(path, packet_us="2ms", speed=None, sensor_size=SENSOR))
+    b = list(fj.replay(ev, packet_us="2ms", speed=None))
+    assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    with pytest.raises(ValueError, match="sensor"):
+        list(event_chunks(path, sensor_size=(640, 480))[0])
 
 
 class FakeCamera:

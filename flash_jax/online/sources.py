@@ -22,21 +22,34 @@ from ..windows import as_window_us
 __all__ = ["CameraSource", "event_chunks", "paced_packets", "replay"]
 
 
-def event_chunks(path, *, sensor_size=None, format=None) -> tuple[Iterator[np.ndarray], tuple]:
+def event_chunks(
+    path, *, sensor_size=None, format=None, chunk_events: int = 1_000_000
+) -> tuple[Iterator[np.ndarray], tuple]:
     """The events of a file as an iterator of sorted chunks, and the sensor size.
 
-    Today this reads the whole file with :func:`flash_jax.load_events` and
-    yields it as one chunk: memory is the whole stream (13 bytes per event,
-    :data:`flash_jax.EVENT_DTYPE`, plus the reader's own peak). A reader that
-    streams in bounded memory plugs in here.
+    With ``sensor_size`` given, the file is streamed by
+    :func:`flash_jax.iter_events` in chunks of ``chunk_events`` events: memory
+    is one chunk (13 bytes per event, :data:`flash_jax.EVENT_DTYPE`) plus the
+    reader's own buffer for the formats that stream (AEDAT4 packets, parquet
+    row groups, HDF5/DSEC slices, Prophesee chunks, text blocks, ``.npy``);
+    ``.npz`` and bags are read whole, then sliced. A file that declares a
+    different sensor size raises when it is opened. Without ``sensor_size``
+    the size must come from the file: it is read whole with
+    :func:`flash_jax.load_events` (memory: the whole stream) and yielded as one
+    chunk.
 
     Returns:
       ``(chunks, sensor_size)``.
     """
-    from ..readers import load_events
+    from ..events import check_sensor_size
+    from ..readers import iter_events, load_events
 
-    ef = load_events(path, format=format, sensor_size=sensor_size)
-    return iter([ef.events]), ef.sensor_size
+    if sensor_size is None:
+        ef = load_events(path, format=format)
+        return iter([ef.events]), ef.sensor_size
+    sensor_size = check_sensor_size(sensor_size)
+    chunks = iter_events(path, format=format, sensor_size=sensor_size, chunk_events=chunk_events)
+    return chunks, sensor_size
 
 
 def paced_packets(
@@ -131,7 +144,7 @@ def replay(
 
     Yields:
       Non-empty event packets in time order (see :func:`paced_packets`).
-      Memory: see :func:`event_chunks` (a file is read whole today).
+      Memory: see :func:`event_chunks` (streamed when ``sensor_size`` is given).
     """
     if getattr(getattr(path_or_events, "dtype", None), "names", None) is not None:
         # without a sensor size only the order and fields are checked here (the
