@@ -21,9 +21,8 @@ from hypothesis import strategies as st
 from reference import reference_match, reference_top1
 
 import flash_jax as fj
-from flash_jax.online import event_chunks
 from flash_jax import EVENT_DTYPE, FrameConfig, Localizer, LocalizerOverload
-from flash_jax.online import CameraSource, paced_packets
+from flash_jax.online import CameraSource, event_chunks, paced_packets
 
 SENSOR = (32, 16)
 FRAME = (16, 8)
