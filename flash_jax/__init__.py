@@ -45,6 +45,8 @@ from .ground_truth import haversine_m as haversine_m
 from .ground_truth import match_is_correct as match_is_correct
 from .hybrid import HybridIndex as HybridIndex
 from .hybrid import prefer_transposed as prefer_transposed
+from .limits import MemoryLimitError as MemoryLimitError
+from .limits import memory_limit_bytes as memory_limit_bytes
 from .methods import METHODS as METHODS
 from .methods import CountMethod as CountMethod
 from .methods import FlashMethod as FlashMethod

@@ -14,7 +14,11 @@ Conventions:
   86x45; see method.md section 2). ``frame_size == sensor_size`` means no
   downsampling;
 * frame stacks are ``(n_windows, H, W)`` row-major; polarity is ignored
-  (binary frames mark "any event", counts add ON and OFF).
+  (binary frames mark "any event", counts add ON and OFF);
+* every builder computes its output's bytes first and refuses more than the
+  per-call limit (:mod:`flash_jax.limits`: half the physical memory, or
+  ``$FLASH_JAX_MAX_BYTES``) with a :class:`~flash_jax.limits.MemoryLimitError`
+  naming the windows and bytes, before allocating anything.
 
 Measured with ``experiments/frame_building.py`` on the 2-core development
 machine (10^7 random DAVIS346 events, median of 3): at 1 ms windows 0.70 s
@@ -31,7 +35,8 @@ import numpy as np
 
 from .bits import n_words, pack_frames
 from .events import DAVIS346, validate_events
-from .windows import WindowGrid, as_window_us, window_grid
+from .limits import check_allocation
+from .windows import WindowGrid, as_window_us, format_window, window_grid
 
 __all__ = [
     "DEFAULT_FRAME_SIZE",
@@ -45,6 +50,7 @@ __all__ = [
 #: Default downsampled frame size (width, height): 0.25 x the DAVIS346.
 DEFAULT_FRAME_SIZE: tuple[int, int] = (86, 65)
 
+_INT64_MAX = np.iinfo(np.int64).max
 _BLOCK_PIXELS = 1 << 26  # dense scratch per block: 64 MB of bools
 
 
@@ -115,25 +121,37 @@ def frame_pixel_index(x, y, *, sensor_size=DAVIS346, frame_size=DEFAULT_FRAME_SI
     return ys * fw + xs
 
 
-def _windowed(events, window_us, sensor_size, frame_size, t_start, t_end, windows):
-    """Validated config, window count, starts, and (output window, flat pixel) per event."""
+def _windowed(events, window_us, sensor_size, frame_size, t_start, t_end, windows, what, bytes_of):
+    """Validated config, window count, starts, and (output window, flat pixel) per event.
+
+    ``bytes_of(config)`` is the output's bytes per window: the output is refused
+    (:func:`flash_jax.limits.check_allocation`) before anything is allocated.
+    """
     config = FrameConfig(sensor_size=sensor_size, frame_size=frame_size, window_us=window_us)
     events = validate_events(events, sensor_size=config.sensor_size)
     t = events["t"]
     grid = window_grid(t, config.window_us, t_start=t_start, t_end=t_end)
+    sel = None if windows is None else _check_windows(windows, grid.n_windows)
+    n_out = grid.n_windows if sel is None else len(sel)
+    check_allocation(
+        what,
+        n_out,
+        bytes_of(config) + 8,  # + the float64 start
+        unit=f"windows of {format_window(config.window_us)}",
+        advice="use a longer window, a shorter span (t_start/t_end) or a window subset (windows=)",
+    )
     lo, hi = _event_range(t, grid)
     inside = events[lo:hi]
     win = grid.index_of(inside["t"])
     pix = frame_pixel_index(
         inside["x"], inside["y"], sensor_size=config.sensor_size, frame_size=config.frame_size
     )
-    if windows is None:
+    if sel is None:
         return config, grid.n_windows, grid.starts_us(), win, pix
-    sel = _check_windows(windows, grid.n_windows)
     pos = np.searchsorted(sel, win)
     keep = pos < len(sel)
     keep[keep] = sel[pos[keep]] == win[keep]
-    return config, len(sel), grid.starts_us()[sel], pos[keep], pix[keep]
+    return config, len(sel), grid.starts_us(indices=sel), pos[keep], pix[keep]
 
 
 def _check_windows(windows, n_windows: int) -> np.ndarray:
@@ -155,7 +173,8 @@ def _event_range(t: np.ndarray, grid: WindowGrid) -> tuple[int, int]:
     start, end = grid.time_range_us()
     end_int = -(-end.numerator // end.denominator)  # t < end  <=>  t < ceil(end) for integer t
     lo = int(np.searchsorted(t, start, side="left"))
-    hi = int(np.searchsorted(t, end_int, side="left"))
+    # an end past the largest int64 (t_end = 2**63) holds every event: no int64 overflow
+    hi = len(t) if end_int > _INT64_MAX else int(np.searchsorted(t, end_int, side="left"))
     return lo, max(lo, hi)
 
 
@@ -185,9 +204,23 @@ def binary_frames(
       ``(frames, starts_us)``: bool ``(n_windows, H, W)`` and float64
       ``(n_windows,)`` window start times in µs. An empty stream needs
       ``t_start``/``t_end`` and gives all-zero frames (or ``(0, H, W)``).
+
+    Raises:
+      ValueError / TypeError: bad events, sizes, window, or ``t_start`` /
+        ``t_end`` (non-finite, fractional, outside int64: named).
+      MemoryLimitError: the output (``n_windows * (H*W + 8)`` bytes here)
+        exceeds the per-call limit (module docstring).
     """
     config, n, starts, win, pix = _windowed(
-        events, window_us, sensor_size, frame_size, t_start, t_end, windows
+        events,
+        window_us,
+        sensor_size,
+        frame_size,
+        t_start,
+        t_end,
+        windows,
+        "binary frames",
+        lambda c: c.n_pixels,
     )
     fw, fh = config.frame_size
     frames = np.zeros(n * fw * fh, dtype=bool)
@@ -225,7 +258,15 @@ def count_frames(
     if dtype not in (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.uint32)):
         raise TypeError(f"count frames must be uint8, uint16 or uint32, got {dtype}")
     config, n, starts, win, pix = _windowed(
-        events, window_us, sensor_size, frame_size, t_start, t_end, windows
+        events,
+        window_us,
+        sensor_size,
+        frame_size,
+        t_start,
+        t_end,
+        windows,
+        f"{dtype} count frames",
+        lambda c: c.n_pixels * dtype.itemsize,
     )
     fw, fh = config.frame_size
     hw = fw * fh
@@ -258,7 +299,15 @@ def packed_frames(
       ``(packed, starts_us)``: uint32 ``(n_windows, words)`` and float64 starts.
     """
     config, n, starts, win, pix = _windowed(
-        events, window_us, sensor_size, frame_size, t_start, t_end, windows
+        events,
+        window_us,
+        sensor_size,
+        frame_size,
+        t_start,
+        t_end,
+        windows,
+        "packed frames",
+        lambda c: 4 * c.n_words,
     )
     words = config.n_words
     out = np.zeros(n * words, dtype=np.uint32)

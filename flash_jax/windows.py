@@ -24,6 +24,8 @@ from numbers import Rational
 
 import numpy as np
 
+from .limits import check_allocation
+
 __all__ = ["WindowGrid", "as_window_us", "format_window", "window_grid"]
 
 _UNITS = {
@@ -35,6 +37,7 @@ _UNITS = {
 }
 _DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(ns|us|µs|ms|s)?\s*$")
 _INT64_SAFE = 2**62
+_INT64_LIMIT = 2**63
 
 
 def as_window_us(value) -> Fraction:
@@ -103,15 +106,38 @@ class WindowGrid:
     window_us: Fraction
     n_windows: int
 
-    def starts_us(self) -> np.ndarray:
-        """Window start times, float64 µs, shape ``(n_windows,)``.
+    def starts_us(self, *, indices=None) -> np.ndarray:
+        """Window start times, float64 µs, shape ``(n_windows,)`` (or of ``indices``).
 
         Each start is computed from its integer index (``t_start + i*num/den``),
         so there is no accumulated drift; the only error is float64 rounding of
         the final value (exact for whole-µs starts up to 2**53 µs).
+
+        Args:
+          indices: optional int64 window indices (default: all windows);
+            memory O(len(indices)).
+
+        Raises:
+          MemoryLimitError: the ``8 * n`` bytes exceed the per-call limit
+            (:mod:`flash_jax.limits`).
         """
-        i = np.arange(self.n_windows, dtype=np.int64)
+        if indices is None:
+            check_allocation(
+                "window starts",
+                self.n_windows,
+                8,
+                unit="windows",
+                advice="use a longer window or a shorter time span",
+            )
+            i = np.arange(self.n_windows, dtype=np.int64)
+        else:
+            i = np.asarray(indices, dtype=np.int64)
         num, den = self.window_us.numerator, self.window_us.denominator
+        if num >= _INT64_SAFE or (i.size and int(i.max()) * num >= _INT64_SAFE):
+            # exact in Python integers (rare: huge windows or indices)
+            return np.array(
+                [float(self.t_start + Fraction(int(k) * num, den)) for k in i], dtype=np.float64
+            )
         whole, rest = np.divmod(i * num, den)
         return (self.t_start + whole).astype(np.float64) + rest.astype(np.float64) / den
 
@@ -123,12 +149,18 @@ class WindowGrid:
         """
         t = np.asarray(t, dtype=np.int64)
         num, den = self.window_us.numerator, self.window_us.denominator
-        rel = t - self.t_start
-        if rel.size and int(np.abs(rel).max()) * den > _INT64_SAFE:
+        if t.size == 0:
+            return np.zeros(t.shape, dtype=np.int64)
+        # the span in Python integers: t - t_start can overflow int64 itself
+        span = max(abs(int(t.min()) - self.t_start), abs(int(t.max()) - self.t_start))
+        if span * den > _INT64_SAFE:
             raise ValueError(
-                f"time span {int(np.abs(rel).max())} us with window {self.window_us} us overflows "
+                f"time span {span} us with window {self.window_us} us overflows "
                 "exact int64 window arithmetic; use a window with a smaller denominator"
             )
+        rel = t - np.int64(self.t_start)
+        if num > _INT64_SAFE:  # |rel * den| < num: every time is in window 0 or -1
+            return np.where(rel >= 0, 0, -1).astype(np.int64)
         return (rel * den) // num
 
     def time_range_us(self) -> tuple[int, Fraction]:
@@ -163,16 +195,26 @@ def window_grid(events_t: np.ndarray, window_us, *, t_start=None, t_end=None) ->
     if t.size > 1 and t[-1] < t[0]:
         raise ValueError("event timestamps are not sorted (the last is before the first)")
     t_start = _as_int_time("t_start", t_start)
-    t_end = _as_int_time("t_end", t_end)
+    t_end = _as_int_time("t_end", t_end, exclusive_end=True)
     if t_end < t_start:
         raise ValueError(f"t_end ({t_end}) is before t_start ({t_start})")
     n = int((t_end - t_start) // window)
     return WindowGrid(t_start=t_start, window_us=window, n_windows=n)
 
 
-def _as_int_time(name, value) -> int:
+def _as_int_time(name, value, *, exclusive_end: bool = False) -> int:
+    """``value`` as a Python int of µs within int64, or TypeError/ValueError naming ``name``.
+
+    An exclusive end may be ``2**63`` (one past the largest int64 timestamp).
+    """
     if isinstance(value, bool) or not isinstance(value, int | np.integer | float | np.floating):
         raise TypeError(f"{name} must be an integer number of microseconds, got {value!r}")
-    if float(value) != int(value):
-        raise ValueError(f"{name} must be a whole number of microseconds, got {value}")
-    return int(value)
+    if isinstance(value, float | np.floating):
+        if not np.isfinite(value):
+            raise ValueError(f"{name} must be a finite number of microseconds, got {value}")
+        if not float(value).is_integer():
+            raise ValueError(f"{name} must be a whole number of microseconds, got {value}")
+    result = int(value)  # exact for integers: no float round trip
+    if not -_INT64_LIMIT <= result < _INT64_LIMIT + exclusive_end:
+        raise ValueError(f"{name} = {result} us does not fit int64 timestamps")
+    return result
