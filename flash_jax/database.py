@@ -381,6 +381,11 @@ class ReferenceDatabase:
         headers carry their own checksums; ``integrity = "fletcher32"``
         records it. A byte flipped in the data or the attributes makes
         :meth:`load` fail.
+        Cost, measured by ``experiments/integrity_cost.py`` (500,000 86x65
+        references, 357 MB, 2-core machine at load ~6): a full :meth:`load`
+        takes 1.28x as long as for the same file without checksums (506 vs
+        395 ms p50); the checksummed read of ``packed`` alone is 1.84x the
+        plain read. The file grows by 0.014 %.
 
         Raises:
           ValueError: a metadata value that would not read back exactly (see

@@ -504,3 +504,20 @@ def test_any_damaged_attribute_loads_or_is_a_value_error(tmp_path_factory, field
         assert "db.h5" in str(err)
         return
     assert len(loaded) == 6  # what loads is a valid database
+
+
+def test_integrity_cost_script_runs(tmp_path, capsys):
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+    import integrity_cost
+
+    assert integrity_cost.main(["--n-refs", "50", "--runs", "1", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "integrity_cost.json").read_text())
+    assert [r["step"].split(",")[0] for r in report["rows"]] == ["load", "load", "read packed"] + [
+        "read packed"
+    ]
+    assert report["packed_bytes"] == 50 * 175 * 4
+    assert (tmp_path / "integrity_cost.md").read_text().startswith("# Load-time cost")
