@@ -73,7 +73,7 @@ def _save_plain(db: fj.ReferenceDatabase, path: Path) -> None:
             n_frames=len(db),
             meta_source="integrity_cost.py",
         )
-        rows = max(1, (1 << 20) // (4 * c.n_words))
+        rows = max(1, min(len(db), (1 << 20) // (4 * c.n_words)))
         f.create_dataset("packed", data=db.packed, chunks=(rows, c.n_words))
         f.create_dataset("popcounts", data=db.popcounts)
         f.create_dataset("times_us", data=db.times_us)
