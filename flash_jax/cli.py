@@ -11,7 +11,11 @@ Commands (``flash-vpr COMMAND --help`` for each)::
 
 Errors are printed as one line (``flash-vpr: error: ...``) with exit code 1
 (2 for usage errors); ``--debug`` shows the traceback. Output files are
-written atomically, so a failed command leaves nothing half-written.
+written atomically, so a failed command leaves nothing half-written; output
+paths are checked before any work starts. Ctrl-C (SIGINT) and SIGTERM stop
+every command with exit code 130 / 143 and leave a previous output file
+untouched, even when Python delivers the signal inside a garbage-collection
+callback (see :func:`flash_jax.atomic.interrupt_guard`).
 """
 
 from __future__ import annotations
@@ -31,9 +35,54 @@ class CliError(Exception):
 def _size(text: str) -> tuple[int, int]:
     try:
         w, h = text.lower().split("x")
-        return int(w), int(h)
+        size = int(w), int(h)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 86x65, got {text!r}")
+    if min(size) < 1:
+        raise argparse.ArgumentTypeError(f"sizes must be positive, got {text!r}")
+    return size
+
+
+def _check_output_file(path, option: str) -> None:
+    """CliError unless ``path`` can become a file: checked before any work starts."""
+    import os
+
+    text = str(path)
+    if not text.strip():
+        raise CliError(f"{option} is empty; give a file name")
+    p = Path(text)
+    if p.is_dir() or text.endswith(("/", os.sep)):
+        raise CliError(f"{option} {text} is a folder; give a file name")
+    folder = p.parent if str(p.parent) else Path(".")
+    if not folder.is_dir():
+        raise CliError(f"cannot write {option} {text}: folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise CliError(f"cannot write {option} {text}: folder {folder} is not writable")
+
+
+def _check_output_folder(path, option: str) -> None:
+    """CliError unless ``path`` is, or can be created as, a writable folder."""
+    import os
+
+    p = Path(str(path))
+    if p.exists() and not p.is_dir():
+        raise CliError(f"{option} {p} is a file; give a folder")
+    existing = p
+    while not existing.exists():  # the nearest existing ancestor must take new entries
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    if not existing.is_dir():
+        raise CliError(f"cannot create {option} {p}: {existing} is not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise CliError(f"cannot write {option} {p}: {existing} is not writable")
+
+
+def _frame_config(sensor_size, frame_size, window="1us"):
+    """The one frame-size check of every command (frames can only downsample)."""
+    from .frames import FrameConfig
+
+    return FrameConfig(sensor_size=sensor_size, frame_size=frame_size, window_us=window)
 
 
 def _window(text: str) -> str:
@@ -90,9 +139,14 @@ def _fmt(value) -> str:
 
 
 def cmd_index(args) -> int:
+    from .atomic import check_interrupted
     from .database import ReferenceDatabase
 
+    _check_output_file(args.out, "--out")
+    if args.sensor_size is not None:
+        _frame_config(args.sensor_size, args.frame_size, args.window)  # before reading
     ef = _load(args.events, args.sensor_size, args.format)
+    check_interrupted()
     db = ReferenceDatabase.from_events(
         ef.events,
         args.window,
@@ -102,6 +156,7 @@ def cmd_index(args) -> int:
     )
     if len(db) == 0:
         raise CliError(f"{args.events} holds no complete {args.window} window")
+    check_interrupted()
     db.save(args.out)
     print(
         f"indexed {len(ef.events):,} events into {len(db):,} reference frames "
@@ -114,9 +169,19 @@ def cmd_query(args) -> int:
     from .atomic import atomic_path
     from .database import ReferenceDatabase
 
+    _check_output_file(args.out, "--out")
     db = ReferenceDatabase.load(args.database)
+    if args.sensor_size is not None and tuple(args.sensor_size) != db.config.sensor_size:
+        w, h = db.config.sensor_size
+        raise CliError(
+            f"--sensor-size {args.sensor_size[0]}x{args.sensor_size[1]} differs from the "
+            f"{w}x{h} sensor the database {args.database} was built from"
+        )
     ef = _load(args.events, args.sensor_size or db.config.sensor_size, args.format)
-    idx, score, starts = db.match_events(ef.events, rac=not args.no_rac, layout=args.layout)
+    # the events' sensor reaches the framing: another sensor is refused, never re-gridded
+    idx, score, starts = db.match_events(
+        ef.events, rac=not args.no_rac, layout=args.layout, sensor_size=ef.sensor_size
+    )
     if len(idx) == 0:
         raise CliError(f"{args.events} holds no complete query window")
     with atomic_path(args.out) as tmp, open(tmp, "w") as f:
@@ -144,12 +209,17 @@ def cmd_stats(args) -> int:
     from .metrics import event_statistics
     from .plots import event_statistics_markdown
 
+    if args.out is not None:
+        _check_output_file(args.out, "--out")
+    if args.sensor_size is not None:
+        _frame_config(args.sensor_size, args.frame_size)
     ef = _load(args.events, args.sensor_size, args.format)
+    _frame_config(ef.sensor_size, args.frame_size)  # the same check as index and query
     rows = event_statistics(
         ef.events, args.windows, sensor_size=ef.sensor_size, frame_size=args.frame_size
     )
     print(event_statistics_markdown(rows))
-    if args.out:
+    if args.out is not None:
         from .evaluation import save_table
 
         save_table(rows, args.out)
@@ -260,8 +330,11 @@ def cmd_eval(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    from .benchmark import build_parser as bench_parser
     from .benchmark import main as bench_main
 
+    known, _ = bench_parser().parse_known_args(args.bench_args)
+    _check_output_folder(known.out, "--out")
     return bench_main(args.bench_args)
 
 
@@ -446,6 +519,59 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Errors reported as one line (exit 1): bad input, files, numbers, memory, imports.
+USER_ERRORS = (CliError, ValueError, TypeError, ArithmeticError, MemoryError, OSError, ImportError)
+
+
+def _one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split())
+    if isinstance(err, MemoryError) and not isinstance(err, ValueError):
+        return f"out of memory: {text}" if text else "out of memory"
+    return text or type(err).__name__
+
+
+def run_command(func, args) -> int:
+    """Run one command under the shared error and signal handling (every command).
+
+    * SIGINT / SIGTERM: exit 130 / 143 with ``flash-vpr: interrupted``; the
+      signal is recorded, so one that Python swallowed in a callback still
+      stops the command at its next safe point (at the latest before an
+      output file is replaced) and still gives the exit code;
+    * :data:`USER_ERRORS`: one line ``flash-vpr: error: ...``, exit 1;
+    * anything else: one line naming the exception type and ``--debug``, exit 1;
+    * ``args.debug``: re-raise instead (the traceback).
+    """
+    from .atomic import Interrupted, interrupt_guard, interrupted_signal
+
+    def interrupted(signum) -> int:
+        print("flash-vpr: interrupted", file=sys.stderr)
+        return 128 + signum
+
+    with interrupt_guard():
+        try:
+            rc = int(func(args) or 0)
+        except KeyboardInterrupt as err:
+            signum = err.signum if isinstance(err, Interrupted) else interrupted_signal()
+            return interrupted(signum or 2)
+        except Exception as err:
+            if interrupted_signal() is not None:  # the interrupt surfaced as another error
+                return interrupted(interrupted_signal())
+            if args.debug:
+                raise
+            if isinstance(err, USER_ERRORS):
+                print(f"flash-vpr: error: {_one_line(err)}", file=sys.stderr)
+            else:
+                print(
+                    f"flash-vpr: error: internal error ({type(err).__name__}: {_one_line(err)}); "
+                    "rerun with --debug for the traceback",
+                    file=sys.stderr,
+                )
+            return 1
+        if interrupted_signal() is not None:  # swallowed, and nothing was committed after it
+            return interrupted(interrupted_signal())
+        return rc
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
@@ -455,17 +581,15 @@ def main(argv=None) -> int:
         from .benchmark import main as bench_main
 
         return bench_main(rest[1:])
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        print("flash-vpr: interrupted", file=sys.stderr)
-        return 130
-    except (CliError, ValueError, TypeError, FileNotFoundError, OSError, ImportError) as err:
-        if args.debug:
-            raise
-        print(f"flash-vpr: error: {err}", file=sys.stderr)
-        return 1
+    if rest[:1] == ["bench"]:
+        # argparse's REMAINDER drops options that come first (bench --quick): hand them over whole
+        i = argv.index("bench")
+        args = parser.parse_args(argv[: i + 1])
+        args.bench_args = [a for a in argv[i + 1 :] if a != "--debug"]
+        args.debug = args.debug or "--debug" in argv[i + 1 :]
+    else:
+        args = parser.parse_args(argv)
+    return run_command(args.func, args)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -19,7 +19,15 @@ import numpy as np
 import pytest
 
 import flash_jax.evaluation as evaluation
-from flash_jax import EVENT_DTYPE, flash_match, load_traverse, packed_frames, save_events
+from flash_jax import (
+    EVENT_DTYPE,
+    ReferenceDatabase,
+    flash_match,
+    load_traverse,
+    make_events,
+    packed_frames,
+    save_events,
+)
 from flash_jax.cli import main
 
 SENSOR = (32, 16)  # 2x2 sensor pixels per frame pixel
@@ -314,3 +322,258 @@ def test_console_script_help():
     assert "Example: flash-vpr demo" in proc.stdout
     for command in COMMANDS:
         assert command in proc.stdout
+
+
+# --------------------------------------------------------------------------- robustness (issue 15)
+
+
+def _text_events(path, events=EVENTS):
+    # UZH layout, t in seconds, no sensor size declared
+    path.write_text("".join(f"{t / 1e6:.6f} {x} {y} {p}\n" for t, x, y, p in events.tolist()))
+    return path
+
+
+def test_query_sensor_size_reaches_the_framing(tmp_path, events_file, capsys):
+    # a 32x16 database queried with events declared to come from a 64x32 sensor: refused
+    # (it used to frame them on the database's 32x16 grid and exit 0)
+    db, matches = tmp_path / "db.h5", tmp_path / "m.csv"
+    assert _index(events_file, db) == 0
+    txt = _text_events(tmp_path / "ev.txt")
+    capsys.readouterr()
+    rc = main(["query", str(db), str(txt), "--out", str(matches), "--sensor-size", "64x32"])
+    _one_line_error(capsys, rc, "64x32", "32x16")
+    assert not matches.exists()
+    # the same events with the database's sensor (given or defaulted) are matched
+    for extra in (["--sensor-size", "32x16"], []):
+        assert main(["query", str(db), str(txt), "--out", str(matches), *extra]) == 0
+        assert matches.read_text().count("\n") == len(PLACES) + 1
+
+
+def test_query_events_from_a_file_declaring_another_sensor_are_refused(
+    tmp_path, events_file, capsys
+):
+    db, matches = tmp_path / "db.h5", tmp_path / "m.csv"
+    assert _index(events_file, db) == 0
+    wide = tmp_path / "wide.h5"
+    save_events(wide, EVENTS, sensor_size=(64, 32))  # every event inside 32x16 too
+    capsys.readouterr()
+    rc = main(["query", str(db), str(wide), "--out", str(matches), "--sensor-size", "64x32"])
+    _one_line_error(capsys, rc, "64x32")
+    assert not matches.exists()
+
+
+@pytest.mark.parametrize("command", ["index", "stats"])
+@pytest.mark.parametrize("frame", ["1x99999", "33x8", "16x17"])
+def test_every_command_refuses_a_frame_larger_than_the_sensor(
+    tmp_path, events_file, capsys, command, frame
+):
+    out = tmp_path / "out.json"
+    if command == "index":
+        argv = ["index", str(events_file), "--window", "0.25ms", "--out", str(out)]
+    else:
+        argv = ["stats", str(events_file), "--windows", "0.25ms", "--out", str(out)]
+    _one_line_error(capsys, main([*argv, "--frame-size", frame]), "larger than the sensor")
+    assert not out.exists()
+    # with --sensor-size the check happens before the file is read
+    missing = tmp_path / "missing.h5"
+    argv = [a.replace(str(events_file), str(missing)) for a in argv]
+    rc = main([*argv, "--frame-size", frame, "--sensor-size", "32x16"])
+    _one_line_error(capsys, rc, "larger than the sensor")
+
+
+def test_index_refuses_too_many_windows_with_the_numbers(tmp_path, capsys):
+    # two events 1 s apart at 1 ns windows: 10^9 windows (~700 GB); refused at once
+    ev = make_events([0, 1_000_000], [0, 1], [0, 1], [1, 0], sensor_size=SENSOR)
+    span = tmp_path / "span.h5"
+    save_events(span, ev, sensor_size=SENSOR)
+    db = tmp_path / "db.h5"
+    db.write_bytes(b"previous")
+    rc = main(["index", str(span), "--window", "1ns", "--frame-size", "16x8", "--out", str(db)])
+    line = _one_line_error(capsys, rc, "1,000,001,000 windows", "limit", "longer window")
+    assert "FLASH_JAX_MAX_BYTES" in line
+    assert db.read_bytes() == b"previous"
+    # a window longer than the recording: one line, not an OverflowError
+    rc = main(["index", str(span), "--window", "1e30us", "--frame-size", "16x8", "--out", str(db)])
+    _one_line_error(capsys, rc, "no complete")
+    assert sorted(os.listdir(tmp_path)) == ["db.h5", "span.h5"]
+
+
+def _bad_out_paths(tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    return {
+        "empty": ("", "empty"),
+        "folder": (str(folder), "folder"),
+        "missing-folder": (str(tmp_path / "no" / "out"), "does not exist"),
+        "under-a-file": (str(afile / "out"), "does not exist"),
+    }
+
+
+@pytest.mark.parametrize("case", ["empty", "folder", "missing-folder", "under-a-file"])
+@pytest.mark.parametrize("command", ["index", "query", "stats"])
+def test_bad_output_paths_are_refused_before_any_work(
+    tmp_path, events_file, capsys, command, case, monkeypatch
+):
+    db = tmp_path / "db.h5"
+    assert _index(events_file, db) == 0
+    capsys.readouterr()
+    out, needle = _bad_out_paths(tmp_path)[case]
+    # the work itself would fail loudly if it started: the path check comes first
+    import flash_jax.cli as cli
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("work started before the output path was checked")
+
+    monkeypatch.setattr(cli, "_load", no_work)
+    monkeypatch.setattr(ReferenceDatabase, "load", no_work)
+    argv = {
+        "index": ["index", str(events_file), "--window", "0.25ms", "--frame-size", "16x8"],
+        "query": ["query", str(db), str(events_file)],
+        "stats": ["stats", str(events_file), "--frame-size", "16x8"],
+    }[command]
+    before = sorted(os.listdir(tmp_path))
+    _one_line_error(capsys, main([*argv, "--out", out]), needle)
+    assert sorted(os.listdir(tmp_path)) == before
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write anywhere")
+def test_an_unwritable_folder_is_refused(tmp_path, events_file, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        argv = ["index", str(events_file), "--window", "0.25ms", "--frame-size", "16x8"]
+        _one_line_error(capsys, main([*argv, "--out", str(ro / "db.h5")]), "not writable")
+    finally:
+        ro.chmod(0o700)
+
+
+@pytest.mark.parametrize("case", ["missing", "folder", "garbage"])
+@pytest.mark.parametrize("which", ["events", "database"])
+def test_missing_or_bad_inputs_are_one_line(tmp_path, events_file, capsys, case, which):
+    db = tmp_path / "db.h5"
+    assert _index(events_file, db) == 0
+    capsys.readouterr()
+    bad = {"missing": tmp_path / "nope.h5", "folder": tmp_path / "dir", "garbage": tmp_path / "g"}
+    bad["folder"].mkdir()
+    bad["garbage"].write_bytes(b"\x00garbage" * 20)
+    path = bad[case]
+    out = tmp_path / "out.csv"
+    if which == "events":
+        for argv in (
+            ["index", str(path), "--window", "1ms", "--out", str(tmp_path / "new.h5")],
+            ["query", str(db), str(path), "--out", str(out)],
+            ["stats", str(path)],
+        ):
+            _one_line_error(capsys, main(argv), path.name)
+    else:
+        _one_line_error(
+            capsys, main(["query", str(path), str(events_file), "--out", str(out)]), path.name
+        )
+    assert not out.exists() and not (tmp_path / "new.h5").exists()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        pytest.param(
+            ["index", "EVENTS", "--window", "1ms", "--frame-size", "0x5", "--out", "DB"],
+            id="index-zero-frame",
+        ),
+        pytest.param(
+            ["index", "EVENTS", "--window", "1ms", "--sensor-size", "-3x5", "--out", "DB"],
+            id="index-negative-sensor",
+        ),
+        pytest.param(["index", "EVENTS", "--window", "0ms", "--out", "DB"], id="index-zero-window"),
+        pytest.param(["index", "EVENTS", "--window", "nanms", "--out", "DB"], id="index-nan"),
+        pytest.param(
+            ["query", "DB", "EVENTS", "--out", "DB", "--layout", "bogus"], id="query-layout"
+        ),
+        pytest.param(
+            ["query", "DB", "EVENTS", "--out", "DB", "--sensor-size", "abc"], id="query-sensor"
+        ),
+        pytest.param(["query", "DB", "EVENTS"], id="query-no-out"),
+        pytest.param(["stats", "EVENTS", "--frame-size", "16x"], id="stats-frame"),
+        pytest.param(["stats", "EVENTS", "--windows", "1ms,-2ms"], id="stats-negative"),
+        pytest.param(["bench", "--sizes", "abc"], id="bench-sizes"),
+        pytest.param(["bench", "--no-such-option"], id="bench-unknown"),
+    ],
+)
+def test_bad_options_exit_2(tmp_path, events_file, capsys, argv):
+    argv = [a.replace("EVENTS", str(events_file)).replace("DB", str(tmp_path / "db")) for a in argv]
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "usage:" in err and "Traceback" not in err
+    assert sorted(os.listdir(tmp_path)) == ["events.h5"]
+
+
+@pytest.mark.parametrize("case", ["under-a-file", "file"])
+def test_bench_refuses_a_bad_out_before_running(tmp_path, capsys, monkeypatch, case):
+    import flash_jax.benchmark as benchmark
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("the study started before --out was checked")
+
+    monkeypatch.setattr(benchmark, "main", no_run)
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    out = afile / "sub" if case == "under-a-file" else afile
+    _one_line_error(capsys, main(["bench", "--quick", "--out", str(out)]), "afile")
+
+
+@pytest.mark.parametrize(
+    "exc",
+    [
+        OverflowError("Python int too large to convert to C long"),
+        MemoryError(),
+        MemoryError("Unable to allocate 104. GiB for an array"),
+        ZeroDivisionError("division by zero"),
+        TypeError("bad\ntwo lines"),
+        RuntimeError("an internal bug"),
+        KeyError("packed"),
+    ],
+    ids=lambda e: type(e).__name__ + str(len(str(e))),
+)
+@pytest.mark.parametrize("command", ["index", "query", "stats"])
+def test_every_exception_class_is_one_line(
+    tmp_path, events_file, capsys, monkeypatch, exc, command
+):
+    import flash_jax.cli as cli
+
+    db = tmp_path / "db.h5"
+    assert _index(events_file, db) == 0
+    capsys.readouterr()
+
+    def boom(*args, **kwargs):
+        raise exc
+
+    monkeypatch.setattr(cli, "_load", boom)
+    out = tmp_path / "out.csv"
+    argv = {
+        "index": ["index", str(events_file), "--window", "1ms", "--out", str(out)],
+        "query": ["query", str(db), str(events_file), "--out", str(out)],
+        "stats": ["stats", str(events_file)],
+    }[command]
+    line = _one_line_error(capsys, main(argv))
+    if isinstance(exc, MemoryError):
+        assert "out of memory" in line
+    if isinstance(exc, RuntimeError | KeyError):
+        assert type(exc).__name__ in line and "--debug" in line
+    with pytest.raises(type(exc)):
+        main(["--debug", *argv])
+
+
+def test_bench_options_reach_the_benchmark(tmp_path, monkeypatch):
+    # `flash-vpr bench --quick` used to be a usage error: argparse's REMAINDER dropped options
+    import flash_jax.benchmark as benchmark
+
+    seen = []
+    monkeypatch.setattr(benchmark, "main", lambda argv: seen.append(list(argv)) or 0)
+    argv = ["--quick", "--out", str(tmp_path / "b"), "--sizes", "10"]
+    assert main(["bench", *argv]) == 0
+    assert main(["--debug", "bench", *argv]) == 0
+    assert seen == [argv, argv]
