@@ -9,7 +9,9 @@ expected matches are known without the code under test.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
 import os
 import shutil
@@ -17,6 +19,8 @@ import subprocess
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import flash_jax.evaluation as evaluation
 from flash_jax import (
@@ -577,3 +581,78 @@ def test_bench_options_reach_the_benchmark(tmp_path, monkeypatch):
     assert main(["bench", *argv]) == 0
     assert main(["--debug", "bench", *argv]) == 0
     assert seen == [argv, argv]
+
+
+# --------------------------------------------------------------------------- fuzz
+
+
+@pytest.fixture(scope="module")
+def fuzz_files(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("fuzz")
+    events = folder / "events.h5"
+    save_events(events, EVENTS, sensor_size=SENSOR)
+    assert _index(events, folder / "db.h5") == 0
+    _text_events(folder / "ev.txt")
+    return folder
+
+
+@settings(
+    max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(w=st.integers(1, 80), h=st.integers(1, 40))
+def test_query_sensor_size_is_used_or_refused(fuzz_files, w, h):
+    # property: the CLI matches only when --sensor-size is the database's; otherwise one line
+    out = fuzz_files / "m.csv"
+    out.unlink(missing_ok=True)
+    argv = ["query", str(fuzz_files / "db.h5"), str(fuzz_files / "ev.txt"), "--out", str(out)]
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        rc = main([*argv, "--sensor-size", f"{w}x{h}"])
+    if (w, h) == SENSOR:
+        assert rc == 0 and out.exists()
+    else:
+        assert rc == 1 and not out.exists()
+        assert err.getvalue().count("\n") == 1 and err.getvalue().startswith("flash-vpr: error:")
+
+
+_SIZE_TEXT = st.one_of(
+    st.tuples(st.integers(-2, 70), st.integers(-2, 40)).map(lambda s: f"{s[0]}x{s[1]}"),
+    st.text("0123456789x.-e", max_size=6),
+)
+_WINDOW_TEXT = st.one_of(
+    st.tuples(
+        st.sampled_from(["0", "1", "1e30", "1e-9", "0.5", "250", "nan", "-3", "1e400"]),
+        st.sampled_from(["", "ns", "us", "ms", "s", "parsec"]),
+    ).map("".join),
+    st.text("0123456789.eEnmus-", max_size=7),
+)
+
+
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    command=st.sampled_from(["index", "stats"]),
+    window=_WINDOW_TEXT,
+    frame=_SIZE_TEXT,
+    sensor=st.one_of(st.none(), _SIZE_TEXT),
+)
+def test_any_options_give_a_result_or_one_line(fuzz_files, command, window, frame, sensor):
+    # whatever the option values: exit 0, a one-line error (1) or a usage error (2); no traceback
+    out = fuzz_files / ("fuzz.h5" if command == "index" else "fuzz.json")
+    argv = [command, str(fuzz_files / "events.h5"), "--frame-size", frame, "--out", str(out)]
+    argv += ["--window" if command == "index" else "--windows", window]
+    if sensor is not None:
+        argv += ["--sensor-size", sensor]
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            rc = main(argv)
+        except SystemExit as exc:
+            rc = exc.code
+    text = err.getvalue()
+    assert "Traceback" not in text
+    assert rc in (0, 1, 2), (rc, text)
+    if rc == 1:
+        assert text.count("\n") == 1 and text.startswith("flash-vpr: error:"), text
+        assert "internal error" not in text, text

@@ -521,3 +521,28 @@ def test_integrity_cost_script_runs(tmp_path, capsys):
     ]
     assert report["packed_bytes"] == 50 * 175 * 4
     assert (tmp_path / "integrity_cost.md").read_text().startswith("# Load-time cost")
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    delta=st.lists(st.integers(-3, 3), min_size=6, max_size=6),
+    pad_bit=st.one_of(st.none(), st.integers(0, 13)),
+)
+def test_construction_accepts_exactly_what_load_reads_back(tmp_path_factory, delta, pad_bit):
+    # 10x5 frames: 50 pixels, 2 words, 14 padding bits; popcounts off by delta, maybe a pad bit
+    rng = np.random.default_rng(abs(sum(delta)) + 7)
+    frames = rng.random((6, 5, 10)) < 0.3
+    packed = pack_frames(frames)
+    if pad_bit is not None:
+        packed[2, 1] |= np.uint32(1 << (18 + pad_bit))
+    true_counts = frames.reshape(6, -1).sum(1) + (pad_bit is not None) * (np.arange(6) == 2)
+    cfg = FrameConfig(sensor_size=(10, 5), frame_size=(10, 5), window_us=1)
+    kw = dict(packed=packed, popcounts=true_counts + np.array(delta), times_us=np.arange(6.0))
+    if pad_bit is not None or any(delta):
+        with pytest.raises(ValueError, match="padding bits|popcounts"):
+            ReferenceDatabase(config=cfg, **kw)
+        return
+    db = ReferenceDatabase(config=cfg, **kw)
+    loaded = ReferenceDatabase.load(db.save(tmp_path_factory.mktemp("c") / "db.h5"))
+    np.testing.assert_array_equal(loaded.packed, packed)
+    np.testing.assert_array_equal(loaded.popcounts, true_counts)
