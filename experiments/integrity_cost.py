@@ -53,12 +53,14 @@ def _random_db(n: int, seed: int) -> fj.ReferenceDatabase:
         popcounts=fj.popcount(packed),
         times_us=np.arange(n) * 125.0,
         config=fj.FrameConfig(window_us=125),
-        metadata={"source": "integrity_cost.py"},
     )
 
 
-def _save_plain(db: fj.ReferenceDatabase, path: Path) -> None:
-    """The same layout without Fletcher-32 and without the attribute digest."""
+def save_without_checksums(db: fj.ReferenceDatabase, path: Path) -> None:
+    """The layout of format version 1 as written before checksums (no filter, no digest).
+
+    Also the tests' writer of such old files.
+    """
     c = db.config
     with h5py.File(path, "w") as f:
         f.attrs.update(
@@ -71,7 +73,6 @@ def _save_plain(db: fj.ReferenceDatabase, path: Path) -> None:
             window_us_numerator=c.window_us.numerator,
             window_us_denominator=c.window_us.denominator,
             n_frames=len(db),
-            meta_source="integrity_cost.py",
         )
         rows = max(1, min(len(db), (1 << 20) // (4 * c.n_words)))
         f.create_dataset("packed", data=db.packed, chunks=(rows, c.n_words))
@@ -112,7 +113,7 @@ def main(argv=None) -> int:
     ) as d:
         checked, plain = Path(d) / "checked.h5", Path(d) / "plain.h5"
         db.save(checked)
-        _save_plain(db, plain)
+        save_without_checksums(db, plain)
         for path in (checked, plain):  # both load to the same database
             np.testing.assert_array_equal(fj.ReferenceDatabase.load(path).packed, db.packed)
         rows = [

@@ -1,7 +1,9 @@
 """ReferenceDatabase: building, subsampling, querying, HDF5 round trip and bad files."""
 
 import os
+import sys
 from fractions import Fraction
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -18,6 +20,9 @@ from flash_jax import (
     pack_frames,
 )
 from flash_jax.database import DATABASE_FORMAT_VERSION
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+import integrity_cost  # noqa: E402  (writes databases in the layout from before checksums)
 
 
 def _random_events(seed=0, n=4000, span_us=20_000, sensor=(346, 260)):
@@ -347,20 +352,7 @@ def test_a_byte_flipped_in_the_attributes_is_detected(tmp_path):
 
 def _write_v1_without_checksums(path, db):
     # the layout of format version 1 as written before checksums (no filters, no 'integrity')
-    with h5py.File(path, "w") as f:
-        c = db.config
-        f.attrs.update(
-            format="flash_jax.reference_database",
-            format_version=1,
-            sensor_width=c.sensor_size[0],
-            sensor_height=c.sensor_size[1],
-            frame_width=c.frame_size[0],
-            frame_height=c.frame_size[1],
-            window_us_numerator=c.window_us.numerator,
-            window_us_denominator=c.window_us.denominator,
-            n_frames=len(db),
-        )
-        f["packed"], f["popcounts"], f["times_us"] = db.packed, db.popcounts, db.times_us
+    integrity_cost.save_without_checksums(db, path)
 
 
 def test_files_without_checksums_still_load(tmp_path):
@@ -508,11 +500,6 @@ def test_any_damaged_attribute_loads_or_is_a_value_error(tmp_path_factory, field
 
 def test_integrity_cost_script_runs(tmp_path, capsys):
     import json
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
-    import integrity_cost
 
     assert integrity_cost.main(["--n-refs", "50", "--runs", "1", "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "integrity_cost.json").read_text())
