@@ -3,8 +3,12 @@
 The time between correct matches (TCM, method.md section 5) needs queries
 that are consecutive windows, so the queries are runs of consecutive windows
 (:class:`flash_jax.QuerySubset` with ``blocks``), evenly spread over the
-traverse; each run starts its own TCM count and the distribution is pooled
-over runs, normalised by all evaluated queries. The headline number is the
+traverse, each preceded by unscored lead-in windows covering the largest
+horizon (5 ms = 40 windows at 0.125 ms), so the first queries of a run are
+timed from the previous correct match, wherever it lies: the CDF is the
+whole-traverse CDF over the scored queries
+(:func:`flash_jax.metrics.tcm_cdf_subset`), not a per-run restart (which
+inflates low-recall methods ~3x). The headline number is the
 CDF at 1 ms (8 windows of 0.125 ms) and its ratio to the best baseline's
 (the paper: Flash 13.91x on QCR, 10.46x on Brisbane, best baseline SAD).
 
@@ -21,35 +25,12 @@ import _common as common  # experiments/ is on sys.path when run as a script
 import numpy as np
 
 import flash_jax as fj
-from flash_jax.metrics import tcm_horizon_windows, tcm_values
+from flash_jax.metrics import tcm_cdf_subset, tcm_horizon_windows
 from flash_jax.plots import plot_tcm_cdf
 
 NAME = "tcm_cdf"
 #: Extra horizons (ms) reported besides the headline 1 ms.
 HORIZONS_MS = (0.5, 2.0, 5.0)
-
-
-def runs_of(n_query: int, block_size: int) -> list[tuple[int, int]]:
-    """The runs of :meth:`flash_jax.QuerySubset.select` with ``blocks``: equal, back to back."""
-    size = min(block_size, n_query)
-    return [(b, b + size) for b in range(0, n_query - size + 1, size)]
-
-
-def pooled_sequence(correct, runs) -> np.ndarray:
-    """One correctness sequence with exactly the pooled TCM values of the runs.
-
-    The pooled TCM values ``v`` (each run counted from its first window) are
-    placed back to back (correct at ``cumsum(v) - 1``) and padded with misses
-    to the same number of queries ``N``, so :func:`flash_jax.tcm_cdf` of it
-    is the pooled CDF, normalised by all queries (misses after the last
-    correct query only enter through ``N``).
-    """
-    correct = np.asarray(correct, dtype=bool)
-    values = [tcm_values(correct[b:e]) for b, e in runs if e > b]
-    values = np.concatenate(values) if values else np.zeros(0, np.int64)
-    seq = np.zeros(len(correct), dtype=bool)
-    seq[np.cumsum(values) - 1] = True
-    return seq
 
 
 def main(argv=None) -> int:
@@ -63,16 +44,25 @@ def main(argv=None) -> int:
     out = common.out_dir(args, NAME)
     ref, qry = common.load_pair(args)
     subset = common.query_subset(args, qry)
+    lead_in_ms = max(args.horizon_ms, *HORIZONS_MS)
     result, tol = common.evaluate(
-        args, ref, qry, windows=[args.window], label="TCM", top_n=1, horizon_ms=args.horizon_ms
+        args,
+        ref,
+        qry,
+        windows=[args.window],
+        label="TCM",
+        top_n=1,
+        horizon_ms=args.horizon_ms,
+        lead_in_ms=lead_in_ms,
     )
     w_us = result.rows[0]["window_us"] * result.rows[0]["query_step"]
-    sequences, rows = {}, []
+    taus = np.arange(tcm_horizon_windows(w_us, horizon_ms=lead_in_ms) + 1)
+    n_runs = len(subset.select(fj.window_grid(qry.events["t"], args.window).starts_us())[2])
+    curves, rows = {}, []
     for r in result.rows:
-        correct = result.correct[(r["method"], r["window_us"])]
-        runs = runs_of(len(correct), subset.block_size) if subset.blocks else [(0, len(correct))]
-        seq = pooled_sequence(correct, runs)
-        sequences[r["method"]] = seq
+        correct, positions, scored = result.sequences[(r["method"], r["window_us"])]
+        cdf = tcm_cdf_subset(correct, positions, taus, scored=scored)
+        curves[r["method"]] = (taus, cdf)
         row = {
             "method": r["method"],
             "window_ms": r["window_ms"],
@@ -80,10 +70,13 @@ def main(argv=None) -> int:
             f"tcm_cdf@{args.horizon_ms:g}ms": r["tcm_cdf@1ms"],
         }
         for h in HORIZONS_MS:
-            tau = tcm_horizon_windows(w_us, horizon_ms=h)
-            row[f"tcm_cdf@{h:g}ms"] = float(fj.tcm_cdf(seq, [tau])[1][0])
+            row[f"tcm_cdf@{h:g}ms"] = float(cdf[tcm_horizon_windows(w_us, horizon_ms=h)])
         row.update(
-            n_query=r["n_query"], n_runs=len(runs), query_subset=r["query_subset"], n_ref=r["n_ref"]
+            n_query=r["n_query"],
+            n_lead_in=r["n_lead_in"],
+            n_runs=n_runs,
+            query_subset=r["query_subset"],
+            n_ref=r["n_ref"],
         )
         rows.append(row)
     key = f"tcm_cdf@{args.horizon_ms:g}ms"
@@ -97,12 +90,13 @@ def main(argv=None) -> int:
     paths = common.write_table(rows, out, NAME)
     png = out / f"{NAME}.png"
     plot_tcm_cdf(
-        sequences,
+        curves,
         window_us=w_us,
         horizon_ms=args.horizon_ms,
+        max_ms=lead_in_ms,
         path=png,
         title=f"TCM CDF, {float(fj.as_window_us(args.window)) / 1000:g} ms windows "
-        f"({len(runs)} runs of consecutive queries, pooled)",
+        f"({n_runs} runs of consecutive queries with lead-in)",
     )
     paths.append(png)
     common.report(paths)

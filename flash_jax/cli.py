@@ -174,8 +174,15 @@ def _traverses(args):
 _DEFAULT_TOLERANCE = {"metres": 0.5, "latlon": 70.0, "percent": 2.0, "frame": 2.0}
 
 
+#: The TCM figure of eval/demo reaches this far (ms); the lead-in before each run covers it.
+_TCM_PLOT_MS = 2.0
+
+
 def _run_evaluation(args, windows, methods, out: Path) -> int:
+    import numpy as np
     from tqdm import tqdm
+
+    from .metrics import tcm_cdf_subset, tcm_horizon_windows
 
     from .evaluation import QuerySubset, evaluate, save_table
     from .plots import plot_recall_vs_window, plot_tcm_cdf
@@ -204,6 +211,7 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
             methods=methods,
             tolerance=tol,
             query_subset=subset,
+            lead_in_ms=_TCM_PLOT_MS,
             progress=progress,
         )
     finally:
@@ -234,11 +242,17 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
         title=f"Recall@1 vs window ({ref.name} vs {qry.name})",
     )
     w0 = min(float(r["window_us"]) for r in result.rows)
-    curves = {m: c for (m, w), c in result.correct.items() if w == w0}
     step = next(r["query_step"] for r in result.rows if r["window_us"] == w0)
+    taus = np.arange(tcm_horizon_windows(w0 * step, horizon_ms=_TCM_PLOT_MS) + 1)
+    curves = {
+        m: (taus, tcm_cdf_subset(c, pos, taus, scored=sc))
+        for (m, w), (c, pos, sc) in result.sequences.items()
+        if w == w0
+    }
     plot_tcm_cdf(
         curves,
         window_us=w0 * step,
+        max_ms=_TCM_PLOT_MS,
         path=out / "tcm_cdf.png",
         title=f"TCM CDF at {w0 / 1000:g} ms windows",
     )

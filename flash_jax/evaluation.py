@@ -5,8 +5,8 @@ a list of window sizes and a list of method names (:data:`flash_jax.METHODS`),
 and returns one row per (window, method)::
 
     method, window_ms, window_us, recall@1, recall@5, tcm_cdf@1ms,
-    n_ref, n_query, n_query_windows, query_subset, query_step, seconds,
-    frame_seconds
+    n_ref, n_query, n_lead_in, n_query_windows, query_subset, query_step,
+    seconds, frame_seconds
 
 Frames for one window size are built once and shared by all methods that
 need them (packed binary frames for Flash, count frames for the baselines).
@@ -18,10 +18,15 @@ denominator (empty windows included).
 Query traverses at sub-ms windows have millions of windows, so a documented
 subset can be evaluated (:class:`QuerySubset`: a time range, every k-th
 window, at most n evenly spaced queries, or runs of consecutive windows);
-the row says which subset was used. TCM is computed within each run of
-consecutive evaluated queries (spacing ``step * window``) and pooled over
-runs: evenly spaced queries far apart (spacing > 1 ms) have a TCM CDF@1ms of
-0 by definition, so use ``blocks`` for the TCM at sub-ms windows.
+the row says which subset was used. TCM is defined on the whole query
+sequence (spacing ``step * window``); before each run of scored queries,
+``ceil(lead_in / spacing)`` unscored lead-in windows are evaluated too
+(``n_lead_in`` in the row), so the first queries of a run are timed from the
+previous correct match, and the ``tcm_cdf@1ms`` column is exactly the
+whole-traverse CDF restricted to the scored queries (an unbiased estimate
+of it; restarting ``t_0`` at each run would inflate low-recall methods ~3x).
+Evenly spaced queries far apart (spacing > 1 ms) have a TCM CDF@1ms of 0 by
+definition, so use ``blocks`` for the TCM at sub-ms windows.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -40,7 +46,7 @@ from .atomic import atomic_path
 from .frames import DEFAULT_FRAME_SIZE, count_frames, packed_frames
 from .ground_truth import match_is_correct
 from .methods import get_method
-from .metrics import recall_at_n, tcm_cdf_at
+from .metrics import recall_at_n, tcm_cdf_at_subset
 from .traverse import Traverse
 from .windows import as_window_us, window_grid
 
@@ -48,8 +54,8 @@ __all__ = [
     "TABLE_COLUMNS",
     "EvaluationResult",
     "QuerySubset",
+    "QuerySelection",
     "evaluate",
-    "pooled_tcm_cdf_at",
     "save_table",
 ]
 
@@ -62,12 +68,34 @@ TABLE_COLUMNS = (
     "tcm_cdf@1ms",
     "n_ref",
     "n_query",
+    "n_lead_in",
     "n_query_windows",
     "query_subset",
     "query_step",
     "seconds",
     "frame_seconds",
 )
+
+
+class QuerySelection(NamedTuple):
+    """What :meth:`QuerySubset.select_with_lead_in` selects.
+
+    Attributes:
+      indices: int ``(n,)`` window indices to evaluate (lead-in and scored), increasing.
+      positions: int64 ``(n,)`` their positions in the TCM sequence (see
+        :meth:`QuerySubset.select_with_lead_in`).
+      scored: bool ``(n,)``: counts in recall and TCM (False: lead-in only).
+      step: spacing of the sequence in windows.
+      runs: the runs as ``(begin, end)`` slices of the scored windows.
+      lead_in: lead-in windows asked for before each run.
+    """
+
+    indices: np.ndarray
+    positions: np.ndarray
+    scored: np.ndarray
+    step: int
+    runs: list
+    lead_in: int
 
 
 @dataclass(frozen=True)
@@ -85,9 +113,12 @@ class QuerySubset:
         enlarged so that at most ``max_queries`` evenly spaced windows remain.
       blocks: optional number of contiguous runs of ``block_size`` windows,
         evenly spread over the traverse. TCM needs consecutive queries, so
-        this is the subset to use for the TCM at sub-ms windows; the TCM of
-        each run starts at the run's first window (``t_0 = 0``) and the
-        distribution is pooled over runs, normalised by all evaluated queries.
+        this is the subset to use for the TCM at sub-ms windows; :func:`evaluate`
+        also evaluates unscored lead-in windows before each run, so the
+        TCM of a run's first queries is timed from the previous correct
+        match, wherever it lies (never from the run's start), and the
+        estimate is the whole-traverse CDF
+        (:func:`flash_jax.metrics.tcm_cdf_subset`).
       block_size: windows per run (with ``blocks``).
       margin_s: seconds of query windows left out at each end of the
         traverse (applied before everything else). On short routes the
@@ -118,14 +149,8 @@ class QuerySubset:
         if self.t_range_us is not None and not (self.t_range_us[0] < self.t_range_us[1]):
             raise ValueError(f"t_range_us must be (t0, t1) with t0 < t1, got {self.t_range_us}")
 
-    def select(self, starts_us: np.ndarray) -> tuple[np.ndarray, int, list[tuple[int, int]]]:
-        """Select windows from their start times.
-
-        Returns:
-          ``(indices, step, runs)``: the selected window indices (increasing),
-          the spacing between consecutive selected windows within a run (in
-          windows), and the runs as ``(begin, end)`` slices of ``indices``.
-        """
+    def _sequence(self, starts_us: np.ndarray) -> np.ndarray:
+        """Window indices after the margin and the time range (before the step)."""
         idx = np.arange(len(starts_us))
         if self.margin_s > 0 and len(starts_us):
             lo = starts_us[0] + self.margin_s * 1e6
@@ -134,23 +159,77 @@ class QuerySubset:
         if self.t_range_us is not None:
             t0, t1 = self.t_range_us
             idx = idx[(starts_us[idx] >= t0) & (starts_us[idx] < t1)]
+        return idx
+
+    def _scored_positions(self, n: int) -> tuple[np.ndarray, int, list[tuple[int, int]]]:
+        """Scored positions in the stepped sequence of ``n`` windows, the step, the runs."""
         step = int(self.step)
         if self.blocks is not None:
-            idx = idx[::step]
-            size = min(self.block_size, len(idx))
-            n_blocks = min(self.blocks, len(idx) // size) if size else 0
+            avail = len(range(0, n, step))
+            size = min(self.block_size, avail)
+            n_blocks = min(self.blocks, avail // size) if size else 0
             if n_blocks == 0:
-                return idx[:0], step, []
-            firsts = np.linspace(0, len(idx) - size, n_blocks).round().astype(int)
-            firsts = np.unique(firsts)
+                return np.zeros(0, np.int64), step, []
+            firsts = np.unique(np.linspace(0, avail - size, n_blocks).round().astype(int))
             # runs may touch but never overlap: linspace spacing >= size when n_blocks*size <= n
-            chosen = np.concatenate([idx[f : f + size] for f in firsts])
+            chosen = np.concatenate([np.arange(f, f + size) for f in firsts])
             runs = [(i * size, (i + 1) * size) for i in range(len(firsts))]
-            return chosen, step, runs
-        if self.max_queries is not None and math.ceil(len(idx) / step) > self.max_queries:
-            step = math.ceil(len(idx) / self.max_queries)
-        idx = idx[::step]
-        return idx, step, [(0, len(idx))]
+            return chosen.astype(np.int64), step, runs
+        if self.max_queries is not None and math.ceil(n / step) > self.max_queries:
+            step = math.ceil(n / self.max_queries)
+        m = len(range(0, n, step))
+        return np.arange(m, dtype=np.int64), step, [(0, m)]
+
+    def select(self, starts_us: np.ndarray) -> tuple[np.ndarray, int, list[tuple[int, int]]]:
+        """Select the scored windows from their start times.
+
+        Returns:
+          ``(indices, step, runs)``: the selected window indices (increasing),
+          the spacing between consecutive selected windows within a run (in
+          windows), and the runs as ``(begin, end)`` slices of ``indices``.
+        """
+        idx = self._sequence(np.asarray(starts_us))
+        pos, step, runs = self._scored_positions(len(idx))
+        return idx[::step][pos], step, runs
+
+    def select_with_lead_in(
+        self, starts_us: np.ndarray, *, window_us, lead_in_ms: float
+    ) -> QuerySelection:
+        """The scored windows plus the unscored lead-in windows the TCM needs.
+
+        The TCM sequence is the query windows after ``margin_s`` and
+        ``t_range_us``, every ``step``-th (``t_0`` at its first window).
+        Before each run of scored windows, ``ceil(lead_in_ms / (step *
+        window))`` windows of that sequence are evaluated too, unscored (fewer
+        at the sequence start, where ``t_0`` is known), so that the previous
+        correct match of a run's first queries is seen
+        (:func:`flash_jax.metrics.tcm_cdf_subset`).
+
+        Args:
+          starts_us: window start times of the query traverse.
+          window_us: the window duration (exact, see :func:`flash_jax.as_window_us`).
+          lead_in_ms: the largest TCM horizon to be evaluated, milliseconds (>= 0).
+
+        Returns:
+          A :class:`QuerySelection`.
+        """
+        if not (lead_in_ms >= 0):
+            raise ValueError(f"lead_in_ms must be >= 0, got {lead_in_ms!r}")
+        idx = self._sequence(np.asarray(starts_us))
+        pos, step, runs = self._scored_positions(len(idx))
+        seq = idx[::step]
+        spacing = as_window_us(window_us) * step
+        lead = math.ceil(as_window_us(lead_in_ms) * 1000 / spacing) if lead_in_ms else 0
+        evaluated = np.zeros(len(seq), bool)
+        evaluated[pos] = True
+        for b, e in runs:
+            if e <= b:
+                continue
+            first = int(pos[b])
+            evaluated[max(0, first - lead) : first] = True
+        positions = np.flatnonzero(evaluated).astype(np.int64)
+        scored = np.isin(positions, pos)
+        return QuerySelection(seq[positions], positions, scored, step, runs, lead)
 
     def describe(self, step: int, runs: Sequence[tuple[int, int]] | None = None) -> str:
         """A label for the output table, e.g. ``'10 runs of 32 windows, every window'``.
@@ -177,33 +256,6 @@ def _ordinal(n: int) -> str:
     return f"{n}{suffix}"
 
 
-def pooled_tcm_cdf_at(correct, runs, window_us, *, horizon_ms=1.0) -> float:
-    """TCM CDF at the horizon, pooled over runs of consecutive queries.
-
-    ``sum over runs of #{TCM <= horizon}`` divided by all queries: each run
-    is an independent traverse segment (``t_0`` = its first window).
-    """
-    correct = np.asarray(correct)
-    if correct.dtype != bool or correct.ndim != 1:
-        raise TypeError(f"correct must be a 1-D bool array, got {correct.dtype} {correct.shape}")
-    runs = [(int(b), int(e)) for b, e in runs]
-    previous = 0
-    for begin, end in runs:
-        if not (previous <= begin <= end <= len(correct)):
-            raise ValueError(
-                f"runs must be ordered, non-overlapping (begin, end) slices of the {len(correct)} "
-                f"queries, got {runs}"
-            )
-        previous = end
-    total = 0.0
-    for begin, end in runs:
-        if end > begin:
-            total += tcm_cdf_at(correct[begin:end], window_us, horizon_ms=horizon_ms) * (
-                end - begin
-            )
-    return total / len(correct) if len(correct) else float("nan")
-
-
 @dataclass
 class EvaluationResult:
     """What :func:`evaluate` returns.
@@ -213,11 +265,17 @@ class EvaluationResult:
       correct: ``(method, window_us) -> bool (n_query,)`` top-1 correctness
         of the evaluated queries in traverse order (for TCM plots).
       matches: ``(method, window_us) -> int32 (n_query, top_n)`` best first.
+      sequences: ``(method, window_us) -> (correct, positions, scored)``:
+        top-1 correctness of every evaluated window (lead-in included), its
+        positions in the TCM sequence and which are scored, the input of
+        :func:`flash_jax.metrics.tcm_cdf_subset` (e.g. a TCM CDF curve up to
+        ``lead_in_ms``).
     """
 
     rows: list[dict] = field(default_factory=list)
     correct: dict = field(default_factory=dict)
     matches: dict = field(default_factory=dict)
+    sequences: dict = field(default_factory=dict)
 
 
 def _frames(traverse: Traverse, window, kind: str, frame_size, count_dtype, windows=None):
@@ -238,6 +296,7 @@ def evaluate(
     query_subset: QuerySubset = QuerySubset(),
     top_n: int = 5,
     horizon_ms: float = 1.0,
+    lead_in_ms: float | None = None,
     count_dtype=np.uint8,
     method_options: dict | None = None,
     progress: Callable[[str], None] | None = None,
@@ -256,6 +315,9 @@ def evaluate(
       top_n: how many matches to keep per query (for Recall@N; >= 5 for the
         table's recall@5 column, which is NaN otherwise).
       horizon_ms: horizon of the TCM CDF column (1 ms in the paper).
+      lead_in_ms: unscored lead-in before each run of queries, milliseconds
+        (default ``horizon_ms``): the TCM CDF is exact up to this horizon
+        (see :meth:`QuerySubset.select_with_lead_in`).
       count_dtype: dtype of count frames (uint8 saturates at 255; see
         :func:`flash_jax.count_frames`).
       method_options: optional ``name -> dict`` of options for
@@ -284,6 +346,9 @@ def evaluate(
     options = dict(method_options or {})
     resolved = {name: get_method(name, **options.get(name, {})) for name in methods}
     kind = reference.positions.kind
+    lead = horizon_ms if lead_in_ms is None else lead_in_ms
+    if lead < horizon_ms:
+        raise ValueError(f"lead_in_ms={lead_in_ms} is shorter than horizon_ms={horizon_ms}")
     result = EvaluationResult()
     for window in windows:
         w = as_window_us(window)
@@ -301,12 +366,17 @@ def evaluate(
                         f"no complete {float(w)} us window in the "
                         f"{'reference' if len(ref_f) == 0 else 'query'} traverse"
                     )
-                sel, step, runs = query_subset.select(q_all.starts_us())
-                if len(sel) == 0:
+                chosen = query_subset.select_with_lead_in(
+                    q_all.starts_us(), window_us=w, lead_in_ms=lead
+                )
+                if not chosen.scored.any():
                     raise ValueError(f"the query subset selects no window ({query_subset})")
-                q_f, q_t = _frames(query, w, method.frames, frame_size, count_dtype, windows=sel)
-                frames[method.frames] = (ref_f, ref_t, q_f, q_t, n_windows, step, runs)
-            ref_f, ref_t, q_f, q_t, n_windows, step, runs = frames[method.frames]
+                q_f, q_t = _frames(
+                    query, w, method.frames, frame_size, count_dtype, windows=chosen.indices
+                )
+                frames[method.frames] = (ref_f, ref_t, q_f, q_t, n_windows, chosen)
+            ref_f, ref_t, q_f, q_t, n_windows, chosen = frames[method.frames]
+            step, runs, scored = chosen.step, chosen.runs, chosen.scored
             t_build = time.perf_counter() - t0
             k = min(top_n, len(ref_f))
             t0 = time.perf_counter()
@@ -314,13 +384,14 @@ def evaluate(
             idx, _ = method.match(prepared, q_f, top_k=k)
             idx = np.asarray(idx)
             seconds = time.perf_counter() - t0
-            correct = match_is_correct(
+            evaluated = match_is_correct(
                 query.positions.at(q_t),
                 reference.positions.at(ref_t),
                 idx,
                 tolerance=tolerance,
                 kind=kind,
             )
+            correct = evaluated[scored]
             spacing = w * step
             row = {
                 "method": name,
@@ -328,11 +399,16 @@ def evaluate(
                 "window_us": float(w),
                 "recall@1": recall_at_n(correct, 1),
                 "recall@5": recall_at_n(correct, 5) if k >= 5 else float("nan"),
-                "tcm_cdf@1ms": pooled_tcm_cdf_at(
-                    correct[:, 0], runs, spacing, horizon_ms=horizon_ms
+                "tcm_cdf@1ms": tcm_cdf_at_subset(
+                    evaluated[:, 0],
+                    chosen.positions,
+                    spacing,
+                    horizon_ms=horizon_ms,
+                    scored=scored,
                 ),
                 "n_ref": int(len(ref_f)),
-                "n_query": int(len(q_f)),
+                "n_query": int(np.count_nonzero(scored)),
+                "n_lead_in": int(np.count_nonzero(~scored)),
                 "n_query_windows": int(n_windows),
                 "query_subset": query_subset.describe(step, runs),
                 "query_step": int(step),
@@ -341,7 +417,8 @@ def evaluate(
             }
             result.rows.append(row)
             result.correct[(name, float(w))] = correct[:, 0]
-            result.matches[(name, float(w))] = idx
+            result.matches[(name, float(w))] = idx[scored]
+            result.sequences[(name, float(w))] = (evaluated[:, 0], chosen.positions, scored)
             if progress is not None:
                 progress(f"{name} @ {float(w) / 1000:g} ms")
     return result

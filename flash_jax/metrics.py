@@ -43,6 +43,8 @@ __all__ = [
     "subsampling_study",
     "tcm_cdf",
     "tcm_cdf_at",
+    "tcm_cdf_at_subset",
+    "tcm_cdf_subset",
     "tcm_distribution",
     "tcm_horizon_windows",
     "tcm_values",
@@ -290,6 +292,113 @@ def tcm_cdf_at(correct, window_us, *, horizon_ms=1.0) -> float:
     """
     tau = tcm_horizon_windows(window_us, horizon_ms=horizon_ms)
     return float(tcm_cdf(correct, [tau])[1][0])
+
+
+def _check_subset(correct, positions, scored):
+    arr = _check_correct(correct, ndim=(1,))
+    pos = np.asarray(positions)
+    if pos.dtype == bool or not np.issubdtype(pos.dtype, np.integer) or pos.shape != arr.shape:
+        raise TypeError(
+            f"positions must be integers of the shape of correct {arr.shape}, "
+            f"got dtype {pos.dtype} shape {pos.shape}"
+        )
+    pos = pos.astype(np.int64)
+    if pos[0] < 0 or np.any(np.diff(pos) <= 0):
+        raise ValueError("positions must be >= 0 and strictly increasing (traverse order)")
+    if scored is None:
+        mask = np.ones(len(arr), bool)
+    else:
+        mask = _check_correct(scored, name="scored", ndim=(1,))
+        if mask.shape != arr.shape:
+            raise ValueError(f"scored has shape {mask.shape}, correct {arr.shape}")
+    if not mask.any():
+        raise ValueError("no query is scored")
+    return arr, pos, mask
+
+
+def tcm_cdf_subset(correct, positions, taus, *, scored=None) -> np.ndarray:
+    """The whole-traverse TCM CDF ``F(tau)`` estimated from evaluated windows only.
+
+    TCM is defined on the whole query sequence (``t_0`` = its start), but at
+    sub-ms windows only some of its windows are evaluated. Query ``n`` adds to
+    ``F(tau)`` when it is correct and the previous correct query (or ``t_0``)
+    lies at most ``tau`` windows before it. That needs only the ``tau``
+    windows before ``n``: evaluate them as **unscored lead-in** windows before
+    each run of scored queries (:meth:`flash_jax.QuerySubset.select_with_lead_in`
+    does), and the estimate is exact for the scored queries:
+
+    ``F(tau) = #{scored n : correct[n] and TCM(n) <= tau} / #scored``
+
+    where ``TCM(n)`` is measured on the whole traverse. Its expectation over
+    randomly placed runs is the whole-traverse ``F(tau)`` (never restart
+    ``t_0`` at a run's first window: that inflates a method with per-query
+    hit rate ``p`` by up to ``1 / (1 - (1 - p)**tau)``, ~3x at 1 %).
+
+    Args:
+      correct: bool ``(n,)`` top-1 correctness of the evaluated windows
+        (lead-in and scored), in traverse order.
+      positions: int ``(n,)`` their positions in the whole query sequence
+        (0 = its first window, consecutive windows differ by 1), strictly
+        increasing.
+      taus: int-valued horizons in windows, ``(m,)``.
+      scored: bool ``(n,)``, the windows that count (numerator and
+        denominator); default all.
+
+    Returns:
+      float64 ``(m,)``.
+
+    Raises:
+      ValueError: a scored correct query has no correct window within
+        ``tau`` evaluated windows before it but some of the ``tau`` windows
+        before it were not evaluated (the lead-in is too short: the answer is
+        unknown, and guessing would bias the estimate); bad shapes.
+    """
+    arr, pos, mask = _check_subset(correct, positions, scored)
+    pts = np.asarray(taus, dtype=np.float64).reshape(-1)
+    if np.isnan(pts).any():
+        raise ValueError("taus holds NaN")
+    # previous evaluated hit of each window (t_0 = position -1 when there is none)
+    hit_pos = np.where(arr, pos, -1)
+    prev = np.concatenate([[-1], np.maximum.accumulate(hit_pos)[:-1]])
+    gap = pos - prev
+    # how many of the windows just before each one were evaluated
+    out = np.empty(len(pts))
+    for j, tau in enumerate(pts):
+        t = int(np.floor(tau)) if np.isfinite(tau) else None
+        if t is None:
+            counted = arr & mask if tau > 0 else np.zeros_like(arr)
+            out[j] = np.count_nonzero(counted) / np.count_nonzero(mask)
+            continue
+        counted = arr & mask & (gap <= t)
+        unknown = arr & mask & (gap > t) & (pos >= t)
+        if unknown.any():
+            first_needed = np.searchsorted(pos, pos - t, side="left")
+            n_before = np.arange(len(pos)) - first_needed
+            bad = unknown & (n_before < t)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise ValueError(
+                    f"the scored query at position {int(pos[i])} is correct, but only "
+                    f"{int(n_before[i])} of the {t} windows before it were evaluated: its TCM "
+                    f"<= {t} is unknown; evaluate at least {t} lead-in windows before each run"
+                )
+        out[j] = np.count_nonzero(counted) / np.count_nonzero(mask)
+    return out
+
+
+def tcm_cdf_at_subset(correct, positions, window_us, *, horizon_ms=1.0, scored=None) -> float:
+    """:func:`tcm_cdf_at` of the whole traverse, from evaluated windows (:func:`tcm_cdf_subset`).
+
+    Args:
+      correct, positions, scored: as :func:`tcm_cdf_subset`.
+      window_us: spacing of consecutive positions, microseconds.
+      horizon_ms: the horizon, milliseconds.
+
+    Returns:
+      ``F(floor(horizon / window))``.
+    """
+    tau = tcm_horizon_windows(window_us, horizon_ms=horizon_ms)
+    return float(tcm_cdf_subset(correct, positions, [tau], scored=scored)[0])
 
 
 # --------------------------------------------------------------------------- subsampling

@@ -168,7 +168,11 @@ def plot_tcm_cdf(
 
     Args:
       correct_by_method: method name -> bool ``(N,)`` top-1 correctness in
-        traverse order.
+        traverse order (the CDF of that whole sequence), or -> a
+        ``(taus, F)`` pair: the CDF already evaluated at int ``taus``
+        (windows, increasing), e.g. by
+        :func:`flash_jax.metrics.tcm_cdf_subset` from runs of queries with
+        lead-in (``N`` is then not shown).
       window_us: the window duration of these queries, microseconds.
       horizon_ms: where to draw the horizon line, milliseconds.
       max_ms: right end of the x axis, milliseconds; default
@@ -188,6 +192,16 @@ def plot_tcm_cdf(
     ax = fig.add_subplot()
     curves = []
     for method, correct in correct_by_method.items():
+        if isinstance(correct, tuple):
+            taus, cdf = (np.asarray(v, dtype=np.float64) for v in correct)
+            if taus.shape != cdf.shape or taus.ndim != 1 or np.any(np.diff(taus) <= 0):
+                raise ValueError(
+                    f"{method}: a (taus, F) curve needs 1-D arrays of one shape, taus increasing"
+                )
+            below = np.flatnonzero(taus <= tau_h)
+            at_h = float(cdf[below[-1]]) if below.size else 0.0
+            curves.append((method, taus * window_ms, cdf, at_h, None))
+            continue
         steps, cdf = tcm_cdf(correct)
         at_h = float(tcm_cdf(correct, [tau_h])[1][0])
         curves.append((method, steps * window_ms, cdf, at_h, len(np.asarray(correct))))
@@ -197,7 +211,8 @@ def plot_tcm_cdf(
         # Start at (0, 0) and hold the last level to the right edge of the axes.
         x = np.concatenate([[0.0], x_ms, [max(right, float(x_ms[-1]) if x_ms.size else 0.0)]])
         y = 100.0 * np.concatenate([[0.0], cdf, [cdf[-1] if cdf.size else 0.0]])
-        label = f"{method} (F({horizon_ms:g} ms) = {100 * at_h:.2f} %, N = {n})"
+        label = f"{method} (F({horizon_ms:g} ms) = {100 * at_h:.2f} %"
+        label += ")" if n is None else f", N = {n})"
         ax.step(x, y, where="post", lw=1.4, label=label)
     ax.axvline(horizon_ms, color="0.3", ls="--", lw=1)
     ax.annotate(

@@ -38,7 +38,9 @@ from flash_jax import (
     recall_at_n,
     save_table,
 )
-from flash_jax.evaluation import TABLE_COLUMNS, pooled_tcm_cdf_at
+from flash_jax import tcm_cdf_at as fj_tcm_cdf_at
+from flash_jax.evaluation import TABLE_COLUMNS
+from flash_jax.metrics import tcm_cdf_at_subset
 
 SENSOR = (32, 16)  # 2x2 sensor pixels per frame pixel
 FRAME = (16, 8)  # 128 pixels = 4 packed words
@@ -341,10 +343,12 @@ def test_subset_in_evaluate_rows_describe_it(pair, fake_methods):
         (QuerySubset(t_range_us=(250, 1250)), [1, 2, 3, 4], 1, "[250, 1250) us", 0.0),
         # windows 0 and 3 (step 3): correct = T F; 0.75 ms spacing > the 0.5 ms horizon
         (QuerySubset(max_queries=2), [0, 3], 3, "every 3", 0.0),
-        # runs (0, 1) and (4, 5): T F | F T; TCM 1 | 2 -> both <= 2 windows (pooled, not
-        # concatenated: [T F F T] as one run would give TCM 1, 3 -> 1/4)
-        (QuerySubset(blocks=2, block_size=2), [0, 1, 4, 5], 1, "2 runs of 2", 2 / 4),
-        # 10 runs asked for, 2 of 3 fit: T F F | F F T; TCM 1 | 3 -> 1 of 6
+        # runs (0, 1) and (4, 5), lead-in 2 windows (2, 3) before the second run;
+        # whole-traverse TCMs (T F F F F T): 1 at window 0, 5 at window 5; horizon
+        # 0.5 ms = 2 windows: only window 0 counts -> 1 of the 4 scored (restarting
+        # t_0 at each run would have counted window 5 too: 2/4)
+        (QuerySubset(blocks=2, block_size=2), [0, 1, 4, 5], 1, "2 runs of 2", 1 / 4),
+        # 10 runs asked for, 2 of 3 fit: T F F | F F T; TCM 1 | 5 -> 1 of 6
         (QuerySubset(blocks=10, block_size=3), [0, 1, 2, 3, 4, 5], 1, "2 runs of 3", 1 / 6),
     ]
     for subset, chosen, step, text, tcm in cases:
@@ -373,39 +377,90 @@ def test_subset_in_evaluate_rows_describe_it(pair, fake_methods):
     assert QuerySubset().describe(1) == "every window"
 
 
-# --------------------------------------------------------------------------- TCM pooling
+# --------------------------------------------------------------------------- TCM lead-in
 
 
-@pytest.mark.parametrize(
-    "correct, runs, window_us, horizon_ms, expected",
-    [
-        # runs [0,1,1,0] and [1,0,0,0]: TCM 2,1 | 1 windows; horizon 1 ms / 0.25 ms = 4
-        # windows: all three count -> 3 of 8 queries
-        pytest.param([0, 1, 1, 0, 1, 0, 0, 0], [(0, 4), (4, 8)], 250, 1.0, 3 / 8, id="brief"),
-        # horizon 0.25 ms = 1 window: only the TCMs of 1 -> 2 of 8
-        pytest.param([0, 1, 1, 0, 1, 0, 0, 0], [(0, 4), (4, 8)], 250, 0.25, 2 / 8, id="tau-1"),
-        # [1,0,0,0] | [0,0,0,1]: TCM 1 | 4 -> both <= 4 (one run [1,0,0,0,0,0,0,1]
-        # would give TCM 1, 7 -> 1/8): each run restarts at t_0 = 0
-        pytest.param([1, 0, 0, 0, 0, 0, 0, 1], [(0, 4), (4, 8)], 250, 1.0, 2 / 8, id="restart"),
-        pytest.param([1, 0, 0, 0, 0, 0, 0, 1], [(0, 8)], 250, 1.0, 1 / 8, id="one-run"),
-        # 0.5 ms windows: 2 windows in 1 ms; TCM 4 no longer counts
-        pytest.param([1, 0, 0, 0, 0, 0, 0, 1], [(0, 4), (4, 8)], 500, 1.0, 1 / 8, id="w-0.5ms"),
-        # a window longer than the horizon: nothing counts
-        pytest.param([1, 1, 1, 1], [(0, 2), (2, 4)], 2000, 1.0, 0.0, id="w>horizon"),
-        # 15.625 us: 64 windows in 1 ms; TCMs 64 and 65
-        pytest.param(
-            [0] * 63 + [1] + [0] * 64 + [1], [(0, 129)], 15.625, 1.0, 1 / 129, id="15.625us"
-        ),
-        pytest.param([0, 0, 0], [(0, 3)], 250, 1.0, 0.0, id="none-correct"),
-    ],
-)
-def test_pooled_tcm_cdf_at(correct, runs, window_us, horizon_ms, expected):
-    got = pooled_tcm_cdf_at(np.array(correct, bool), runs, window_us, horizon_ms=horizon_ms)
-    assert got == expected
+def test_lead_in_selection_by_hand():
+    starts = np.arange(100, dtype=np.float64) * 125.0
+    # runs of 5 at 0, 48, 95 (as test_subset_blocks_are_consecutive_and_spread);
+    # 1 ms at 0.125 ms = 8 lead-in windows, none before the first run (t_0 there)
+    sel = QuerySubset(blocks=3, block_size=5).select_with_lead_in(
+        starts, window_us=125, lead_in_ms=1.0
+    )
+    assert sel.lead_in == 8
+    want = list(range(0, 5)) + list(range(40, 53)) + list(range(87, 100))
+    assert sel.indices.tolist() == want
+    assert sel.positions.tolist() == want
+    assert sel.indices[sel.scored].tolist() == [0, 1, 2, 3, 4, 48, 49, 50, 51, 52] + list(
+        range(95, 100)
+    )
+    # ceil: 1 ms / 0.3 ms -> 4 windows of lead-in; step 2 -> spacing 0.25 ms -> 4 too
+    sel = QuerySubset(blocks=2, block_size=3).select_with_lead_in(
+        starts[:20], window_us=300, lead_in_ms=1.0
+    )
+    assert sel.lead_in == 4 and sel.indices.tolist() == [0, 1, 2, 13, 14, 15, 16, 17, 18, 19]
+    sel = QuerySubset(step=2, blocks=2, block_size=3).select_with_lead_in(
+        starts[:20], window_us=125, lead_in_ms=1.0
+    )
+    assert sel.lead_in == 4 and sel.step == 2
+    assert sel.indices.tolist() == [0, 2, 4, 6, 8, 10, 12, 14, 16, 18]
+    assert sel.positions.tolist() == list(range(10))
+    assert sel.scored.tolist() == [True] * 3 + [False] * 4 + [True] * 3
 
 
-def test_pooled_tcm_cdf_at_no_queries_is_nan():
-    assert math.isnan(pooled_tcm_cdf_at(np.zeros(0, bool), [], 250))
+def test_tcm_hit_just_before_a_run():
+    # whole sequence: hit at window 9, run of scored windows 10..14, hit at 11
+    correct = np.zeros(30, bool)
+    correct[[9, 11]] = True
+    full = correct[:15]
+    sel = QuerySubset(t_range_us=(0, 15 * 250), blocks=1, block_size=5)
+    starts = np.arange(30) * 250.0
+    chosen = sel.select_with_lead_in(starts, window_us=250, lead_in_ms=1.0)
+    # one run of 5 spread over the 15 windows of the range: linspace(0, 10, 1) = 0
+    assert chosen.indices[chosen.scored].tolist() == [0, 1, 2, 3, 4]
+    # place the run at 10..14 by hand instead: lead-in 6..9 holds the hit at 9
+    positions = np.arange(6, 15)
+    scored = positions >= 10
+    got = tcm_cdf_at_subset(full[positions], positions, 250, scored=scored)
+    # window 11: TCM 2 (from the hit at 9, in the lead-in) <= 4 -> 1 of 5
+    assert got == 1 / 5
+    # timed from the run's start (the old estimator) it would also be TCM 2 here,
+    # but with the hit at 9 moved to 5 (outside the lead-in) the TCM is 6 > 4:
+    moved = np.zeros(15, bool)
+    moved[[5, 11]] = True
+    assert tcm_cdf_at_subset(moved[positions], positions, 250, scored=scored) == 0.0
+    # and a lead-in shorter than the horizon is refused, not guessed
+    with pytest.raises(ValueError, match="lead-in"):
+        tcm_cdf_at_subset(moved[8:15], np.arange(8, 15), 250, scored=np.arange(8, 15) >= 10)
+
+
+@pytest.mark.parametrize("p", [0.01, 0.02, 0.2])
+def test_tcm_lead_in_estimate_is_unbiased(p):
+    """Random runs of 40 with lead-in: the mean estimate is the whole-traverse CDF."""
+    rng = np.random.default_rng(int(p * 1000))
+    n, size, n_runs, tau = 200_000, 40, 10, 8  # 0.125 ms windows, 1 ms horizon
+    full = rng.random(n) < p
+    truth = fj_tcm_cdf_at(full, 125)
+    # indicator of "correct and TCM <= tau" on the whole traverse: the estimate of
+    # a subset must be its exact mean over the scored windows
+    gap = np.diff(np.concatenate([[-1], np.flatnonzero(full)]))
+    counts = np.zeros(n, bool)
+    counts[np.flatnonzero(full)[gap <= tau]] = True
+    estimates, restart = [], []
+    for _ in range(300):
+        firsts = np.sort(rng.choice(n // size - 1, n_runs, replace=False)) * size + size
+        scored_pos = (firsts[:, None] + np.arange(size)).ravel()
+        lead = (firsts[:, None] - tau + np.arange(tau)).ravel()
+        positions = np.union1d(scored_pos, lead)
+        scored = np.isin(positions, scored_pos)
+        est = tcm_cdf_at_subset(full[positions], positions, 125, scored=scored)
+        assert est == counts[scored_pos].mean()
+        estimates.append(est)
+        restart.append(np.mean([fj_tcm_cdf_at(full[f : f + size], 125) for f in firsts]))
+    se = np.std(estimates) / np.sqrt(len(estimates))
+    assert abs(np.mean(estimates) - truth) <= 4 * se + 1e-12
+    if p <= 0.02:  # the old estimator is far off at low recall (>= 2x)
+        assert np.mean(restart) > 1.8 * truth
 
 
 # --------------------------------------------------------------------------- errors
@@ -523,15 +578,17 @@ def test_margin_leaves_out_both_ends():
         QuerySubset(margin_s=-1)
 
 
-def test_pooled_tcm_and_save_table_reject_bad_input(tmp_path):
-    from flash_jax.evaluation import pooled_tcm_cdf_at
-
+def test_subset_tcm_and_save_table_reject_bad_input(tmp_path):
     correct = np.array([True, False, True])
-    for runs in ([(0, 5)], [(2, 3), (0, 1)], [(0, 2), (1, 3)]):
-        with pytest.raises(ValueError, match="runs must be ordered"):
-            pooled_tcm_cdf_at(correct, runs, 125)
+    for positions in ([0, 2, 1], [-1, 0, 1], [0, 0, 1]):
+        with pytest.raises(ValueError, match="increasing"):
+            tcm_cdf_at_subset(correct, np.array(positions), 125)
+    with pytest.raises(TypeError, match="positions"):
+        tcm_cdf_at_subset(correct, np.array([0.0, 1.0, 2.0]), 125)
     with pytest.raises(TypeError, match="bool"):
-        pooled_tcm_cdf_at(np.array([0.5, 1.0]), [(0, 2)], 125)
+        tcm_cdf_at_subset(np.array([0.5, 1.0]), np.arange(2), 125)
+    with pytest.raises(ValueError, match="no query is scored"):
+        tcm_cdf_at_subset(correct, np.arange(3), 125, scored=np.zeros(3, bool))
     with pytest.raises(TypeError, match="dicts"):
         save_table([1, 2], tmp_path / "t.json")
     assert list(tmp_path.iterdir()) == []

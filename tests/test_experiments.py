@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 import flash_jax as fj
-from flash_jax.evaluation import pooled_tcm_cdf_at
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
@@ -135,28 +134,28 @@ def test_tcm_cdf(cache, pair, tmp_path):
         tolerance=TOL,
         query_subset=_subset(qry, blocks=2, block_size=10),
         top_n=1,
+        lead_in_ms=5.0,
     )
+    direct_seq = {m: direct.sequences[(m, 1000.0)] for m in ("flash", "sad")}
     rows = {r["method"]: r for r in _json(tmp_path / "tcm_cdf.json")}
     for want in direct.rows:
         got = rows[want["method"]]
         assert got["tcm_cdf@1ms"] == want["tcm_cdf@1ms"]
         assert got["recall@1"] == want["recall@1"]
         assert got["n_runs"] == 2
+        # lead-in of 5 ms = 5 windows of 1 ms before the second run (the first starts at t_0)
+        assert got["n_lead_in"] == 5
+        # the 5 ms column, by brute force on the evaluated windows: correct and the
+        # previous correct window within 5 windows (t_0 before the first)
+        correct, positions, scored = direct_seq[want["method"]]
+        hits = positions[correct]
+        expect = 0
+        for p, c, s_ in zip(positions, correct, scored, strict=True):
+            before = hits[hits < p]
+            prev = before[-1] if before.size else -1
+            expect += bool(c and s_ and p - prev <= 5)
+        assert got["tcm_cdf@5ms"] == expect / scored.sum()
     assert rows["flash"]["best_baseline"] == "sad"
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_pooled_sequence_has_the_pooled_cdf(seed):
-    rng = np.random.default_rng(seed)
-    correct = rng.random(60) < rng.uniform(0.1, 0.9)
-    runs = tcm_cdf.runs_of(60, 12)
-    assert runs == [(0, 12), (12, 24), (24, 36), (36, 48), (48, 60)]
-    seq = tcm_cdf.pooled_sequence(correct, runs)
-    assert len(seq) == len(correct)
-    for window_us in (125, 250, 1000):
-        assert fj.tcm_cdf_at(seq, window_us) == pytest.approx(
-            pooled_tcm_cdf_at(correct, runs, window_us)
-        )
 
 
 def test_ultra_short_windows(cache, pair, tmp_path):

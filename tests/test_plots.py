@@ -76,6 +76,17 @@ def test_tcm_cdf(tmp_path):
     plot_tcm_cdf({"Flash": correct["Flash"]}, window_us="15.625us", max_ms=2.0)
 
 
+def test_tcm_cdf_from_evaluated_curves():
+    # F at taus 0..16 windows of 0.125 ms; the label reads F at tau = 8 (1 ms)
+    taus = np.arange(17)
+    cdf = np.minimum(taus, 10) / 100.0
+    fig = plot_tcm_cdf({"Flash": (taus, cdf)}, window_us=125, max_ms=2.0)
+    label = fig.axes[0].get_legend().get_texts()[0].get_text()
+    assert "F(1 ms) = 8.00 %" in label and "N =" not in label
+    with pytest.raises(ValueError, match="taus increasing"):
+        plot_tcm_cdf({"Flash": (taus[::-1], cdf)}, window_us=125)
+
+
 def test_recall_vs_subsampling(tmp_path):
     refs = np.linspace(0, 100, 256)
     queries = np.linspace(0.3, 99.7, 40)
