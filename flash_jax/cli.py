@@ -182,9 +182,8 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from .metrics import tcm_cdf_subset, tcm_horizon_windows
-
     from .evaluation import QuerySubset, evaluate, save_table
+    from .metrics import tcm_cdf_subset, tcm_horizon_windows
     from .plots import plot_recall_vs_window, plot_tcm_cdf
 
     print(f"loading traverses ({args.dataset}) ...", flush=True)
