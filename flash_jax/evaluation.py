@@ -56,6 +56,7 @@ __all__ = [
     "QuerySubset",
     "QuerySelection",
     "evaluate",
+    "safe_count_frames",
     "save_table",
 ]
 
@@ -282,7 +283,69 @@ def _frames(traverse: Traverse, window, kind: str, frame_size, count_dtype, wind
     common = dict(sensor_size=traverse.sensor_size, frame_size=frame_size, windows=windows)
     if kind == "binary":
         return packed_frames(traverse.events, window, **common)
-    return count_frames(traverse.events, window, dtype=count_dtype, **common)
+    return safe_count_frames(traverse.events, window, dtype=count_dtype, **common)
+
+
+def safe_count_frames(
+    events, window_us, *, sensor_size, frame_size, dtype="auto", windows=None
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`flash_jax.count_frames` that never saturates silently.
+
+    The most events of any (selected) window bounds every pixel's count. With
+    ``dtype="auto"`` the frames are uint8 when that bound is <= 255, else
+    uint16 (the count methods take uint8/uint16). With an explicit dtype
+    whose maximum is below the bound, the frames are built wider and
+    checked: if a pixel's count exceeds the dtype's maximum, ValueError
+    (the count would have been clipped, so SAD and Zoom would compare wrong
+    counts); otherwise they are cast down.
+
+    Args:
+      events: the event stream.
+      window_us: window duration (exact).
+      sensor_size, frame_size, windows: as :func:`flash_jax.count_frames`.
+      dtype: ``"auto"``, ``uint8`` or ``uint16``.
+
+    Returns:
+      ``(frames, starts_us)`` as :func:`flash_jax.count_frames`.
+
+    Raises:
+      ValueError: a pixel count exceeds the dtype (or uint16 for ``"auto"``).
+      TypeError: another dtype.
+    """
+    t = events["t"]
+    grid = window_grid(t, window_us) if len(t) else None
+    bound = 0
+    if grid is not None and grid.n_windows:
+        w = grid.index_of(t)
+        w = w[(w >= 0) & (w < grid.n_windows)]
+        per_window = np.bincount(w, minlength=grid.n_windows)
+        if windows is not None:
+            per_window = per_window[np.asarray(windows, dtype=np.int64)]
+        bound = int(per_window.max()) if per_window.size else 0
+    if isinstance(dtype, str) and dtype == "auto":
+        want = np.dtype(np.uint8 if bound <= 255 else np.uint16)
+    else:
+        want = np.dtype(dtype)
+        if want not in (np.dtype(np.uint8), np.dtype(np.uint16)):
+            raise TypeError(f"count_dtype must be 'auto', uint8 or uint16, got {dtype!r}")
+    cap = int(np.iinfo(want).max)
+    common = dict(sensor_size=sensor_size, frame_size=frame_size, windows=windows)
+    if bound <= cap:
+        return count_frames(events, window_us, dtype=want, **common)
+    wide = np.uint16 if bound <= 65535 else np.uint32
+    frames, starts = count_frames(events, window_us, dtype=wide, **common)
+    top = int(frames.max()) if frames.size else 0
+    if top > cap:
+        raise ValueError(
+            f"a pixel of a {float(as_window_us(window_us)):g} us count frame holds {top} events, "
+            f"more than {want.name} can hold ({cap}): counts would be clipped; "
+            + (
+                "use count_dtype='auto' or uint16"
+                if want == np.uint8 and top <= 65535
+                else "use shorter windows or a smaller frame_size"
+            )
+        )
+    return frames.astype(want), starts
 
 
 def evaluate(
@@ -297,7 +360,7 @@ def evaluate(
     top_n: int = 5,
     horizon_ms: float = 1.0,
     lead_in_ms: float | None = None,
-    count_dtype=np.uint8,
+    count_dtype="auto",
     method_options: dict | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> EvaluationResult:
@@ -318,8 +381,10 @@ def evaluate(
       lead_in_ms: unscored lead-in before each run of queries, milliseconds
         (default ``horizon_ms``): the TCM CDF is exact up to this horizon
         (see :meth:`QuerySubset.select_with_lead_in`).
-      count_dtype: dtype of count frames (uint8 saturates at 255; see
-        :func:`flash_jax.count_frames`).
+      count_dtype: dtype of count frames: ``"auto"`` (uint8 when no window
+        holds more than 255 events, else uint16) or an explicit uint8/uint16;
+        counts are never clipped silently: a count above the dtype raises
+        (:func:`safe_count_frames`).
       method_options: optional ``name -> dict`` of options for
         :func:`flash_jax.get_method` (e.g. the number of pixels).
       progress: called with a short label after each (window, method).

@@ -592,3 +592,37 @@ def test_subset_tcm_and_save_table_reject_bad_input(tmp_path):
     with pytest.raises(TypeError, match="dicts"):
         save_table([1, 2], tmp_path / "t.json")
     assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- count dtype
+
+
+def _hot_events(n_hot, n_spread):
+    """Window 0 (0..999 us): ``n_hot`` events on sensor pixel (0, 0) and ``n_spread``
+    events spread one per frame pixel; window 1: one event."""
+    t = np.concatenate([np.arange(n_hot) % 1000, np.arange(n_spread) % 1000, [1500, 1999]])
+    order = np.argsort(t, kind="stable")
+    x = np.concatenate([np.zeros(n_hot), (np.arange(n_spread) % 16) * 2, [4, 4]])
+    y = np.concatenate([np.zeros(n_hot), (np.arange(n_spread) // 16 % 8) * 2, [6, 6]])
+    ev = np.zeros(len(t), EVENT_DTYPE)
+    ev["t"], ev["x"], ev["y"] = t[order], x[order], y[order]
+    return ev
+
+
+def test_count_frames_never_saturate_silently():
+    kw = dict(sensor_size=SENSOR, frame_size=FRAME)
+    hot = _hot_events(300, 10)
+    frames, _ = evaluation.safe_count_frames(hot, 1000, **kw)
+    assert frames.dtype == np.uint16 and frames[0, 0, 0] == 300 + 1  # + one spread event
+    with pytest.raises(ValueError, match="301 events.*uint8"):
+        evaluation.safe_count_frames(hot, 1000, dtype=np.uint8, **kw)
+    # 400 events in window 0 but at most 4 per pixel: uint8 holds them exactly
+    spread = _hot_events(0, 400)
+    small, _ = evaluation.safe_count_frames(spread, 1000, dtype=np.uint8, **kw)
+    wide, _ = count_frames(spread, 1000, dtype=np.uint16, **kw)
+    assert small.dtype == np.uint8 and int(small.max()) == 4
+    np.testing.assert_array_equal(small, wide)
+    few, _ = evaluation.safe_count_frames(_hot_events(3, 3), 1000, **kw)
+    assert few.dtype == np.uint8
+    with pytest.raises(TypeError, match="count_dtype"):
+        evaluation.safe_count_frames(hot, 1000, dtype=np.float32, **kw)
