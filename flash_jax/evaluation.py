@@ -47,6 +47,7 @@ from .frames import DEFAULT_FRAME_SIZE, count_frames, packed_frames
 from .ground_truth import match_is_correct
 from .methods import get_method
 from .metrics import recall_at_n, tcm_cdf_at_subset
+from .pixel_selection import mean_sampling_options
 from .traverse import Traverse
 from .windows import as_window_us, window_grid
 
@@ -386,7 +387,11 @@ def evaluate(
         counts are never clipped silently: a count above the dtype raises
         (:func:`safe_count_frames`).
       method_options: optional ``name -> dict`` of options for
-        :func:`flash_jax.get_method` (e.g. the number of pixels).
+        :func:`flash_jax.get_method` (e.g. the number of pixels). The
+        mean-sampling method's ``exclusion_radius`` and ``outlier_value``
+        default to :func:`flash_jax.pixel_selection.mean_sampling_options`
+        of the frame size, window and sensor (the original's 7 px and 0.01
+        scaled: 1.74 px on 86x65 DAVIS346 frames).
       progress: called with a short label after each (window, method).
 
     Returns:
@@ -419,6 +424,13 @@ def evaluate(
         w = as_window_us(window)
         frames: dict[str, tuple] = {}
         for name, method in resolved.items():
+            if getattr(method, "selection", None) == "mean-sampling":
+                # the original sampler's radius and hot-pixel weight, scaled to these
+                # frames and this window (unless given in method_options)
+                scaled = mean_sampling_options(
+                    frame_size, window_us=w, sensor_size=reference.sensor_size
+                )
+                method = get_method(name, **{**scaled, **options.get(name, {})})
             t0 = time.perf_counter()
             if method.frames not in frames:
                 ref_f, ref_t = _frames(reference, w, method.frames, frame_size, count_dtype)

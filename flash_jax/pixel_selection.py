@@ -24,13 +24,26 @@ import numpy as np
 from .distances import check_count_frames
 
 __all__ = [
+    "ORIGINAL_EXCLUSION_RADIUS_PX",
+    "ORIGINAL_OUTLIER_VALUE",
+    "ORIGINAL_SENSOR_SIZE",
+    "ORIGINAL_WINDOW_US",
     "PixelSelection",
+    "mean_sampling_options",
     "mean_sampling_pixels",
     "random_pixels",
     "variance_pixels",
 ]
 
 _STAT_CHUNK = 8192  # frames per pass when accumulating statistics
+
+#: The original Sparse-Event-VPR code's settings and the frames they were made for:
+#: a 7-pixel exclusion radius on full-resolution DAVIS346 (346x260) frames of 1 s,
+#: hot pixels given a mean count of 0.01 events per frame.
+ORIGINAL_EXCLUSION_RADIUS_PX: float = 7.0
+ORIGINAL_SENSOR_SIZE: tuple[int, int] = (346, 260)
+ORIGINAL_WINDOW_US: float = 1e6
+ORIGINAL_OUTLIER_VALUE: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -148,6 +161,46 @@ def variance_pixels(ref_frames, *, n_pixels: int = 150, clip: int | None = None)
     )
 
 
+def mean_sampling_options(
+    frame_size, *, window_us, sensor_size=ORIGINAL_SENSOR_SIZE
+) -> dict[str, float]:
+    """The original sampler's radius and hot-pixel weight, scaled to these frames.
+
+    * ``exclusion_radius`` = 7 px x ``frame_width / sensor_width``: the original
+      keeps 7 sensor pixels between chosen pixels at 346x260; on 86x65 frames
+      of a DAVIS346 that is 7 x 86 / 346 = 1.74 frame pixels (7 frame pixels
+      there would leave room for only ~87 of 150 pixels).
+    * ``outlier_value`` = 0.01 x ``(window / 1 s)`` x ``(sensor pixels per
+      frame pixel)``: the weight 0.01 is a mean count per 1 s frame of one
+      sensor pixel; mean counts grow linearly with the window and with the
+      number of sensor pixels a frame pixel sums, so the weight keeps the
+      same place relative to the typical means (e.g. 0.125 ms windows on
+      86x65 frames: 0.01 x 1.25e-4 x 16.1 = 2.0e-5).
+
+    Args:
+      frame_size: ``(width, height)`` of the frames.
+      window_us: the window duration, microseconds.
+      sensor_size: ``(width, height)`` of the sensor the frames come from.
+
+    Returns:
+      ``{"exclusion_radius": float, "outlier_value": float}``, keyword
+      options of :func:`mean_sampling_pixels` (and of the
+      ``sparse-event-vpr-mean-sampling`` method).
+    """
+    fw, fh = (int(v) for v in frame_size)
+    sw, sh = (int(v) for v in sensor_size)
+    w = float(window_us)
+    if min(fw, fh, sw, sh) < 1 or not (w > 0):
+        raise ValueError(
+            f"need positive sizes and window, got frame {frame_size}, sensor {sensor_size}, "
+            f"window {window_us!r} us"
+        )
+    return {
+        "exclusion_radius": ORIGINAL_EXCLUSION_RADIUS_PX * fw / sw,
+        "outlier_value": ORIGINAL_OUTLIER_VALUE * (w / ORIGINAL_WINDOW_US) * (sw * sh) / (fw * fh),
+    }
+
+
 def mean_sampling_pixels(
     ref_frames,
     *,
@@ -188,12 +241,14 @@ def mean_sampling_pixels(
       ref_frames: uint8/uint16 ``(n_ref, H, W)`` reference count frames.
       n_pixels: how many pixels.
       seed: seed of ``numpy.random.default_rng``.
-      exclusion_radius: minimum distance in (frame) pixels, exclusive.
+      exclusion_radius: minimum distance in (frame) pixels, exclusive. The
+        original's 7 px are sensor pixels of a 346-wide DAVIS346: scale it to
+        the frame with :func:`mean_sampling_options` (1.74 px at 86x65).
       clip: clip counts at this value before averaging (None: no clip).
       outlier_sigma: outlier threshold in standard deviations of ``m``.
       outlier_value: mean count given to outliers, in counts per frame (the
-        original's 0.01, tuned for ~1 s frames; at sub-ms windows typical
-        means are ~0.005, so pass a smaller value to keep outliers rare).
+        original's 0.01 is for 1 s full-resolution frames; scale it with
+        :func:`mean_sampling_options`).
     """
     refs = check_count_frames("reference frames", ref_frames)
     if refs.shape[0] == 0:

@@ -299,3 +299,38 @@ def test_mean_sampling_falls_back_when_radius_makes_it_impossible():
     ys, xs = np.divmod(np.arange(100), 10)
     far = ((xs[:, None] - xy[None, :, 0]) ** 2 + (ys[:, None] - xy[None, :, 1]) ** 2 > 49).all(1)
     assert not far.any()
+
+
+def test_mean_sampling_options_scale_the_original_settings():
+    from flash_jax.pixel_selection import mean_sampling_options
+
+    opts = mean_sampling_options((86, 65), window_us=125)
+    assert opts["exclusion_radius"] == pytest.approx(7 * 86 / 346)  # 1.74 px
+    assert opts["outlier_value"] == pytest.approx(0.01 * 125e-6 * (346 * 260) / (86 * 65))
+    full = mean_sampling_options((346, 260), window_us=1e6)
+    assert full == {"exclusion_radius": 7.0, "outlier_value": 0.01}
+    with pytest.raises(ValueError, match="positive"):
+        mean_sampling_options((86, 65), window_us=0)
+
+
+def test_mean_sampling_draws_150_spaced_pixels_on_typical_frames():
+    """86x65 frames of a DAVIS346 (1 ms windows, ~0.04 events per pixel, a smooth
+    activity field and 4 hot pixels): the scaled radius keeps all 150 pixels spaced,
+    the unscaled 7 px cannot."""
+    from flash_jax.pixel_selection import mean_sampling_options
+
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[0:65, 0:86]
+    field = 1 + np.sin(xx / 9.0) * np.cos(yy / 7.0)
+    rate = 0.04 * field / field.mean()
+    rate[[5, 20, 40, 60], [10, 30, 50, 80]] = 5.0  # hot pixels
+    refs = rng.poisson(rate, size=(400, 65, 86)).astype(np.uint8)
+    opts = mean_sampling_options((86, 65), window_us=1000)
+    sel = mean_sampling_pixels(refs, n_pixels=150, seed=0, **opts)
+    assert sel.n_spaced == 150 and not sel.fell_back
+    d = np.hypot(*(sel.xy[:, None, :] - sel.xy[None, :, :]).transpose(2, 0, 1))
+    assert d[~np.eye(150, dtype=bool)].min() > opts["exclusion_radius"]
+    hot = {(10, 5), (30, 20), (50, 40), (80, 60)}
+    assert len(hot & set(map(tuple, sel.xy.tolist()))) <= 1  # hot pixels rarely drawn
+    unscaled = mean_sampling_pixels(refs, n_pixels=150, seed=0, exclusion_radius=7.0)
+    assert unscaled.fell_back and unscaled.n_spaced < 110

@@ -626,3 +626,20 @@ def test_count_frames_never_saturate_silently():
     assert few.dtype == np.uint8
     with pytest.raises(TypeError, match="count_dtype"):
         evaluation.safe_count_frames(hot, 1000, dtype=np.float32, **kw)
+
+
+def test_mean_sampling_is_scaled_to_the_frames_unless_given(pair):
+    from flash_jax.pixel_selection import mean_sampling_options
+
+    ref, qry = pair
+    name = "sparse-event-vpr-mean-sampling"
+    kw = dict(windows=[W], methods=[name], tolerance=0.5, frame_size=FRAME, top_n=1)
+    opts = mean_sampling_options(FRAME, window_us=W, sensor_size=SENSOR)
+    assert opts["exclusion_radius"] == pytest.approx(7 * 16 / 32)
+    refs, _ = count_frames(ref.events, W, sensor_size=SENSOR, frame_size=FRAME, dtype=np.uint8)
+    qs, _ = count_frames(qry.events, W, sensor_size=SENSOR, frame_size=FRAME, dtype=np.uint8)
+    for given in ({"n_pixels": 20}, {"exclusion_radius": 0.0, "n_pixels": 30}):
+        method = get_method(name, **{**opts, **given})
+        want = np.asarray(method.match(method.prepare(refs), qs, top_k=1)[0])[:, 0]
+        got = evaluate(ref, qry, **kw, method_options={name: given})
+        np.testing.assert_array_equal(got.matches[(name, float(W))][:, 0], want)
