@@ -638,8 +638,8 @@ def test_mean_sampling_is_scaled_to_the_frames_unless_given(pair):
     assert opts["exclusion_radius"] == pytest.approx(7 * 16 / 32)
     refs, _ = count_frames(ref.events, W, sensor_size=SENSOR, frame_size=FRAME, dtype=np.uint8)
     qs, _ = count_frames(qry.events, W, sensor_size=SENSOR, frame_size=FRAME, dtype=np.uint8)
-    for given in ({"n_pixels": 20}, {"exclusion_radius": 0.0, "n_pixels": 30}):
-        method = get_method(name, **{**opts, **given})
+    for user in ({"n_pixels": 20}, {"exclusion_radius": 0.0, "n_pixels": 30}):
+        method = get_method(name, **{**opts, **user})
         want = np.asarray(method.match(method.prepare(refs), qs, top_k=1)[0])[:, 0]
-        got = evaluate(ref, qry, **kw, method_options={name: given})
+        got = evaluate(ref, qry, **kw, method_options={name: user})
         np.testing.assert_array_equal(got.matches[(name, float(W))][:, 0], want)
