@@ -11,7 +11,7 @@ import pytest
 
 from flash_jax.datasets import load_traverse, read_annotations
 from flash_jax.datasets.brisbane import SYNC_START_S
-from flash_jax.datasets.qcr import ANNOTATIONS, TRAVERSES
+from flash_jax.datasets.qcr import ANNOTATED, ANNOTATIONS, TRAVERSES, place_percents
 
 SYNC_SUNSET1_US = 1_587_452_593_350_000  # 1587452593.35 s, the default table
 
@@ -131,11 +131,40 @@ def test_shipped_annotation_table_is_honest():
         assert ann["status"] in ({"prior-code"}, {"missing"})
         assert (ann["time_us"] is None) == (ann["status"] == {"missing"}), name
     with_times = sorted(n for n, a in table.items() if a["time_us"] is not None)
-    assert with_times == [
-        "bags_2022-03-28-11-51-26",
-        "bags_2022-03-28-12-01-42",
-        "bags_2022-03-28-12-03-44",
-    ]
+    assert with_times == sorted(ANNOTATED) and len(ANNOTATED) == 7
+    # spot checks against the prior code's gt_times / first_times (by hand)
+    assert table["bags_2021-08-19-08-25-42"]["time_us"][-1] == 163_000_000
+    assert table["bags_2021-08-19-08-25-42"]["offset_us"] == 2_000_000
+    assert table["bags_2021-08-20-10-19-45"]["time_us"][3] == 12_700_000
+    assert table["bags_2021-08-20-10-19-45"]["offset_us"] == 0
+    assert table["bags_2021-08-19-09-45-28"]["time_us"][6] == 102_500_000
+    header = ANNOTATIONS.read_text()
+    assert "Tobias-Fischer/sparse-event-vpr" in header
+    assert "4d5dd360f2e5fd8db808af0e8ee7227e3b6b6502" in header
+    # the default place percents: time fractions averaged over the 7 traverses
+    got = place_percents(table, "bags_2022-03-28-11-51-26")
+    want = [0, 4.25, 8.64, 20.07, 36.71, 48.83, 63.90, 77.53, 91.74, 96.45, 100]
+    np.testing.assert_allclose(got, want, atol=0.006)
+    assert np.array_equal(got, place_percents(table, "bags_2021-08-20-10-19-45"))
+
+
+def test_place_percent_choices_by_hand(tmp_path):
+    rows = ["traverse,place,percent,time_s,offset_s,status"]
+    for name, times in (("a", [0, 1, 3]), ("b", [10, 12, 14]), ("c", ["", "", ""])):
+        rows += [f"{name},{k},{50 * k},{t},0,x" for k, t in enumerate(times)]
+    path = tmp_path / "t.csv"
+    path.write_text("\n".join(rows) + "\n")
+    table = read_annotations(path)
+    # a: fractions 0, 1/3, 1; b: 0, 1/2, 1 -> mean 0, 5/12, 1 (c has no times)
+    np.testing.assert_allclose(place_percents(table, "a"), [0, 100 * 5 / 12, 100])
+    np.testing.assert_allclose(
+        place_percents(table, "a", place_percent="time-fraction"), [0, 100 / 3, 100]
+    )
+    np.testing.assert_array_equal(place_percents(table, "b", place_percent="table"), [0, 50, 100])
+    with pytest.raises(ValueError, match="place_percent must be one of"):
+        place_percents(table, "a", place_percent="even")
+    with pytest.raises(ValueError, match="place times missing"):
+        place_percents(table, "c")
 
 
 def write_table(path, name, times_s, offset_s="2.5"):
@@ -157,8 +186,15 @@ def test_qcr_user_annotations_give_percent_progress(tmp_path):
     assert trav.positions.kind == "percent"
     expected = t0 + 2_500_000 + np.round(np.array(times) * 1e6).astype(np.int64)
     np.testing.assert_array_equal(trav.positions.times_us, expected.astype(float))
-    # halfway between place 3 (9 s) and place 4 (12 s) is 35 %
-    assert trav.positions.at([t0 + 2_500_000 + 10_500_000])[0, 0] == pytest.approx(35.0)
+    # halfway between place 3 (9 s) and place 4 (12 s): with the table's percents
+    # (30, 40) 35 %; by default (mean time fraction of the one traverse) 10.5 / 30.5
+    assert trav.positions.at([t0 + 2_500_000 + 10_500_000])[0, 0] == pytest.approx(
+        100 * 10.5 / 30.5
+    )
+    measured = load_traverse(
+        "qcr", "2021-08-19-08-25-42", root=tmp_path, annotations=table, place_percent="table"
+    )
+    assert measured.positions.at([t0 + 2_500_000 + 10_500_000])[0, 0] == pytest.approx(35.0)
     assert trav.events["t"][0] >= expected[0] and trav.events["t"][-1] <= expected[-1]
     assert len(trav.events) == np.count_nonzero((t >= expected[0]) & (t <= expected[-1]))
 
@@ -171,7 +207,11 @@ def test_qcr_shipped_prior_code_rows_and_refused_placeholders(tmp_path):
     assert trav.positions.times_us[0] == t0 + 7_700_000
     assert trav.positions.times_us[-1] == t0 + 7_700_000 + 64_500_000
     assert trav.metadata["annotation_status"] == ["prior-code"]
-    other = "bags_2021-08-19-08-25-42"
+    assert trav.metadata["place_percent"] == "mean-fraction"
+    assert trav.positions.values[1, 0] == pytest.approx(4.25, abs=0.006)
+    even = load_traverse("qcr", name, root=tmp_path, place_percent="table")
+    np.testing.assert_array_equal(even.positions.values[:, 0], np.arange(0, 101, 10))
+    other = "bags_2021-10-21-10-32-55"
     write_events(tmp_path / f"{other}_denoised.parquet", t0 + np.arange(0, 10_000, 100))
     with pytest.raises(ValueError, match="no annotated times.*pass annotations="):
         load_traverse("qcr", other, root=tmp_path)

@@ -13,7 +13,7 @@ from __future__ import annotations
 from ..traverse import Traverse
 from .brisbane import load_brisbane
 from .nmea import GpsTrack, parse_nmea, read_nmea
-from .qcr import load_qcr, read_annotations
+from .qcr import load_qcr, place_percents, read_annotations
 
 __all__ = [
     "DATASETS",
@@ -22,6 +22,7 @@ __all__ = [
     "load_qcr",
     "load_traverse",
     "parse_nmea",
+    "place_percents",
     "read_annotations",
     "read_nmea",
 ]
