@@ -3,7 +3,7 @@
 The data path is the package layout:
 
     events -> frames (windows) -> bits (packing) -> database -> search (kernel)
-           -> metrics -> evaluation -> plots
+           -> metrics -> precision_recall -> evaluation -> plots
 
 Conventions (stated once, used everywhere):
 
@@ -29,6 +29,8 @@ from .distances import prepare_counts as prepare_counts
 from .evaluation import QuerySubset as QuerySubset
 from .evaluation import evaluate as evaluate
 from .evaluation import save_table as save_table
+from .precision_recall import precision_recall as precision_recall
+from .precision_recall import pr_summary as pr_summary
 from .events import DAVIS346 as DAVIS346
 from .events import EVENT_DTYPE as EVENT_DTYPE
 from .events import events_between as events_between
@@ -56,10 +58,12 @@ from .metrics import recall_table as recall_table
 from .metrics import subsampling_study as subsampling_study
 from .metrics import tcm_cdf as tcm_cdf
 from .metrics import tcm_cdf_at as tcm_cdf_at
+from .metrics import tcm_cdf_subset as tcm_cdf_subset
 from .metrics import tcm_distribution as tcm_distribution
 from .metrics import tcm_values as tcm_values
 from .metrics import tcm_values_ms as tcm_values_ms
 from .pixel_selection import PixelSelection as PixelSelection
+from .pixel_selection import mean_sampling_options as mean_sampling_options
 from .pixel_selection import mean_sampling_pixels as mean_sampling_pixels
 from .pixel_selection import random_pixels as random_pixels
 from .pixel_selection import variance_pixels as variance_pixels

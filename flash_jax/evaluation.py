@@ -4,9 +4,15 @@
 a list of window sizes and a list of method names (:data:`flash_jax.METHODS`),
 and returns one row per (window, method)::
 
-    method, window_ms, window_us, recall@1, recall@5, tcm_cdf@1ms,
+    method, window_ms, window_us, recall@1, recall@5, recall@10, recall@20,
+    pr_auc, recall@100%precision, recall@99%precision, tcm_cdf@1ms,
     n_ref, n_query, n_lead_in, n_query_windows, query_subset, query_step,
     seconds, frame_seconds
+
+Recall@N for N in :data:`RECALL_NS` (NaN where fewer than N references or
+``top_n < N``); the precision-recall columns use the best match's score as
+the confidence (higher score = more confident for Flash, lower distance for
+SAD/Zoom/sparse-pixel methods; :mod:`flash_jax.precision_recall`).
 
 Frames for one window size are built once and shared by all methods that
 need them (packed binary frames for Flash, count frames for the baselines).
@@ -48,10 +54,13 @@ from .ground_truth import match_is_correct
 from .methods import get_method
 from .metrics import recall_at_n, tcm_cdf_at_subset
 from .pixel_selection import mean_sampling_options
+from .precision_recall import confidence, pr_summary
 from .traverse import Traverse
 from .windows import as_window_us, window_grid
 
 __all__ = [
+    "PR_COLUMNS",
+    "RECALL_NS",
     "TABLE_COLUMNS",
     "EvaluationResult",
     "QuerySubset",
@@ -61,12 +70,18 @@ __all__ = [
     "save_table",
 ]
 
+#: The N of the Recall@N columns.
+RECALL_NS: tuple[int, ...] = (1, 5, 10, 20)
+
+#: The precision-recall columns (:func:`flash_jax.precision_recall.pr_summary`).
+PR_COLUMNS = ("pr_auc", "recall@100%precision", "recall@99%precision")
+
 TABLE_COLUMNS = (
     "method",
     "window_ms",
     "window_us",
-    "recall@1",
-    "recall@5",
+    *(f"recall@{n}" for n in RECALL_NS),
+    *PR_COLUMNS,
     "tcm_cdf@1ms",
     "n_ref",
     "n_query",
@@ -272,12 +287,16 @@ class EvaluationResult:
         positions in the TCM sequence and which are scored, the input of
         :func:`flash_jax.metrics.tcm_cdf_subset` (e.g. a TCM CDF curve up to
         ``lead_in_ms``).
+      confidence: ``(method, window_us) -> float64 (n_query,)``: the best
+        match's confidence (:func:`flash_jax.precision_recall.confidence`),
+        for precision-recall curves.
     """
 
     rows: list[dict] = field(default_factory=list)
     correct: dict = field(default_factory=dict)
     matches: dict = field(default_factory=dict)
     sequences: dict = field(default_factory=dict)
+    confidence: dict = field(default_factory=dict)
 
 
 def _frames(traverse: Traverse, window, kind: str, frame_size, count_dtype, windows=None):
@@ -358,7 +377,7 @@ def evaluate(
     tolerance: float,
     frame_size=DEFAULT_FRAME_SIZE,
     query_subset: QuerySubset = QuerySubset(),
-    top_n: int = 5,
+    top_n: int = 20,
     horizon_ms: float = 1.0,
     lead_in_ms: float | None = None,
     count_dtype="auto",
@@ -376,8 +395,8 @@ def evaluate(
         (metres, percent, frames).
       frame_size: ``(width, height)`` of the frames.
       query_subset: which query windows to evaluate (see :class:`QuerySubset`).
-      top_n: how many matches to keep per query (for Recall@N; >= 5 for the
-        table's recall@5 column, which is NaN otherwise).
+      top_n: how many matches to keep per query (for Recall@N; a
+        ``recall@N`` column with ``N > top_n`` is NaN).
       horizon_ms: horizon of the TCM CDF column (1 ms in the paper).
       lead_in_ms: unscored lead-in before each run of queries, milliseconds
         (default ``horizon_ms``): the TCM CDF is exact up to this horizon
@@ -458,8 +477,9 @@ def evaluate(
             k = min(top_n, len(ref_f))
             t0 = time.perf_counter()
             prepared = method.prepare(ref_f)
-            idx, _ = method.match(prepared, q_f, top_k=k)
+            idx, scores = method.match(prepared, q_f, top_k=k)
             idx = np.asarray(idx)
+            best = np.asarray(scores)[scored, 0]
             seconds = time.perf_counter() - t0
             evaluated = match_is_correct(
                 query.positions.at(q_t),
@@ -470,12 +490,17 @@ def evaluate(
             )
             correct = evaluated[scored]
             spacing = w * step
+            conf = confidence(best, higher_is_better=method.higher_is_better)
             row = {
                 "method": name,
                 "window_ms": float(w) / 1000.0,
                 "window_us": float(w),
                 "recall@1": recall_at_n(correct, 1),
-                "recall@5": recall_at_n(correct, 5) if k >= 5 else float("nan"),
+                **{
+                    f"recall@{n}": recall_at_n(correct, n) if k >= n else float("nan")
+                    for n in RECALL_NS
+                },
+                **pr_summary(correct[:, 0], conf),
                 "tcm_cdf@1ms": tcm_cdf_at_subset(
                     evaluated[:, 0],
                     chosen.positions,
@@ -496,6 +521,7 @@ def evaluate(
             result.correct[(name, float(w))] = correct[:, 0]
             result.matches[(name, float(w))] = idx[scored]
             result.sequences[(name, float(w))] = (evaluated[:, 0], chosen.positions, scored)
+            result.confidence[(name, float(w))] = conf
             if progress is not None:
                 progress(f"{name} @ {float(w) / 1000:g} ms")
     return result

@@ -145,6 +145,7 @@ def test_rows_match_calling_each_method_directly(pair):
         np.testing.assert_array_equal(result.correct[(name, 250.0)], correct[:, 0])
         assert row["recall@1"] == recall_at_n(correct, 1)
         assert row["recall@5"] == recall_at_n(correct, 5)
+        assert math.isnan(row["recall@10"]) and math.isnan(row["recall@20"])  # top_n=5
         assert row["window_us"] == 250.0 and row["window_ms"] == 0.25
         assert (row["n_ref"], row["n_query"], row["n_query_windows"]) == (N_PLACES, 6, 6)
         assert row["query_step"] == 1
@@ -158,11 +159,23 @@ def test_rows_match_calling_each_method_directly(pair):
         row = next(r for r in result.rows if r["method"] == name)
         assert row["recall@1"] == RECALL1
         assert row["tcm_cdf@1ms"] == TCM_CDF_1MS
+    # SAD's best distances are all 0 (exact copies): one threshold accepts all 6,
+    # precision = recall = 2/6, AUC = (2/6)^2; no threshold reaches 99 % precision
+    sad = next(r for r in result.rows if r["method"] == "sad")
+    assert sad["pr_auc"] == pytest.approx(RECALL1**2)
+    assert sad["recall@100%precision"] == 0.0 and sad["recall@99%precision"] == 0.0
+    np.testing.assert_array_equal(result.confidence[("sad", 250.0)], np.zeros(6))
+    # Flash's best score of an exact copy is |Q|: confidence = the query's pixel count
+    q_packed, _ = packed_frames(qry.events, W, sensor_size=SENSOR, frame_size=FRAME)
+    pops = np.bitwise_count(q_packed).sum(axis=1).astype(float)
+    np.testing.assert_array_equal(result.confidence[("flash", 250.0)], pops)
 
 
 class _ExactLookup:
     """A stand-in method (no kernel to compile): the first reference frame equal to
     the query frame (index 0 if none); records the frames it was given."""
+
+    higher_is_better = True
 
     def __init__(self, name, frames, log):
         self.name, self.frames, self.log = name, frames, log
