@@ -29,8 +29,6 @@ from .distances import prepare_counts as prepare_counts
 from .evaluation import QuerySubset as QuerySubset
 from .evaluation import evaluate as evaluate
 from .evaluation import save_table as save_table
-from .precision_recall import precision_recall as precision_recall
-from .precision_recall import pr_summary as pr_summary
 from .events import DAVIS346 as DAVIS346
 from .events import EVENT_DTYPE as EVENT_DTYPE
 from .events import events_between as events_between
@@ -67,6 +65,8 @@ from .pixel_selection import mean_sampling_options as mean_sampling_options
 from .pixel_selection import mean_sampling_pixels as mean_sampling_pixels
 from .pixel_selection import random_pixels as random_pixels
 from .pixel_selection import variance_pixels as variance_pixels
+from .precision_recall import pr_summary as pr_summary
+from .precision_recall import precision_recall as precision_recall
 from .readers import EventFile as EventFile
 from .readers import load_events as load_events
 from .readers import save_events as save_events
