@@ -5,14 +5,16 @@ a list of window sizes and a list of method names (:data:`flash_jax.METHODS`),
 and returns one row per (window, method)::
 
     method, window_ms, window_us, recall@1, recall@5, recall@10, recall@20,
-    pr_auc, recall@100%precision, recall@99%precision, tcm_cdf@1ms,
+    pr_auc, recall@100%precision, recall@99%precision, chance_recall@1, tcm_cdf@1ms,
     n_ref, n_query, n_lead_in, n_query_windows, query_subset, query_step,
     seconds, frame_seconds
 
 Recall@N for N in :data:`RECALL_NS` (NaN where fewer than N references or
 ``top_n < N``); the precision-recall columns use the best match's score as
 the confidence (higher score = more confident for Flash, lower distance for
-SAD/Zoom/sparse-pixel methods; :mod:`flash_jax.precision_recall`).
+SAD/Zoom/sparse-pixel methods; :mod:`flash_jax.precision_recall`);
+``chance_recall@1`` is the Recall@1 of a uniformly random answer on the
+same queries (:func:`flash_jax.ground_truth.chance_recall_at_1`).
 
 Frames for one window size are built once and shared by all methods that
 need them (packed binary frames for Flash, count frames for the baselines).
@@ -50,7 +52,7 @@ import numpy as np
 
 from .atomic import atomic_path
 from .frames import DEFAULT_FRAME_SIZE, count_frames, packed_frames
-from .ground_truth import match_is_correct
+from .ground_truth import chance_recall_at_1, match_is_correct
 from .methods import get_method
 from .metrics import recall_at_n, tcm_cdf_at_subset
 from .pixel_selection import mean_sampling_options
@@ -82,6 +84,7 @@ TABLE_COLUMNS = (
     "window_us",
     *(f"recall@{n}" for n in RECALL_NS),
     *PR_COLUMNS,
+    "chance_recall@1",
     "tcm_cdf@1ms",
     "n_ref",
     "n_query",
@@ -442,6 +445,7 @@ def evaluate(
     for window in windows:
         w = as_window_us(window)
         frames: dict[str, tuple] = {}
+        chance = None  # the same queries and references for every method of a window
         for name, method in resolved.items():
             if getattr(method, "selection", None) == "mean-sampling":
                 # the original sampler's radius and hot-pixel weight, scaled to these
@@ -481,13 +485,10 @@ def evaluate(
             idx = np.asarray(idx)
             best = np.asarray(scores)[scored, 0]
             seconds = time.perf_counter() - t0
-            evaluated = match_is_correct(
-                query.positions.at(q_t),
-                reference.positions.at(ref_t),
-                idx,
-                tolerance=tolerance,
-                kind=kind,
-            )
+            q_pos, r_pos = query.positions.at(q_t), reference.positions.at(ref_t)
+            evaluated = match_is_correct(q_pos, r_pos, idx, tolerance=tolerance, kind=kind)
+            if chance is None:
+                chance = chance_recall_at_1(q_pos[scored], r_pos, tolerance=tolerance, kind=kind)
             correct = evaluated[scored]
             spacing = w * step
             conf = confidence(best, higher_is_better=method.higher_is_better)
@@ -501,6 +502,7 @@ def evaluate(
                     for n in RECALL_NS
                 },
                 **pr_summary(correct[:, 0], conf),
+                "chance_recall@1": chance,
                 "tcm_cdf@1ms": tcm_cdf_at_subset(
                     evaluated[:, 0],
                     chosen.positions,

@@ -42,6 +42,7 @@ __all__ = [
     "EARTH_RADIUS_M",
     "GROUND_TRUTH_KINDS",
     "RELATIVE_SLACK",
+    "chance_recall_at_1",
     "distance",
     "has_true_match",
     "haversine_m",
@@ -386,3 +387,59 @@ def _has_match_band(q, r, tol, kind, work_size) -> np.ndarray:
             test_pairs(qidx, np.repeat(lo[block], c) + offsets)
         start = stop
     return out
+
+
+def chance_recall_at_1(
+    query_positions,
+    ref_positions,
+    *,
+    tolerance: float,
+    kind: str,
+    circular: bool = False,
+    work_size: int = _DEFAULT_WORK,
+) -> float:
+    """Recall@1 of a uniformly random answer: the mean fraction of references within tolerance.
+
+    ``mean over queries q of #{r : distance(q, r) <= tolerance} / n_ref``, with the
+    distance and edge rule of :func:`match_is_correct` (so it is the expected
+    Recall@1, all-queries denominator, of a method that answers a uniformly
+    random reference). 1-D kinds sort the references once,
+    ``O((n_query + n_ref) log n_ref)``; the others test ``work_size`` (query,
+    reference) pairs at a time, ``O(n_query x n_ref)`` time, bounded memory.
+
+    Args:
+      query_positions, ref_positions, tolerance, kind, circular: as
+        :func:`match_is_correct`.
+      work_size: the most pairs examined at once (>= 1).
+
+    Returns:
+      float in ``[0, 1]``.
+    """
+    kind = _check_kind(kind, circular)
+    tol = _check_tolerance(tolerance)
+    q, r = _check_pair(query_positions, ref_positions, kind)
+    if isinstance(work_size, bool) or not isinstance(work_size, int | np.integer) or work_size < 1:
+        raise ValueError(f"work_size must be a positive int, got {work_size!r}")
+    n_ref = len(r)
+    if q.shape[1] == 1 and kind != "latlon":
+        rv = np.sort(r[:, 0])
+        bound = tol if kind == "frame" else tol * (1.0 + RELATIVE_SLACK)
+        if circular:
+            rv = np.sort(np.mod(rv, _PERIOD_PERCENT))
+            ext = np.concatenate([rv - _PERIOD_PERCENT, rv, rv + _PERIOD_PERCENT])
+            qv = np.mod(q[:, 0], _PERIOD_PERCENT)
+            lo = np.searchsorted(ext, qv - bound, side="left")
+            hi = np.searchsorted(ext, qv + bound, side="right")
+            counts = np.minimum(hi - lo, n_ref)
+        else:
+            lo = np.searchsorted(rv, q[:, 0] - bound, side="left")
+            hi = np.searchsorted(rv, q[:, 0] + bound, side="right")
+            counts = hi - lo
+        return float(np.mean(counts) / n_ref)
+    total = 0
+    per = max(1, work_size // max(1, len(q)))
+    for s in range(0, n_ref, per):
+        block = r[s : s + per]
+        d = _distance(q[:, None, :], block[None, :, :], kind, circular)
+        total += int(np.count_nonzero(_within(d, tol, kind)))
+    return float(total / (len(q) * n_ref))

@@ -146,6 +146,9 @@ def test_rows_match_calling_each_method_directly(pair):
         assert row["recall@1"] == recall_at_n(correct, 1)
         assert row["recall@5"] == recall_at_n(correct, 5)
         assert math.isnan(row["recall@10"]) and math.isnan(row["recall@20"])  # top_n=5
+        # places at 0..199 m, tolerance 0.5 m: a query has one true match, but the
+        # one at 150 + 50 = 200 m has none -> (5/6) / 200
+        assert row["chance_recall@1"] == pytest.approx(5 / 6 / N_PLACES)
         assert row["window_us"] == 250.0 and row["window_ms"] == 0.25
         assert (row["n_ref"], row["n_query"], row["n_query_windows"]) == (N_PLACES, 6, 6)
         assert row["query_step"] == 1

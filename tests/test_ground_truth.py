@@ -271,3 +271,29 @@ def test_has_true_match_beyond_the_nearest_along_the_sort_axis():
     for work in (1, 5, 1 << 22):
         got = has_true_match(queries, refs, tolerance=0.6, kind="metres", work_size=work)
         assert got.tolist() == [True, False]
+
+
+def test_chance_recall_at_1_by_hand_and_brute_force():
+    from flash_jax.ground_truth import chance_recall_at_1
+
+    # refs at 0..9 m, queries at 0 and 4.5 m, tolerance 1 m (edge inclusive):
+    # query 0 -> refs 0, 1 (2 of 10); query 4.5 -> refs 4, 5 (2 of 10) -> 0.2
+    refs, qs = np.arange(10.0), np.array([0.0, 4.5])
+    assert chance_recall_at_1(qs, refs, tolerance=1.0, kind="metres") == pytest.approx(0.2)
+    # circular percent: query 1 % within 2 of refs 99, 0, 1, 2, 3 of 0..99
+    pct = np.arange(100.0)
+    got = chance_recall_at_1([1.0], pct, tolerance=2.0, kind="percent", circular=True)
+    assert got == pytest.approx(5 / 100)
+    rng = np.random.default_rng(0)
+    for kind, q, r in [
+        ("metres", rng.uniform(0, 50, 40), rng.uniform(0, 50, 300)),
+        ("metres", rng.uniform(0, 50, (40, 2)), rng.uniform(0, 50, (300, 2))),
+        ("latlon", rng.uniform(-27.5, -27.4, (30, 2)), rng.uniform(-27.5, -27.4, (200, 2))),
+        ("frame", rng.integers(0, 100, 40), rng.integers(0, 100, 300)),
+    ]:
+        n_r = len(r)
+        idx = np.broadcast_to(np.arange(n_r), (len(q), n_r))
+        want = match_is_correct(q, r, idx, tolerance=3.0 if kind != "latlon" else 500.0, kind=kind)
+        tol = 3.0 if kind != "latlon" else 500.0
+        got = chance_recall_at_1(q, r, tolerance=tol, kind=kind, work_size=1000)
+        assert got == pytest.approx(want.mean()), kind
