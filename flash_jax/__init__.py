@@ -28,6 +28,7 @@ from .distances import count_match as count_match
 from .distances import prepare_counts as prepare_counts
 from .evaluation import QuerySubset as QuerySubset
 from .evaluation import evaluate as evaluate
+from .evaluation import evaluate_pairs as evaluate_pairs
 from .evaluation import save_table as save_table
 from .events import DAVIS346 as DAVIS346
 from .events import EVENT_DTYPE as EVENT_DTYPE

@@ -64,7 +64,11 @@ __all__ = [
     "PR_COLUMNS",
     "RECALL_NS",
     "TABLE_COLUMNS",
+    "MEAN_COLUMNS",
     "EvaluationResult",
+    "PairsResult",
+    "aggregate_pairs",
+    "evaluate_pairs",
     "QuerySubset",
     "QuerySelection",
     "evaluate",
@@ -527,6 +531,99 @@ def evaluate(
             if progress is not None:
                 progress(f"{name} @ {float(w) / 1000:g} ms")
     return result
+
+
+#: Columns averaged over traverse pairs by :func:`aggregate_pairs`.
+MEAN_COLUMNS = (*(f"recall@{n}" for n in RECALL_NS), *PR_COLUMNS, "chance_recall@1", "tcm_cdf@1ms")
+
+
+@dataclass
+class PairsResult:
+    """What :func:`evaluate_pairs` returns.
+
+    Attributes:
+      pairs: the ``(reference name, query name)`` of each pair, in order.
+      results: one :class:`EvaluationResult` per pair.
+      rows: every pair's rows, each with ``pair`` (``"ref -> query"``),
+        ``reference`` and ``query`` added (the per-pair table).
+      summary: :func:`aggregate_pairs` of ``rows`` (the mean table).
+    """
+
+    pairs: list[tuple[str, str]]
+    results: list[EvaluationResult]
+    rows: list[dict]
+    summary: list[dict]
+
+
+def aggregate_pairs(rows: Sequence[Mapping]) -> list[dict]:
+    """The mean over traverse pairs of each (method, window) of a per-pair table.
+
+    Args:
+      rows: rows of :attr:`PairsResult.rows` (keys ``method``, ``window_us``,
+        ``pair`` and the :data:`MEAN_COLUMNS`).
+
+    Returns:
+      One row per (method, window), in first-seen order: ``method``,
+      ``window_ms``, ``window_us``, ``n_pairs``, ``pairs`` (``"; "``-joined)
+      and the plain mean of every :data:`MEAN_COLUMNS` entry over the pairs
+      (NaN when a pair's value is NaN, e.g. ``recall@20`` with fewer than 20
+      references: a mean over some pairs only would not be comparable).
+    """
+    groups: dict[tuple, list[Mapping]] = {}
+    for r in rows:
+        groups.setdefault((r["method"], float(r["window_us"])), []).append(r)
+    out = []
+    for (method, w), items in groups.items():
+        row = {
+            "method": method,
+            "window_ms": w / 1000.0,
+            "window_us": w,
+            "n_pairs": len(items),
+            "pairs": "; ".join(str(r.get("pair", "")) for r in items),
+        }
+        for c in MEAN_COLUMNS:
+            values = [float(r[c]) for r in items if c in r]
+            row[f"mean_{c}"] = float(np.mean(values)) if values else float("nan")
+        out.append(row)
+    return out
+
+
+def evaluate_pairs(pairs: Sequence[tuple[Traverse, Traverse]], **options) -> PairsResult:
+    """:func:`evaluate` on several (reference, query) traverse pairs, per pair and averaged.
+
+    The paper's tables average over traverse pairs; every pair is evaluated
+    with the same options, one after the other (memory: one pair's frames at
+    a time).
+
+    Args:
+      pairs: ``(reference, query)`` :class:`~flash_jax.Traverse` pairs (>= 1).
+      **options: keyword options of :func:`evaluate` (``windows``,
+        ``methods``, ``tolerance``...). ``progress`` labels get the pair's
+        index prefixed.
+
+    Returns:
+      A :class:`PairsResult`.
+
+    Raises:
+      ValueError: no pair, or pairs of different position kinds (their
+        tolerances would not mean the same), and as :func:`evaluate`.
+    """
+    pairs = list(pairs)
+    if not pairs:
+        raise ValueError("give at least one (reference, query) pair")
+    kinds = {ref.positions.kind for ref, _ in pairs}
+    if len(kinds) > 1:
+        raise ValueError(f"the pairs mix position kinds {sorted(kinds)}: one tolerance cannot fit")
+    progress = options.pop("progress", None)
+    results, rows, names = [], [], []
+    for i, (ref, qry) in enumerate(pairs):
+        label = f"{ref.name} -> {qry.name}"
+        cb = None if progress is None else (lambda text, i=i: progress(f"pair {i + 1}: {text}"))
+        res = evaluate(ref, qry, progress=cb, **options)
+        results.append(res)
+        names.append((ref.name, qry.name))
+        rows += [{"pair": label, "reference": ref.name, "query": qry.name, **r} for r in res.rows]
+    return PairsResult(names, results, rows, aggregate_pairs(rows))
 
 
 def save_table(rows: Sequence[dict], path) -> Path:

@@ -659,3 +659,30 @@ def test_mean_sampling_is_scaled_to_the_frames_unless_given(pair):
         want = np.asarray(method.match(method.prepare(refs), qs, top_k=1)[0])[:, 0]
         got = evaluate(ref, qry, **kw, method_options={name: user})
         np.testing.assert_array_equal(got.matches[(name, float(W))][:, 0], want)
+
+
+# --------------------------------------------------------------------------- several pairs
+
+
+def test_evaluate_pairs_per_pair_and_mean(pair):
+    from flash_jax import evaluate_pairs
+
+    ref, qry = pair
+    # a second query: the same shown places, all at their true positions (6/6 correct)
+    qry2 = _traverse("query2", list(SHOWN), SHOWN.astype(float))
+    kw = dict(windows=[W], methods=["sad"], tolerance=0.5, frame_size=FRAME, top_n=1)
+    got = evaluate_pairs([(ref, qry), (ref, qry2)], **kw)
+    assert got.pairs == [("ref", "query"), ("ref", "query2")]
+    assert [r["pair"] for r in got.rows] == ["ref -> query", "ref -> query2"]
+    assert [r["recall@1"] for r in got.rows] == [RECALL1, 1.0]
+    (mean,) = got.summary
+    assert mean["n_pairs"] == 2 and mean["method"] == "sad"
+    assert mean["mean_recall@1"] == pytest.approx((RECALL1 + 1.0) / 2)
+    assert math.isnan(mean["mean_recall@5"])  # top_n=1: no pair has it
+    one = evaluate(ref, qry2, **kw)
+    assert got.rows[1]["recall@1"] == one.rows[0]["recall@1"]
+    with pytest.raises(ValueError, match="at least one"):
+        evaluate_pairs([], **kw)
+    pct = _traverse("pct", list(SHOWN), SHOWN / 2, kind="percent")
+    with pytest.raises(ValueError, match="mix position kinds"):
+        evaluate_pairs([(ref, qry), (pct, pct)], **kw)
