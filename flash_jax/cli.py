@@ -67,6 +67,34 @@ def _methods(text: str) -> list[str]:
     return items
 
 
+def _pairs(text: str) -> list[tuple[str, str]]:
+    out = []
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        parts = item.split(":")
+        if len(parts) != 2 or not all(p.strip() for p in parts):
+            raise argparse.ArgumentTypeError(f"expected REF:QUERY pairs, got {item!r}")
+        out.append((parts[0].strip(), parts[1].strip()))
+    if not out:
+        raise argparse.ArgumentTypeError("give at least one REF:QUERY pair")
+    return out
+
+
+def _sync_start(text: str) -> dict[str, str]:
+    from decimal import Decimal, InvalidOperation
+
+    out = {}
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        name, sep, value = item.partition("=")
+        try:
+            ok = bool(sep and name.strip()) and Decimal(value.strip()).is_finite()
+        except InvalidOperation:
+            ok = False
+        if not ok:
+            raise argparse.ArgumentTypeError(f"expected NAME=UNIX_SECONDS, got {item!r}")
+        out[name.strip()] = value.strip()
+    return out
+
+
 def _load(path, sensor_size, fmt):
     from .readers import load_events
 
@@ -157,18 +185,53 @@ def cmd_stats(args) -> int:
     return 0
 
 
-def _traverses(args):
+def _pair_names(args) -> list[tuple[str, str]]:
+    if args.pairs:
+        if args.reference or args.query:
+            raise CliError("give either --pairs or --reference/--query, not both")
+        return list(args.pairs)
+    if args.dataset == "synthetic":
+        return [(args.reference or f"{args.preset}-ref", args.query or f"{args.preset}-query")]
+    if not (args.reference and args.query):
+        raise CliError(f"--dataset {args.dataset} needs --reference and --query (or --pairs)")
+    return [(args.reference, args.query)]
+
+
+def _loader_options(args, name: str) -> dict:
+    if args.dataset == "synthetic":
+        return {"duration_s": args.duration}
+    if args.dataset == "qcr":
+        kw = {"place_percent": args.place_percent}
+        if args.annotations:
+            kw["annotations"] = args.annotations
+        return kw
+    kw = {"sync_table": args.sync_table}
+    if name in args.sync_start:
+        kw["sync_start_s"] = args.sync_start[name]
+    return kw
+
+
+def _traverses(args) -> list[tuple]:
+    """The (reference, query) traverse pairs of the options (each traverse loaded once)."""
     from .datasets import load_traverse
 
-    if args.dataset == "synthetic":
-        names = (args.reference or f"{args.preset}-ref", args.query or f"{args.preset}-query")
-        kw = {"duration_s": args.duration}
-        root = args.cache
-    else:
-        if not (args.root and args.reference and args.query):
-            raise CliError(f"--dataset {args.dataset} needs --root, --reference and --query")
-        names, kw, root = (args.reference, args.query), {}, args.root
-    return tuple(load_traverse(args.dataset, name, root=root, **kw) for name in names)
+    if args.dataset != "synthetic" and not args.root:
+        raise CliError(f"--dataset {args.dataset} needs --root")
+    if args.dataset != "qcr" and (args.annotations or args.place_percent != "mean-fraction"):
+        raise CliError("--annotations and --place-percent are QCR options (--dataset qcr)")
+    if args.dataset != "brisbane" and (args.sync_start or args.sync_table != "parquet"):
+        raise CliError("--sync-start and --sync-table are Brisbane options (--dataset brisbane)")
+    root = args.cache if args.dataset == "synthetic" else args.root
+    loaded: dict[str, object] = {}
+    pairs = []
+    for names in _pair_names(args):
+        for name in names:
+            if name not in loaded:
+                loaded[name] = load_traverse(
+                    args.dataset, name, root=root, **_loader_options(args, name)
+                )
+        pairs.append((loaded[names[0]], loaded[names[1]]))
+    return pairs
 
 
 _DEFAULT_TOLERANCE = {"metres": 0.5, "latlon": 70.0, "percent": 2.0, "frame": 2.0}
@@ -178,17 +241,35 @@ _DEFAULT_TOLERANCE = {"metres": 0.5, "latlon": 70.0, "percent": 2.0, "frame": 2.
 _TCM_PLOT_MS = 2.0
 
 
+#: Columns of the printed table of eval/demo.
+_TABLE = (
+    "method",
+    "window_ms",
+    "recall@1",
+    "recall@5",
+    "recall@10",
+    "recall@20",
+    "pr_auc",
+    "recall@99%precision",
+    "tcm_cdf@1ms",
+    "n_ref",
+    "n_query",
+    "seconds",
+)
+
+
 def _run_evaluation(args, windows, methods, out: Path) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from .evaluation import QuerySubset, evaluate, save_table
+    from .evaluation import QuerySubset, evaluate_pairs, save_table
     from .metrics import tcm_cdf_subset, tcm_horizon_windows
     from .plots import plot_recall_vs_window, plot_tcm_cdf
 
     print(f"loading traverses ({args.dataset}) ...", flush=True)
-    ref, qry = _traverses(args)
-    tol = args.tolerance if args.tolerance is not None else _DEFAULT_TOLERANCE[ref.positions.kind]
+    pairs = _traverses(args)
+    kind = pairs[0][0].positions.kind
+    tol = args.tolerance if args.tolerance is not None else _DEFAULT_TOLERANCE[kind]
     margin = args.margin if args.margin is not None else (0.5 if args.dataset == "synthetic" else 0)
     if args.max_queries is not None:
         subset = QuerySubset(step=args.query_step, max_queries=args.max_queries, margin_s=margin)
@@ -196,16 +277,15 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
         subset = QuerySubset(
             step=args.query_step, blocks=args.blocks, block_size=args.block_size, margin_s=margin
         )
-    bar = tqdm(total=len(windows) * len(methods), unit="run", desc="evaluating")
+    bar = tqdm(total=len(pairs) * len(windows) * len(methods), unit="run", desc="evaluating")
 
     def progress(label):
         bar.set_postfix_str(label)
         bar.update()
 
     try:
-        result = evaluate(
-            ref,
-            qry,
+        result = evaluate_pairs(
+            pairs,
             windows=windows,
             methods=methods,
             tolerance=tol,
@@ -215,37 +295,50 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
         )
     finally:
         bar.close()
-    print(
-        f"reference {ref.name}: {len(ref.events):,} events; query {qry.name}: "
-        f"{len(qry.events):,} events; tolerance {tol:g} ({ref.positions.kind})"
-    )
-    _print_table(
-        result.rows,
-        [
-            "method",
-            "window_ms",
-            "recall@1",
-            "recall@5",
-            "tcm_cdf@1ms",
-            "n_ref",
-            "n_query",
-            "seconds",
-        ],
-    )
+    for (ref, qry), res in zip(pairs, result.results, strict=True):
+        print(
+            f"\nreference {ref.name}: {len(ref.events):,} events; query {qry.name}: "
+            f"{len(qry.events):,} events; tolerance {tol:g} ({kind})"
+        )
+        _print_table(res.rows, _TABLE)
+        chance = {r["window_ms"]: r["chance_recall@1"] for r in res.rows}
+        print(
+            "chance Recall@1 (a uniformly random reference): "
+            + ", ".join(f"{c:.4f} at {w:g} ms" for w, c in chance.items())
+        )
     out.mkdir(parents=True, exist_ok=True)  # only once there is something to write
+    written = ["results.csv", "results.json"]
     save_table(result.rows, out / "results.csv")
     save_table(result.rows, out / "results.json")
+    if len(pairs) > 1:
+        print(f"\nmean over {len(pairs)} pairs:")
+        _print_table(
+            result.summary,
+            ["method", "window_ms", "n_pairs", "mean_recall@1", "mean_recall@5"]
+            + ["mean_pr_auc", "mean_tcm_cdf@1ms", "mean_chance_recall@1"],
+        )
+        save_table(result.summary, out / "summary.csv")
+        save_table(result.summary, out / "summary.json")
+        written += ["summary.csv", "summary.json"]
+    names = " + ".join(f"{r} vs {q}" for r, q in result.pairs)
+    plot_rows = [
+        {"method": r["method"], "window_ms": r["window_ms"], "recall@1": r["mean_recall@1"]}
+        for r in result.summary
+    ]
     plot_recall_vs_window(
-        result.rows,
+        plot_rows,
         path=out / "recall_vs_window.png",
-        title=f"Recall@1 vs window ({ref.name} vs {qry.name})",
+        title=f"Recall@1 vs window ({names})"
+        if len(pairs) == 1
+        else f"Recall@1 vs window, mean of {len(pairs)} pairs",
     )
-    w0 = min(float(r["window_us"]) for r in result.rows)
-    step = next(r["query_step"] for r in result.rows if r["window_us"] == w0)
+    first = result.results[0]
+    w0 = min(float(r["window_us"]) for r in first.rows)
+    step = next(r["query_step"] for r in first.rows if r["window_us"] == w0)
     taus = np.arange(tcm_horizon_windows(w0 * step, horizon_ms=_TCM_PLOT_MS) + 1)
     curves = {
         m: (taus, tcm_cdf_subset(c, pos, taus, scored=sc))
-        for (m, w), (c, pos, sc) in result.sequences.items()
+        for (m, w), (c, pos, sc) in first.sequences.items()
         if w == w0
     }
     plot_tcm_cdf(
@@ -253,14 +346,21 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
         window_us=w0 * step,
         max_ms=_TCM_PLOT_MS,
         path=out / "tcm_cdf.png",
-        title=f"TCM CDF at {w0 / 1000:g} ms windows",
+        title=f"TCM CDF at {w0 / 1000:g} ms windows ({result.pairs[0][0]} vs {result.pairs[0][1]})",
     )
-    print(f"wrote results.csv, results.json, recall_vs_window.png, tcm_cdf.png to {out}/")
+    written += ["recall_vs_window.png", "tcm_cdf.png"]
+    print(f"wrote {', '.join(written)} to {out}/")
     return 0
 
 
 def cmd_demo(args) -> int:
-    args.dataset, args.reference, args.query = "synthetic", None, None
+    args.dataset, args.reference, args.query, args.pairs = "synthetic", None, None, []
+    args.annotations, args.place_percent, args.sync_start, args.sync_table = (
+        None,
+        "mean-fraction",
+        {},
+        "parquet",
+    )
     windows = list(DEMO_WINDOWS[:2] if args.quick else DEMO_WINDOWS)
     from .methods import METHODS
 
@@ -418,6 +518,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", default=None, help="dataset folder (brisbane, qcr)")
     p.add_argument("--reference", default=None, help="reference traverse name")
     p.add_argument("--query", default=None, help="query traverse name")
+    p.add_argument(
+        "--pairs",
+        type=_pairs,
+        default=[],
+        help="several pairs instead: REF:QUERY,REF:QUERY,... (per-pair table and mean)",
+    )
+    p.add_argument(
+        "--annotations",
+        default=None,
+        help="QCR: your own place-annotation table (CSV; format: flash_jax.datasets.qcr)",
+    )
+    p.add_argument(
+        "--place-percent",
+        default="mean-fraction",
+        choices=["mean-fraction", "time-fraction", "table"],
+        help="QCR: route percent of the places (default mean-fraction: time fractions "
+        "averaged over the annotated traverses; see flash_jax.datasets.qcr)",
+    )
+    p.add_argument(
+        "--sync-table",
+        default="parquet",
+        help="Brisbane: the published start-time table (flash_jax.datasets.brisbane."
+        "SYNC_START_S; default parquet)",
+    )
+    p.add_argument(
+        "--sync-start",
+        type=_sync_start,
+        default={},
+        help="Brisbane: override start times, NAME=UNIX_SECONDS[,NAME=...] "
+        "(e.g. sunset1=1587452582.35)",
+    )
     p.add_argument(
         "--windows",
         type=_windows,

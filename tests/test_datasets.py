@@ -237,3 +237,160 @@ def test_qcr_errors(tmp_path):
         load_traverse("qcr", name, root=tmp_path, annotations=good)
     with pytest.raises(FileNotFoundError, match="_denoised.parquet"):
         load_traverse("qcr", "bags_2099-01-01-00-00-00", root=tmp_path, annotations=good)
+
+
+# --------------------------------------------------------------------------
+# The documented QCR commands run (synthetic stand-ins of the parquets)
+
+#: (reference, query) pairs named in README.md, experiments/README.md and the
+#: docstrings of rac_ablation.py / ultra_short_windows.py / tcm_cdf.py.
+DOCUMENTED_QCR_PAIRS = [
+    ("bags_2022-03-28-11-51-26", "bags_2022-03-28-12-01-42"),
+    ("bags_2021-08-19-08-25-42", "bags_2021-08-19-08-28-43"),
+]
+
+
+def _qcr_stand_ins(root):
+    for name in {n for pair in DOCUMENTED_QCR_PAIRS for n in pair}:
+        # 180 s of sparse random events (the annotated span is <= 165 s + offset)
+        t = 1_600_000_000_000_000 + np.arange(0, 180_000_000, 2_000)
+        write_events(root / f"{name}_denoised.parquet", t, seed=len(name))
+
+
+@pytest.mark.slow
+def test_documented_qcr_commands_run(tmp_path, capsys):
+    import sys
+    from pathlib import Path
+
+    from flash_jax.cli import main
+
+    _qcr_stand_ins(tmp_path)
+    quick = ["--windows", "1s", "--methods", "flash,sad", "--max-queries", "10"]
+    pairs = ",".join(f"{r}:{q}" for r, q in DOCUMENTED_QCR_PAIRS)
+    argv = ["eval", "--dataset", "qcr", "--root", str(tmp_path), "--pairs", pairs]
+    assert main([*argv, *quick, "--out", str(tmp_path / "p")]) == 0
+    assert "mean over 2 pairs" in capsys.readouterr().out
+    assert (tmp_path / "p" / "summary.csv").is_file()
+    experiments = Path(__file__).resolve().parent.parent / "experiments"
+    sys.path.insert(0, str(experiments))
+    try:
+        import rac_ablation
+        import tcm_cdf
+        import ultra_short_windows
+    finally:
+        sys.path.remove(str(experiments))
+    ref, qry = DOCUMENTED_QCR_PAIRS[1]
+    data = ["--dataset", "qcr", "--root", str(tmp_path), "--reference", ref, "--query", qry]
+    assert (
+        rac_ablation.main(
+            [*data, "--windows", "1s", "--max-queries", "10", "--out", str(tmp_path / "r")]
+        )
+        == 0
+    )
+    assert (
+        ultra_short_windows.main(
+            [*data, "--windows", "1s", "--max-queries", "10", "--out", str(tmp_path / "u")]
+        )
+        == 0
+    )
+    assert (
+        tcm_cdf.main(
+            [
+                *data,
+                "--window",
+                "1s",
+                "--methods",
+                "flash",
+                "--blocks",
+                "2",
+                "--block-size",
+                "5",
+                "--out",
+                str(tmp_path / "t"),
+            ]
+        )
+        == 0
+    )
+
+
+def test_eval_passes_qcr_and_brisbane_options(tmp_path, capsys, monkeypatch):
+    import flash_jax.datasets as datasets
+    from flash_jax.cli import main
+
+    seen = []
+    real = datasets.load_traverse
+
+    def spy(dataset, name, **kw):
+        seen.append((dataset, name, {k: v for k, v in kw.items() if k != "root"}))
+        return real(dataset, name, **kw)
+
+    monkeypatch.setattr(datasets, "load_traverse", spy)
+    _qcr_stand_ins(tmp_path)
+    ref, qry = DOCUMENTED_QCR_PAIRS[0]
+    table = tmp_path / "mine.csv"
+    rows = ["traverse,place,percent,time_s,offset_s,status"]
+    for name in (ref, qry):
+        rows += [f"{name},{k},{10 * k},{5 * k + 1},0,mine" for k in range(11)]
+    table.write_text("\n".join(rows) + "\n")
+    argv = [
+        "eval",
+        "--dataset",
+        "qcr",
+        "--root",
+        str(tmp_path),
+        "--reference",
+        ref,
+        "--query",
+        qry,
+        "--annotations",
+        str(table),
+        "--place-percent",
+        "table",
+        "--windows",
+        "1s",
+        "--methods",
+        "sad",
+        "--max-queries",
+        "5",
+        "--out",
+        str(tmp_path / "o"),
+    ]
+    assert main(argv) == 0
+    assert seen == [
+        ("qcr", ref, {"place_percent": "table", "annotations": str(table)}),
+        ("qcr", qry, {"place_percent": "table", "annotations": str(table)}),
+    ]
+    # Brisbane-only options on QCR: one line, exit 1; a bad --sync-start: usage error
+    assert main([*argv[:-2], "--sync-start", "sunset1=1587452582.35", "--out", "x"]) == 1
+    assert "Brisbane options" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "--dataset", "brisbane", "--sync-start", "sunset1=abc"])
+    seen.clear()
+    write_brisbane(tmp_path)
+    bris = [
+        "eval",
+        "--dataset",
+        "brisbane",
+        "--root",
+        str(tmp_path),
+        "--reference",
+        "sunset1",
+        "--query",
+        "sunset1",
+        "--sync-start",
+        "sunset1=1587452593.35",
+        "--windows",
+        "1s",
+        "--methods",
+        "sad",
+        "--max-queries",
+        "3",
+        "--out",
+        str(tmp_path / "b"),
+    ]
+    main(bris)
+    assert seen and seen[0] == (
+        "brisbane",
+        "sunset1",
+        {"sync_table": "parquet", "sync_start_s": "1587452593.35"},
+    )
