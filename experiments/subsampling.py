@@ -1,10 +1,23 @@
 """Database subsampling 1x..2048x with Flash (the paper's figure on sub-sampling the database).
 
 Keeps every ``factor``-th reference frame (factor 1, 2, 4, ..., 2048) and
-reports Recall@1 at each (:func:`flash_jax.subsampling_study`), the relative
-drop per halving, the mean drop per halving and the total drop at the
-largest factor (the paper at 0.125 ms: first halving -36.8 % QCR / -3.6 %
-Brisbane, mean per halving 11.6 % / 4.8 %, 2048x -61.4 % / -23.5 %).
+reports Recall@1 at each (:func:`flash_jax.subsampling_study`), the database
+storage (bytes of the kept frames) and the search time (one call matching
+all queries, timed after a warm-up call of the same shape so that XLA
+compilation is excluded), each also relative to the full database (the
+paper: "cutting storage and search time by 50 %" per halving).
+
+"Recall@1 lost" is relative, in two forms (both in the table):
+
+* ``relative_drop_vs_full`` = ``1 - R(f) / R(1)``: lost against the full
+  database (the paper's "2048x costs 61.4 %");
+* ``relative_drop`` = ``1 - R(f) / R(f_prev)``: lost by this halving, against
+  the previous factor of the list (the paper's "the first halving costs
+  36.8 %"); ``summary`` gives the first halving's, the mean per halving and
+  the total at the largest factor.
+
+The paper at 0.125 ms: first halving -36.8 % QCR / -3.6 % Brisbane, mean per
+halving 11.6 % / 4.8 %, 2048x -61.4 % / -23.5 %.
 
     python experiments/subsampling.py
     python experiments/subsampling.py --methods flash,zoom
@@ -16,10 +29,13 @@ Writes ``subsampling.{csv,json,png}`` and ``summary.{csv,json}``.
 
 from __future__ import annotations
 
+import time
+
 import _common as common  # experiments/ is on sys.path when run as a script
 import numpy as np
 
 import flash_jax as fj
+from flash_jax.evaluation import safe_count_frames
 from flash_jax.metrics import SUBSAMPLING_FACTORS
 from flash_jax.plots import plot_recall_vs_subsampling
 
@@ -30,7 +46,9 @@ def build(traverse, window, kind):
     """Frames (packed binary or counts) and their window starts."""
     if kind == "binary":
         return fj.packed_frames(traverse.events, window, sensor_size=traverse.sensor_size)
-    return fj.count_frames(traverse.events, window, sensor_size=traverse.sensor_size)
+    return safe_count_frames(
+        traverse.events, window, sensor_size=traverse.sensor_size, frame_size=fj.DEFAULT_FRAME_SIZE
+    )
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -76,10 +94,15 @@ def main(argv=None) -> int:
                 frames[method.frames] = (np.asarray(ref_f), ref_t, np.asarray(q_f)[sel], q_t[sel])
             ref_f, ref_t, q_f, q_t = frames[method.frames]
             usable = [f for f in factors if f <= len(ref_f)]
+            cost = {}
 
-            def match_fn(idx, method=method, ref_f=ref_f, q_f=q_f, name=name):
-                db = method.prepare(ref_f[idx])
+            def match_fn(idx, method=method, ref_f=ref_f, q_f=q_f, name=name, cost=cost):
+                kept = ref_f[idx]
+                db = method.prepare(kept)
+                np.asarray(method.match(db, q_f)[0])  # warm-up: compiles this shape
+                t0 = time.perf_counter()
                 matched = np.asarray(method.match(db, q_f)[0])
+                cost[len(idx)] = (int(kept.nbytes), time.perf_counter() - t0)
                 step(f"{name}, {len(idx)} refs")
                 return matched
 
@@ -91,19 +114,28 @@ def main(argv=None) -> int:
                 kind=kind,
                 factors=usable,
             )
+            full_bytes, full_s = cost[study[0]["n_ref"]]
             study = [
                 dict(
                     r,
                     method=name,
                     window_ms=float(fj.as_window_us(args.window)) / 1000,
                     n_query=len(q_f),
+                    storage_bytes=cost[r["n_ref"]][0],
+                    storage_vs_full=cost[r["n_ref"]][0] / full_bytes,
+                    search_s=cost[r["n_ref"]][1],
+                    search_vs_full=cost[r["n_ref"]][1] / full_s,
                 )
                 for r in study
             ]
             rows += study
             summary.append(summarise(study))
     print(f"{ref.name} vs {qry.name}, tolerance {tol:g} ({kind}), window {args.window}")
-    common.print_table(rows, ["method", "factor", "n_ref", "recall@1", "relative_drop"])
+    common.print_table(
+        rows,
+        ["method", "factor", "n_ref", "recall@1", "relative_drop", "relative_drop_vs_full"]
+        + ["storage_bytes", "storage_vs_full", "search_s", "search_vs_full"],
+    )
     print()
     common.print_table(
         summary,

@@ -202,6 +202,20 @@ def test_subsampling(cache, pair, tmp_path):
     assert rows[1]["n_ref"] == -(-rows[0]["n_ref"] // 2)
     (summary,) = _json(tmp_path / "summary.json")
     assert summary["recall@1_full"] == rows[0]["recall@1"]
+    # storage: packed frames of 86x65 = ceil(5590 / 32) = 175 uint32 words each
+    for r in rows:
+        assert r["storage_bytes"] == r["n_ref"] * 175 * 4
+        assert r["storage_vs_full"] == r["n_ref"] / rows[0]["n_ref"]
+        assert r["search_s"] > 0
+    assert rows[0]["search_vs_full"] == 1.0
+    # "Recall@1 lost": vs the full database and vs the previous factor
+    for prev, r in zip(rows, rows[1:], strict=False):
+        if rows[0]["recall@1"]:
+            assert r["relative_drop_vs_full"] == pytest.approx(
+                1 - r["recall@1"] / rows[0]["recall@1"]
+            )
+        if prev["recall@1"]:
+            assert r["relative_drop"] == pytest.approx(1 - r["recall@1"] / prev["recall@1"])
 
 
 def test_event_statistics(cache, pair, tmp_path):
