@@ -3,7 +3,7 @@
 The data path is the package layout:
 
     events -> frames (windows) -> bits (packing) -> database -> search (kernel)
-           -> metrics -> precision_recall -> evaluation -> plots
+           -> metrics -> precision_recall -> sequence -> evaluation -> plots
 
 Conventions (stated once, used everywhere):
 
@@ -76,6 +76,8 @@ from .search import flash_match as flash_match
 from .search import flash_overlaps as flash_overlaps
 from .search import flash_scores as flash_scores
 from .search import prepare_refs as prepare_refs
+from .sequence import sequence_match as sequence_match
+from .sequence import sequence_scores as sequence_scores
 from .sharding import ShardedRefs as ShardedRefs
 from .sharding import shard_refs as shard_refs
 from .sharding import sharded_match as sharded_match

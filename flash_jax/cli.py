@@ -277,6 +277,8 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
         subset = QuerySubset(
             step=args.query_step, blocks=args.blocks, block_size=args.block_size, margin_s=margin
         )
+    if args.sequence_length is not None and args.sequence_length < 2:
+        raise CliError(f"--sequence-length must be >= 2, got {args.sequence_length}")
     bar = tqdm(total=len(pairs) * len(windows) * len(methods), unit="run", desc="evaluating")
 
     def progress(label):
@@ -291,6 +293,7 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
             tolerance=tol,
             query_subset=subset,
             lead_in_ms=_TCM_PLOT_MS,
+            sequence_length=args.sequence_length,
             progress=progress,
         )
     finally:
@@ -454,6 +457,13 @@ def build_parser() -> argparse.ArgumentParser:
             help="instead of runs: at most this many evenly spaced queries",
         )
         p.add_argument("--query-step", type=int, default=1, help="evaluate every k-th query")
+        p.add_argument(
+            "--sequence-length",
+            type=int,
+            default=None,
+            help="also report every method after sequence matching of this length "
+            "(rows '<method>+seq<L>'; velocity ratios 0.5-1.5; see flash_jax.sequence)",
+        )
         p.add_argument(
             "--margin",
             type=float,

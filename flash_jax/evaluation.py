@@ -57,6 +57,8 @@ from .methods import get_method
 from .metrics import recall_at_n, tcm_cdf_at_subset
 from .pixel_selection import mean_sampling_options
 from .precision_recall import confidence, pr_summary
+from .search import flash_scores
+from .sequence import DEFAULT_VELOCITIES, sequence_match
 from .traverse import Traverse
 from .windows import as_window_us, window_grid
 
@@ -217,7 +219,7 @@ class QuerySubset:
         return idx[::step][pos], step, runs
 
     def select_with_lead_in(
-        self, starts_us: np.ndarray, *, window_us, lead_in_ms: float
+        self, starts_us: np.ndarray, *, window_us, lead_in_ms: float, extra_windows: int = 0
     ) -> QuerySelection:
         """The scored windows plus the unscored lead-in windows the TCM needs.
 
@@ -233,6 +235,8 @@ class QuerySubset:
           starts_us: window start times of the query traverse.
           window_us: the window duration (exact, see :func:`flash_jax.as_window_us`).
           lead_in_ms: the largest TCM horizon to be evaluated, milliseconds (>= 0).
+          extra_windows: more lead-in windows (of the sequence) on top, e.g. the
+            ``L - 1`` predecessors that sequence matching of length ``L`` needs.
 
         Returns:
           A :class:`QuerySelection`.
@@ -244,6 +248,7 @@ class QuerySubset:
         seq = idx[::step]
         spacing = as_window_us(window_us) * step
         lead = math.ceil(as_window_us(lead_in_ms) * 1000 / spacing) if lead_in_ms else 0
+        lead += int(extra_windows)
         evaluated = np.zeros(len(seq), bool)
         evaluated[pos] = True
         for b, e in runs:
@@ -389,6 +394,8 @@ def evaluate(
     lead_in_ms: float | None = None,
     count_dtype="auto",
     method_options: dict | None = None,
+    sequence_length: int | None = None,
+    velocities: Sequence = DEFAULT_VELOCITIES,
     progress: Callable[[str], None] | None = None,
 ) -> EvaluationResult:
     """Evaluate every method at every window size on a reference/query pair.
@@ -418,6 +425,12 @@ def evaluate(
         default to :func:`flash_jax.pixel_selection.mean_sampling_options`
         of the frame size, window and sensor (the original's 7 px and 0.01
         scaled: 1.74 px on 86x65 DAVIS346 frames).
+      sequence_length: optional ``L >= 2``: also report every method after
+        sequence matching of length ``L`` (:mod:`flash_jax.sequence`), as
+        rows named ``"<method>+seq<L>"`` (e.g. ``flash+seq10``); ``L - 1``
+        more lead-in windows are evaluated before each run so that every
+        scored query has its whole sequence.
+      velocities: the velocity ratios of sequence matching.
       progress: called with a short label after each (window, method).
 
     Returns:
@@ -442,6 +455,13 @@ def evaluate(
     options = dict(method_options or {})
     resolved = {name: get_method(name, **options.get(name, {})) for name in methods}
     kind = reference.positions.kind
+    seq_len = None
+    if sequence_length is not None:
+        if isinstance(sequence_length, bool) or int(sequence_length) != sequence_length:
+            raise ValueError(f"sequence_length must be an integer >= 2, got {sequence_length!r}")
+        seq_len = int(sequence_length)
+        if seq_len < 2:
+            raise ValueError(f"sequence_length must be >= 2 (1 is the plain method), got {seq_len}")
     lead = horizon_ms if lead_in_ms is None else lead_in_ms
     if lead < horizon_ms:
         raise ValueError(f"lead_in_ms={lead_in_ms} is shorter than horizon_ms={horizon_ms}")
@@ -471,7 +491,10 @@ def evaluate(
                         f"{'reference' if len(ref_f) == 0 else 'query'} traverse"
                     )
                 chosen = query_subset.select_with_lead_in(
-                    q_all.starts_us(), window_us=w, lead_in_ms=lead
+                    q_all.starts_us(),
+                    window_us=w,
+                    lead_in_ms=lead,
+                    extra_windows=(seq_len - 1) if seq_len else 0,
                 )
                 if not chosen.scored.any():
                     raise ValueError(f"the query subset selects no window ({query_subset})")
@@ -528,6 +551,53 @@ def evaluate(
             result.matches[(name, float(w))] = idx[scored]
             result.sequences[(name, float(w))] = (evaluated[:, 0], chosen.positions, scored)
             result.confidence[(name, float(w))] = conf
+            if seq_len:
+                t0 = time.perf_counter()
+                rows_of = _score_rows(method, prepared, ref_f, q_f)
+                known, s_idx, s_score = sequence_match(
+                    rows_of,
+                    chosen.positions,
+                    length=seq_len,
+                    higher_is_better=method.higher_is_better,
+                    velocities=velocities,
+                    step=step,
+                    top_k=k,
+                )
+                s_seconds = time.perf_counter() - t0
+                s_eval = match_is_correct(
+                    q_pos[known], r_pos, s_idx, tolerance=tolerance, kind=kind
+                )
+                s_scored = scored[known]
+                if np.count_nonzero(s_scored) != np.count_nonzero(scored):
+                    raise ValueError("a scored query lacks its sequence (lead-in too short)")
+                s_correct = s_eval[s_scored]
+                s_conf = confidence(s_score[s_scored, 0], higher_is_better=method.higher_is_better)
+                seq_name = f"{name}+seq{seq_len}"
+                s_row = dict(row)
+                s_row.update(
+                    {
+                        "method": seq_name,
+                        **{
+                            f"recall@{n}": recall_at_n(s_correct, n) if k >= n else float("nan")
+                            for n in RECALL_NS
+                        },
+                        **pr_summary(s_correct[:, 0], s_conf),
+                        "tcm_cdf@1ms": tcm_cdf_at_subset(
+                            s_eval[:, 0],
+                            chosen.positions[known],
+                            spacing,
+                            horizon_ms=horizon_ms,
+                            scored=s_scored,
+                        ),
+                        "seconds": seconds + s_seconds,
+                    }
+                )
+                result.rows.append(s_row)
+                key = (seq_name, float(w))
+                result.correct[key] = s_correct[:, 0]
+                result.matches[key] = s_idx[s_scored]
+                result.sequences[key] = (s_eval[:, 0], chosen.positions[known], s_scored)
+                result.confidence[key] = s_conf
             if progress is not None:
                 progress(f"{name} @ {float(w) / 1000:g} ms")
     return result
@@ -624,6 +694,21 @@ def evaluate_pairs(pairs: Sequence[tuple[Traverse, Traverse]], **options) -> Pai
         names.append((ref.name, qry.name))
         rows += [{"pair": label, "reference": ref.name, "query": qry.name, **r} for r in res.rows]
     return PairsResult(names, results, rows, aggregate_pairs(rows))
+
+
+def _score_rows(method, prepared, ref_frames, query_frames):
+    """``rows(j)``: the method's single-window scores of queries ``j`` against all references."""
+    n_ref = len(ref_frames)
+    if method.frames == "binary":
+        return lambda j: flash_scores(query_frames[j], ref_frames, rac=method.rac)
+
+    def rows(j):
+        idx, sc = method.match(prepared, query_frames[j], top_k=n_ref)
+        out = np.empty((len(j), n_ref))
+        np.put_along_axis(out, np.asarray(idx, dtype=np.int64), np.asarray(sc, np.float64), 1)
+        return out
+
+    return rows
 
 
 def save_table(rows: Sequence[dict], path) -> Path:

@@ -686,3 +686,74 @@ def test_evaluate_pairs_per_pair_and_mean(pair):
     pct = _traverse("pct", list(SHOWN), SHOWN / 2, kind="percent")
     with pytest.raises(ValueError, match="mix position kinds"):
         evaluate_pairs([(ref, qry), (pct, pct)], **kw)
+
+
+# --------------------------------------------------------------------------- sequence rows
+
+
+def test_sequence_rows_equal_a_numpy_sequence_matcher(pair):
+    """flash+seq3 / sad+seq3 against sequence sums of the full score matrix in numpy."""
+    from flash_jax import flash_scores
+    from flash_jax.sequence import velocity_offsets
+
+    ref, qry = pair
+    result = evaluate(
+        ref,
+        qry,
+        windows=[W],
+        methods=["flash", "sad"],
+        tolerance=0.5,
+        frame_size=FRAME,
+        top_n=3,
+        sequence_length=3,
+        velocities=[0, 1],
+    )
+    assert [r["method"] for r in result.rows] == ["flash", "flash+seq3", "sad", "sad+seq3"]
+    rq, _ = packed_frames(ref.events, W, sensor_size=SENSOR, frame_size=FRAME)
+    qp, _ = packed_frames(qry.events, W, sensor_size=SENSOR, frame_size=FRAME)
+    rc, _ = count_frames(ref.events, W, sensor_size=SENSOR, frame_size=FRAME, dtype=np.uint8)
+    qc, _ = count_frames(qry.events, W, sensor_size=SENSOR, frame_size=FRAME, dtype=np.uint8)
+    full = {
+        "flash": (flash_scores(qp, rq), True),
+        "sad": (
+            np.abs(qc.reshape(6, 1, -1).astype(int) - rc.reshape(1, N_PLACES, -1)).sum(-1),
+            False,
+        ),
+    }
+    offsets = velocity_offsets(3, [0, 1])
+    for name, (mat, higher) in full.items():
+        want_idx = []
+        for t in range(6):
+            best = np.full(N_PLACES, -np.inf if higher else np.inf)
+            for off in offsets:
+                for r in range(N_PLACES):
+                    hist = [i for i in range(3) if t - i >= 0]
+                    if any(r - off[i] < 0 for i in hist):
+                        continue
+                    total = 0.0
+                    for i in hist:
+                        total += float(mat[t - i, r - off[i]])
+                    best[r] = max(best[r], total) if higher else min(best[r], total)
+            key = best if higher else -best
+            want_idx.append(np.lexsort((np.arange(N_PLACES), -key))[:3])
+        got = result.matches[(f"{name}+seq3", 250.0)]
+        np.testing.assert_array_equal(got, np.array(want_idx))
+        row = next(r for r in result.rows if r["method"] == f"{name}+seq3")
+        correct = match_is_correct(
+            qry.positions.at(np.arange(6) * W),
+            ref.positions.at(np.arange(N_PLACES) * W),
+            np.array(want_idx),
+            tolerance=0.5,
+            kind="metres",
+        )
+        assert row["recall@1"] == recall_at_n(correct, 1)
+    with pytest.raises(ValueError, match="sequence_length"):
+        evaluate(
+            ref,
+            qry,
+            windows=[W],
+            methods=["sad"],
+            tolerance=0.5,
+            frame_size=FRAME,
+            sequence_length=1,
+        )
