@@ -20,7 +20,9 @@ import argparse
 import sys
 from pathlib import Path
 
-DEMO_WINDOWS = ("0.125ms", "0.5ms", "2ms", "10ms")
+#: Windows of ``flash-vpr demo`` (and the ``eval`` default): on the 60 s default pair a
+#: 0.125 ms count-frame database would take 2.7 GB, so the shortest is 0.5 ms.
+DEMO_WINDOWS = ("0.5ms", "1ms", "2ms", "10ms")
 PAPER_WINDOWS = ("15.625us", "31.25us", "62.5us", "0.125ms", "0.25ms", "0.5ms", "0.75ms", "1ms")
 
 
@@ -264,7 +266,8 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
 
     from .evaluation import QuerySubset, evaluate_pairs, save_table
     from .metrics import tcm_cdf_subset, tcm_horizon_windows
-    from .plots import plot_recall_vs_window, plot_tcm_cdf
+    from .plots import plot_pr_curves, plot_recall_vs_window, plot_tcm_cdf
+    from .precision_recall import precision_recall
 
     print(f"loading traverses ({args.dataset}) ...", flush=True)
     pairs = _traverses(args)
@@ -352,8 +355,56 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
         title=f"TCM CDF at {w0 / 1000:g} ms windows ({result.pairs[0][0]} vs {result.pairs[0][1]})",
     )
     written += ["recall_vs_window.png", "tcm_cdf.png"]
+    pr = {
+        m: precision_recall(first.correct[(m, w)], c)
+        for (m, w), c in first.confidence.items()
+        if w == w0
+    }
+    plot_pr_curves(
+        pr,
+        path=out / "pr_curves.png",
+        title=f"Precision-recall at {w0 / 1000:g} ms "
+        f"({result.pairs[0][0]} vs {result.pairs[0][1]})",
+    )
+    _similarity_figure(pairs[0], first, w0, tol, out / "similarity.png")
+    written += ["pr_curves.png", "similarity.png"]
     print(f"wrote {', '.join(written)} to {out}/")
     return 0
+
+
+#: The similarity figure shows at most this many references (every k-th) and queries.
+_SIMILARITY_REFS, _SIMILARITY_QUERIES = 1500, 300
+
+
+def _similarity_figure(pair, result, window_us: float, tol: float, path: Path) -> None:
+    """Flash (RAC) scores of the evaluated queries against every k-th reference."""
+    import numpy as np
+
+    from .frames import packed_frames
+    from .ground_truth import match_is_correct
+    from .plots import plot_similarity_matrix
+    from .search import flash_scores
+    from .windows import window_grid
+
+    ref, qry = pair
+    n_ref = window_grid(ref.events["t"], window_us).n_windows
+    cols = np.arange(0, n_ref, max(1, -(-n_ref // _SIMILARITY_REFS)))
+    rows = result.query_windows[window_us][:_SIMILARITY_QUERIES]
+    common = dict(sensor_size=ref.sensor_size)
+    r_f, r_t = packed_frames(ref.events, window_us, windows=cols, **common)
+    q_f, q_t = packed_frames(qry.events, window_us, windows=rows, **common)
+    scores = flash_scores(q_f, r_f)
+    q_pos, r_pos = qry.positions.at(q_t), ref.positions.at(r_t)
+    every = np.broadcast_to(np.arange(len(cols)), scores.shape)
+    gt = match_is_correct(q_pos, r_pos, every, tolerance=tol, kind=ref.positions.kind)
+    plot_similarity_matrix(
+        scores,
+        true_match=gt,
+        ref_index=cols,
+        path=path,
+        title=f"Flash S_w at {window_us / 1000:g} ms (red: edge of the true matches, "
+        f"tolerance {tol:g}); reference step {cols[1] - cols[0] if len(cols) > 1 else 1}",
+    )
 
 
 def cmd_demo(args) -> int:
@@ -427,7 +478,10 @@ def build_parser() -> argparse.ArgumentParser:
             help="synthetic preset (default indoor, QCR-like)",
         )
         p.add_argument(
-            "--duration", type=float, default=None, help="synthetic traverse length in seconds"
+            "--duration",
+            type=float,
+            default=None,
+            help="synthetic traverse length in seconds (default 60: chance Recall@1 < 2 %%)",
         )
         p.add_argument(
             "--cache",

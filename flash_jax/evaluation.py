@@ -302,6 +302,8 @@ class EvaluationResult:
       confidence: ``(method, window_us) -> float64 (n_query,)``: the best
         match's confidence (:func:`flash_jax.precision_recall.confidence`),
         for precision-recall curves.
+      query_windows: ``window_us -> int64 (n_query,)``: the query traverse's
+        window indices of the scored queries (e.g. to rebuild their frames).
     """
 
     rows: list[dict] = field(default_factory=list)
@@ -309,6 +311,7 @@ class EvaluationResult:
     matches: dict = field(default_factory=dict)
     sequences: dict = field(default_factory=dict)
     confidence: dict = field(default_factory=dict)
+    query_windows: dict = field(default_factory=dict)
 
 
 def _frames(traverse: Traverse, window, kind: str, frame_size, count_dtype, windows=None):
@@ -551,6 +554,7 @@ def evaluate(
             result.matches[(name, float(w))] = idx[scored]
             result.sequences[(name, float(w))] = (evaluated[:, 0], chosen.positions, scored)
             result.confidence[(name, float(w))] = conf
+            result.query_windows[float(w)] = np.asarray(chosen.indices[scored], np.int64)
             if seq_len:
                 t0 = time.perf_counter()
                 rows_of = _score_rows(method, prepared, ref_f, q_f)

@@ -35,6 +35,8 @@ from .windows import as_window_us
 __all__ = [
     "event_statistics_markdown",
     "plot_event_statistics",
+    "plot_pr_curves",
+    "plot_similarity_matrix",
     "plot_recall_vs_subsampling",
     "plot_recall_vs_window",
     "plot_tcm_cdf",
@@ -231,6 +233,114 @@ def plot_tcm_cdf(
     if title:
         ax.set_title(title)
     _style_axes(ax, legend=True)
+    return _finish(fig, path, dpi)
+
+
+def plot_pr_curves(
+    curves: Mapping,
+    *,
+    path=None,
+    title: str | None = None,
+    dpi: int = 150,
+) -> Figure:
+    """Precision-recall curves, one per method (:func:`flash_jax.precision_recall`).
+
+    Recall is over all queries, so each curve ends at that method's Recall@1;
+    the legend gives the AUC and the recall at 99 % precision.
+
+    Args:
+      curves: method -> :class:`~flash_jax.precision_recall.PrecisionRecall`.
+      path: optional PNG destination.
+      title: optional title.
+      dpi: PNG resolution.
+
+    Returns:
+      The Figure.
+    """
+    if not isinstance(curves, Mapping) or not curves:
+        raise ValueError("curves must be a non-empty dict: method -> PrecisionRecall")
+    fig = _new_figure()
+    ax = fig.add_subplot()
+    for i, (method, c) in enumerate(curves.items()):
+        if not all(hasattr(c, a) for a in ("recall", "precision", "auc")):
+            raise TypeError(f"{method}: expected a PrecisionRecall, got {type(c).__name__}")
+        r = 100.0 * np.concatenate([[0.0], c.recall])
+        pr = 100.0 * np.concatenate([[c.precision[0]], c.precision])
+        label = f"{method} (AUC {c.auc():.3f}, R@99%P {100 * c.recall_at_precision(0.99):.1f} %)"
+        ax.step(
+            r,
+            pr,
+            where="pre",
+            lw=1.4,
+            marker=_MARKERS[i % len(_MARKERS)],
+            ms=3,
+            markevery=max(1, len(r) // 8),
+            label=label,
+        )
+    ax.set_xlim(0, 100)
+    ax.set_ylim(0, 102)
+    ax.set_xlabel("recall (% of all queries)")
+    ax.set_ylabel("precision (%)")
+    if title:
+        ax.set_title(title)
+    _style_axes(ax, legend=True)
+    return _finish(fig, path, dpi)
+
+
+def plot_similarity_matrix(
+    scores,
+    *,
+    true_match=None,
+    higher_is_better: bool = True,
+    ref_index=None,
+    path=None,
+    title: str | None = None,
+    dpi: int = 150,
+) -> Figure:
+    """A query x reference score matrix as an image, with the ground-truth band outlined.
+
+    For small matrices only (e.g. a few hundred queries against every k-th
+    reference): the search itself never builds one.
+
+    Args:
+      scores: float ``(n_query, n_ref)``; similarities (``higher_is_better``)
+        or distances (drawn so that bright = similar in both cases).
+      true_match: optional bool ``(n_query, n_ref)``, the ground truth (the
+        pairs within tolerance), outlined in red.
+      higher_is_better: the scores' orientation.
+      ref_index: optional int ``(n_ref,)``: the columns' indices in the full
+        database (x axis labels), default ``0 .. n_ref - 1``.
+      path: optional PNG destination.
+      title: optional title.
+      dpi: PNG resolution.
+
+    Returns:
+      The Figure.
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    if s.ndim != 2 or not s.size:
+        raise ValueError(f"scores must be a non-empty (n_query, n_ref) matrix, got {s.shape}")
+    img = s if higher_is_better else -s
+    cols = np.arange(s.shape[1]) if ref_index is None else np.asarray(ref_index)
+    if cols.shape != (s.shape[1],):
+        raise ValueError(f"ref_index must have {s.shape[1]} entries, got {cols.shape}")
+    fig = _new_figure((6.4, 4.8))
+    ax = fig.add_subplot()
+    extent = (float(cols[0]) - 0.5, float(cols[-1]) + 0.5, s.shape[0] - 0.5, -0.5)
+    im = ax.imshow(img, aspect="auto", interpolation="nearest", cmap="viridis", extent=extent)
+    if true_match is not None:
+        gt = np.asarray(true_match, dtype=bool)
+        if gt.shape != s.shape:
+            raise ValueError(f"true_match has shape {gt.shape}, scores {s.shape}")
+        if gt.any():
+            xs = np.linspace(extent[0], extent[1], s.shape[1])
+            ys = np.arange(s.shape[0])
+            ax.contour(xs, ys, gt.astype(float), levels=[0.5], colors="red", linewidths=0.8)
+    fig.colorbar(im, ax=ax, label="score" if higher_is_better else "-distance")
+    ax.set_xlabel("reference window")
+    ax.set_ylabel("query (evaluated, traverse order)")
+    if title:
+        ax.set_title(title)
     return _finish(fig, path, dpi)
 
 

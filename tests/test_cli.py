@@ -179,12 +179,14 @@ def test_eval_on_synthetic_writes_table_and_plots(tmp_path, sim_cache, capsys, m
     table = [line.split() for line in printed.splitlines() if line.startswith(("flash ", "sad "))]
     assert [t[0] for t in table] == ["flash", "sad"]
     assert sorted(os.listdir(out)) == [
+        "pr_curves.png",
         "recall_vs_window.png",
         "results.csv",
         "results.json",
+        "similarity.png",
         "tcm_cdf.png",
     ]
-    for png in ("recall_vs_window.png", "tcm_cdf.png"):
+    for png in ("recall_vs_window.png", "tcm_cdf.png", "pr_curves.png", "similarity.png"):
         data = (out / png).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2000
     rows = json.loads((out / "results.json").read_text())

@@ -158,3 +158,30 @@ def test_save_is_atomic_and_overwrites(tmp_path):
 def test_plot_validation(call, exc):
     with pytest.raises(exc):
         call()
+
+
+def test_pr_curves_and_similarity_matrix(tmp_path):
+    from flash_jax.plots import plot_pr_curves, plot_similarity_matrix
+    from flash_jax.precision_recall import precision_recall
+
+    correct = np.array([True, False, True, True, False])
+    conf = np.array([0.9, 0.8, 0.8, 0.5, 0.1])
+    path = tmp_path / "pr.png"
+    fig = plot_pr_curves({"Flash": precision_recall(correct, conf)}, path=path)
+    label = fig.axes[0].get_legend().get_texts()[0].get_text()
+    # AUC of the hand case of test_precision_recall: 0.2 + 0.2 * 2/3 + 0.2 * 3/4
+    assert f"AUC {0.2 + 0.2 * 2 / 3 + 0.15:.3f}" in label
+    _check_png(path)
+    scores = np.arange(12.0).reshape(3, 4)
+    gt = np.eye(3, 4, dtype=bool)
+    path = tmp_path / "sim.png"
+    fig = plot_similarity_matrix(scores, true_match=gt, ref_index=[0, 10, 20, 30], path=path)
+    _check_png(path)
+    img = fig.axes[0].images[0].get_array()
+    np.testing.assert_array_equal(img, scores)
+    fig = plot_similarity_matrix(scores, higher_is_better=False)
+    np.testing.assert_array_equal(fig.axes[0].images[0].get_array(), -scores)
+    with pytest.raises(ValueError, match="true_match"):
+        plot_similarity_matrix(scores, true_match=gt[:2])
+    with pytest.raises(ValueError, match="non-empty"):
+        plot_pr_curves({})
