@@ -21,6 +21,7 @@ EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
 
 import event_statistics  # noqa: E402
+import qcr_place_percent  # noqa: E402
 import rac_ablation  # noqa: E402
 import recall_vs_window  # noqa: E402
 import subsampling  # noqa: E402
@@ -245,3 +246,37 @@ def test_event_statistics_of_a_file(pair, tmp_path):
     (want,) = fj.event_statistics(ref.events[:20000], ["1ms"], sensor_size=ref.sensor_size)
     assert row["mean_events"] == pytest.approx(want["mean_events"])
     assert row["dataset"] == "ev.h5"
+
+
+def test_qcr_place_times_and_choices_by_hand():
+    # 0..10 s at 1 m/s with a stop from 4 to 6 s (positions 0..8 m)
+    t_s = np.array([0, 4, 6, 10], float)
+    trav = fj.Traverse(
+        "hand",
+        fj.make_events(np.array([0]), np.array([0]), np.array([0]), np.array([1])),
+        (4, 4),
+        fj.Positions(t_s * 1e6, np.array([0, 4, 4, 8.0]), "metres"),
+    )
+    # 2 m at 2 s, 4 m first reached at 4 s (not 6), 6 m at 8 s
+    np.testing.assert_allclose(
+        qcr_place_percent.place_times(trav, np.array([0.0, 2, 4, 6, 8])),
+        np.array([0, 2, 4, 8, 10]) * 1e6,
+    )
+    times = {"a": np.array([0.0, 1, 4]), "b": np.array([0.0, 3, 4])}
+    fr = np.array([0.0, 50, 100])
+    got = qcr_place_percent.percent_positions(times, "mean-fraction", fr)
+    np.testing.assert_allclose(got["a"].values[:, 0], [0, 50, 100])  # (25 + 75) / 2
+    got = qcr_place_percent.percent_positions(times, "time-fraction", fr)
+    np.testing.assert_allclose(got["b"].values[:, 0], [0, 75, 100])
+    got = qcr_place_percent.percent_positions(times, "table", np.array([0.0, 10, 100]))
+    np.testing.assert_allclose(got["a"].values[:, 0], [0, 50, 100])
+
+
+def test_qcr_place_percent_runs(cache, pair, tmp_path):
+    argv = ["--windows", "5ms", "--methods", "flash", "--max-queries", "20"]
+    assert qcr_place_percent.main(_argv(cache, tmp_path, *argv, "--margin", str(MARGIN))) == 0
+    _outputs(tmp_path, "qcr_place_percent")
+    (row,) = _json(tmp_path / "qcr_place_percent.json")
+    for c in qcr_place_percent.CHOICES[1:]:
+        assert row[f"delta_{c}"] == pytest.approx(row[f"recall@1_{c}"] - row["recall@1_true"])
+        assert 0 <= row[f"jaccard_{c}"] <= 1
