@@ -327,8 +327,9 @@ def safe_count_frames(
     """:func:`flash_jax.count_frames` that never saturates silently.
 
     The most events of any (selected) window bounds every pixel's count. With
-    ``dtype="auto"`` the frames are uint8 when that bound is <= 255, else
-    uint16 (the count methods take uint8/uint16). With an explicit dtype
+    ``dtype="auto"`` the frames are uint8 when that bound is <= 255 or when,
+    built as uint16, no pixel exceeds 255; else uint16 (the count methods take
+    uint8/uint16). With an explicit dtype
     whose maximum is below the bound, the frames are built wider and
     checked: if a pixel's count exceeds the dtype's maximum, ValueError
     (the count would have been clipped, so SAD and Zoom would compare wrong
@@ -357,7 +358,8 @@ def safe_count_frames(
         if windows is not None:
             per_window = per_window[np.asarray(windows, dtype=np.int64)]
         bound = int(per_window.max()) if per_window.size else 0
-    if isinstance(dtype, str) and dtype == "auto":
+    auto = isinstance(dtype, str) and dtype == "auto"
+    if auto:
         want = np.dtype(np.uint8 if bound <= 255 else np.uint16)
     else:
         want = np.dtype(dtype)
@@ -366,7 +368,10 @@ def safe_count_frames(
     cap = int(np.iinfo(want).max)
     common = dict(sensor_size=sensor_size, frame_size=frame_size, windows=windows)
     if bound <= cap:
-        return count_frames(events, window_us, dtype=want, **common)
+        frames, starts = count_frames(events, window_us, dtype=want, **common)
+        if auto and want == np.uint16 and (frames.max() if frames.size else 0) <= 255:
+            frames = frames.astype(np.uint8)  # the window bound was loose: no pixel needs 16 bits
+        return frames, starts
     wide = np.uint16 if bound <= 65535 else np.uint32
     frames, starts = count_frames(events, window_us, dtype=wide, **common)
     top = int(frames.max()) if frames.size else 0

@@ -638,6 +638,10 @@ def test_count_frames_never_saturate_silently():
     wide, _ = count_frames(spread, 1000, dtype=np.uint16, **kw)
     assert small.dtype == np.uint8 and int(small.max()) == 4
     np.testing.assert_array_equal(small, wide)
+    # "auto" with a loose window bound (400 > 255) but no pixel above 4: uint8
+    auto, _ = evaluation.safe_count_frames(spread, 1000, **kw)
+    assert auto.dtype == np.uint8
+    np.testing.assert_array_equal(auto, wide)
     few, _ = evaluation.safe_count_frames(_hot_events(3, 3), 1000, **kw)
     assert few.dtype == np.uint8
     with pytest.raises(TypeError, match="count_dtype"):
