@@ -22,6 +22,10 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
 #: Ground-truth tolerance per position kind (method.md section 5; synthetic: metres).
 DEFAULT_TOLERANCE = {"metres": 0.5, "latlon": 70.0, "percent": 2.0, "frame": 2.0}
 
+#: Synthetic traverse length of the experiments (s): a 5 m route keeps the 0.125 ms and
+#: 15.6 us databases small on 2 cores; chance Recall@1 is then ~0.2 (the rows say it).
+SHORT_DURATION_S = 5.0
+
 #: Methods that are the paper's baselines (the "best baseline" of its ratios).
 BASELINES = ("sad", "randpix-sad", "sparse-event-vpr", "sparse-event-vpr-mean-sampling")
 
@@ -67,7 +71,13 @@ def parser(description: str, *, pair: bool = True) -> argparse.ArgumentParser:
         choices=["indoor", "outdoor"],
         help="synthetic preset: indoor (QCR-like, default) or outdoor (Brisbane-like)",
     )
-    d.add_argument("--duration", type=float, default=None, help="synthetic traverse seconds")
+    d.add_argument(
+        "--duration",
+        type=float,
+        default=SHORT_DURATION_S,
+        help=f"synthetic traverse seconds (default {SHORT_DURATION_S:g}: short, so the sub-ms "
+        "databases stay small; the library's default pair is 60 s, see chance_recall@1)",
+    )
     d.add_argument("--seed", type=int, default=0, help="synthetic traverse seed")
     d.add_argument(
         "--cache",

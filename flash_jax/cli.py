@@ -20,9 +20,11 @@ import argparse
 import sys
 from pathlib import Path
 
-#: Windows of ``flash-vpr demo`` (and the ``eval`` default): on the 60 s default pair a
-#: 0.125 ms count-frame database would take 2.7 GB, so the shortest is 0.5 ms.
-DEMO_WINDOWS = ("0.5ms", "1ms", "2ms", "10ms")
+#: Windows of ``flash-vpr demo`` (and the ``eval`` default). The default pair is 60 s
+#: (chance Recall@1 < 2 %): at 0.125 ms its count-frame database would take 2.7 GB and
+#: the full-pixel baselines minutes per window on 2 cores, so the demo starts at 1 ms
+#: (``flash-vpr eval --windows 0.125ms,...`` for sub-ms windows).
+DEMO_WINDOWS = ("1ms", "2ms", "10ms")
 PAPER_WINDOWS = ("15.625us", "31.25us", "62.5us", "0.125ms", "0.25ms", "0.5ms", "0.75ms", "1ms")
 
 
@@ -534,8 +536,10 @@ def build_parser() -> argparse.ArgumentParser:
         cmd_demo,
     )
     p.add_argument("--out", default="flash_vpr_demo", help="output folder")
-    p.add_argument("--quick", action="store_true", help="2 windows and 4 methods (~1 min)")
+    p.add_argument("--quick", action="store_true", help="2 windows and 4 methods")
     eval_options(p)
+    # fewer queries than eval's default 10 x 32: the 60 s pair's databases are large
+    p.set_defaults(blocks=5, block_size=20)
 
     p = add(
         "index",

@@ -238,3 +238,13 @@ def test_same_route_matches_better_than_a_different_route():
     assert same > 0.6, recalls
     assert same > 2.5 * chances[0], (recalls, chances)
     assert different < 2 * chances[1], (recalls, chances)
+
+
+def test_default_pair_is_long_enough_for_chance_below_2_percent():
+    from flash_jax.simulator.presets import get_preset
+    from flash_jax.simulator.traverses import DEFAULT_DURATION_S
+
+    for preset, duration in DEFAULT_DURATION_S.items():
+        route_m = get_preset(preset).speed_mps * duration  # the reference's constant speed
+        # a uniformly random reference is within +-0.5 m of a query for ~1 m of the route
+        assert 2 * 0.5 / route_m < 0.02, preset

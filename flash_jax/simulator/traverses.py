@@ -50,6 +50,7 @@ from .presets import SIMULATOR_VERSION, SimPreset, get_preset
 from .world import Route, make_route
 
 __all__ = [
+    "DEFAULT_DURATION_S",
     "PAPER_EVENT_STATISTICS",
     "PAPER_WINDOWS_MS",
     "SYNTHETIC_TRAVERSES",
@@ -312,7 +313,17 @@ SYNTHETIC_TRAVERSES = {
     for role in ("ref", "query", "other")
 }
 
-_DEFAULT_DURATION_S = {"indoor": 5.0, "outdoor": 4.0}
+#: Default recording lengths: long enough that a uniformly random answer is right
+#: for < 2 % of the queries at the 0.5 m tolerance (60 m indoor at 1 m/s: ~1.7 %;
+#: 60 m outdoor at 12 m/s: ~1.7 %). Pass ``duration_s`` for short test traverses.
+DEFAULT_DURATION_S = {"indoor": 60.0, "outdoor": 5.0}
+
+
+def _route_length_m(preset: str, duration_s: float) -> float | None:
+    """A route long enough for the fastest named profile (1.4x nominal), or None (default)."""
+    cfg = get_preset(preset)
+    need = 1.5 * cfg.speed_mps * duration_s + 1.0
+    return need if need > cfg.route_length_m else None
 
 
 def _role_kwargs(role: str, seed: int) -> dict:
@@ -345,7 +356,10 @@ def load_synthetic(
         ``ref``, ``query`` (same route) or ``other`` (route ``route_seed +
         1``).
       cache_dir: where to cache/reuse the HDF5 files (None: no caching).
-      duration_s: recording length (default 5 s indoor, 4 s outdoor).
+      duration_s: recording length (default :data:`DEFAULT_DURATION_S`: 60 s
+        indoor, 5 s outdoor). Routes are the preset's length (40 m indoor,
+        300 m outdoor) or, for longer recordings, 1.5 x nominal speed x
+        duration + 1 m.
       route_seed: seed of the route shared by ``ref`` and ``query``.
       seed: traverse seed (ref and query derive different noise from it).
 
@@ -360,10 +374,10 @@ def load_synthetic(
             f"unknown synthetic traverse {name!r}; choose one of {sorted(SYNTHETIC_TRAVERSES)}"
         )
     preset, role = SYNTHETIC_TRAVERSES[name]
-    duration_s = _DEFAULT_DURATION_S[preset] if duration_s is None else duration_s
+    duration_s = DEFAULT_DURATION_S[preset] if duration_s is None else duration_s
     rseed = int(route_seed) + (1 if role == "other" else 0)
     return simulate_traverse(
-        make_route(rseed, preset=preset),
+        make_route(rseed, preset=preset, length_m=_route_length_m(preset, float(duration_s))),
         duration_s=duration_s,
         name=f"synthetic-{name}",
         cache_dir=cache_dir,
