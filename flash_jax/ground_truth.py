@@ -115,6 +115,13 @@ def _check_positions(name: str, positions, kind: str) -> np.ndarray:
     return arr
 
 
+def _check_work_size(work_size) -> None:
+    if isinstance(work_size, bool) or not isinstance(work_size, int | np.integer):
+        raise TypeError(f"work_size must be an int, got {work_size!r}")
+    if work_size < 1:
+        raise ValueError(f"work_size must be >= 1, got {work_size}")
+
+
 def _check_pair(query_positions, ref_positions, kind: str) -> tuple[np.ndarray, np.ndarray]:
     q = _check_positions("query_positions", query_positions, kind)
     r = _check_positions("ref_positions", ref_positions, kind)
@@ -297,10 +304,7 @@ def has_true_match(
     kind = _check_kind(kind, circular)
     tol = _check_tolerance(tolerance)
     q, r = _check_pair(query_positions, ref_positions, kind)
-    if isinstance(work_size, bool) or not isinstance(work_size, int | np.integer):
-        raise TypeError(f"work_size must be an int, got {work_size!r}")
-    if work_size < 1:
-        raise ValueError(f"work_size must be >= 1, got {work_size}")
+    _check_work_size(work_size)
     if q.shape[1] == 1 and kind != "latlon":
         return _has_match_1d(q, r, tol, kind, circular)
     return _has_match_band(q, r, tol, kind, int(work_size))
@@ -418,8 +422,7 @@ def chance_recall_at_1(
     kind = _check_kind(kind, circular)
     tol = _check_tolerance(tolerance)
     q, r = _check_pair(query_positions, ref_positions, kind)
-    if isinstance(work_size, bool) or not isinstance(work_size, int | np.integer) or work_size < 1:
-        raise ValueError(f"work_size must be a positive int, got {work_size!r}")
+    _check_work_size(work_size)
     n_ref = len(r)
     if q.shape[1] == 1 and kind != "latlon":
         rv = np.sort(r[:, 0])
