@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     out = common.out_dir(args, NAME)
     ref, qry = common.load_pair(args)
     result, tol = common.evaluate(
-        args, ref, qry, windows=args.windows, label="RAC ablation", top_n=1
+        args, ref, qry, windows=args.windows, label="RAC ablation", top_n=20
     )
     rows = [dict(r, reference=ref.name, query=qry.name) for r in result.rows]
     table = ablation_rows(rows)

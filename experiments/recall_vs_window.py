@@ -20,7 +20,8 @@ import _common as common  # experiments/ is on sys.path when run as a script
 import numpy as np
 
 import flash_jax as fj
-from flash_jax.plots import plot_recall_vs_window
+from flash_jax.plots import plot_pr_curves, plot_recall_vs_window
+from flash_jax.precision_recall import precision_recall
 
 NAME = "recall_vs_window"
 DEFAULT_WINDOWS = ("0.125ms", "0.5ms", "2ms", "10ms")
@@ -74,7 +75,7 @@ def main(argv=None) -> int:
     p.add_argument("--windows", type=common.windows_arg, default=None, help="e.g. 0.125ms,1ms")
     p.add_argument("--paper", action="store_true", help="the paper's range, 0.125 ms .. 1 s")
     p.add_argument("--methods", type=common.methods_arg, default=list(fj.METHODS))
-    p.add_argument("--top-n", type=int, default=5, help="matches kept per query (recall@5)")
+    p.add_argument("--top-n", type=int, default=20, help="matches kept per query (recall@20)")
     common.add_subset_options(p)
     args = p.parse_args(argv)
     windows = args.windows or list(PAPER_WINDOWS if args.paper else DEFAULT_WINDOWS)
@@ -87,7 +88,9 @@ def main(argv=None) -> int:
     summary = summarise(rows)
     print(f"{ref.name} vs {qry.name}, tolerance {tol:g} ({ref.positions.kind})")
     common.print_table(
-        rows, ["method", "window_ms", "recall@1", "recall@5", "n_ref", "n_query", "seconds"]
+        rows,
+        ["method", "window_ms", "recall@1", "recall@5", "recall@10", "recall@20", "pr_auc"]
+        + ["recall@99%precision", "chance_recall@1", "n_ref", "n_query", "seconds"],
     )
     print()
     common.print_table(
@@ -97,6 +100,16 @@ def main(argv=None) -> int:
     png = out / f"{NAME}.png"
     plot_recall_vs_window(rows, path=png, title=f"Recall@1 vs window ({ref.name} vs {qry.name})")
     paths.append(png)
+    # precision-recall of every method at the shortest window (confidence: best score)
+    w0 = min(r["window_us"] for r in rows)
+    curves = {
+        m: precision_recall(result.correct[(m, w)], c)
+        for (m, w), c in result.confidence.items()
+        if w == w0
+    }
+    pr_png = out / "pr_curves.png"
+    plot_pr_curves(curves, path=pr_png, title=f"Precision-recall, {w0 / 1000:g} ms windows")
+    paths.append(pr_png)
     common.report(paths)
     return 0
 

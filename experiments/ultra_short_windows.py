@@ -34,7 +34,7 @@ def main(argv=None) -> int:
     ref, qry = common.load_pair(args)
     kind = ref.positions.kind
     result, tol = common.evaluate(
-        args, ref, qry, windows=args.windows, label="ultra-short", top_n=1
+        args, ref, qry, windows=args.windows, label="ultra-short", top_n=20
     )
     rows = [
         {**r, "ratio_vs_chance": common.ratio(r["recall@1"], r["chance_recall@1"])}

@@ -74,6 +74,7 @@ def test_recall_vs_window(cache, pair, tmp_path, capsys):
     assert str(tmp_path) in capsys.readouterr().out
     _outputs(tmp_path, "recall_vs_window", "summary")
     _png(tmp_path / "recall_vs_window.png")
+    _png(tmp_path / "pr_curves.png")
     rows = _json(tmp_path / "recall_vs_window.json")
     ref, qry = pair
     direct = fj.evaluate(
