@@ -3,7 +3,7 @@
 The data path is the package layout:
 
     events -> frames (windows) -> bits (packing) -> database -> search (kernel)
-           -> metrics -> evaluation -> plots
+           -> metrics -> precision_recall -> sequence -> evaluation -> plots
 
 Conventions (stated once, used everywhere):
 
@@ -28,6 +28,7 @@ from .distances import count_match as count_match
 from .distances import prepare_counts as prepare_counts
 from .evaluation import QuerySubset as QuerySubset
 from .evaluation import evaluate as evaluate
+from .evaluation import evaluate_pairs as evaluate_pairs
 from .evaluation import save_table as save_table
 from .events import DAVIS346 as DAVIS346
 from .events import EVENT_DTYPE as EVENT_DTYPE
@@ -58,6 +59,7 @@ from .metrics import recall_table as recall_table
 from .metrics import subsampling_study as subsampling_study
 from .metrics import tcm_cdf as tcm_cdf
 from .metrics import tcm_cdf_at as tcm_cdf_at
+from .metrics import tcm_cdf_subset as tcm_cdf_subset
 from .metrics import tcm_distribution as tcm_distribution
 from .metrics import tcm_values as tcm_values
 from .metrics import tcm_values_ms as tcm_values_ms
@@ -68,9 +70,12 @@ from .online import LocalizerOverload as LocalizerOverload
 from .online import LocalizerStats as LocalizerStats
 from .online import replay as replay
 from .pixel_selection import PixelSelection as PixelSelection
+from .pixel_selection import mean_sampling_options as mean_sampling_options
 from .pixel_selection import mean_sampling_pixels as mean_sampling_pixels
 from .pixel_selection import random_pixels as random_pixels
 from .pixel_selection import variance_pixels as variance_pixels
+from .precision_recall import pr_summary as pr_summary
+from .precision_recall import precision_recall as precision_recall
 from .readers import EventFile as EventFile
 from .readers import iter_events as iter_events
 from .readers import load_events as load_events
@@ -80,6 +85,8 @@ from .search import flash_match as flash_match
 from .search import flash_overlaps as flash_overlaps
 from .search import flash_scores as flash_scores
 from .search import prepare_refs as prepare_refs
+from .sequence import sequence_match as sequence_match
+from .sequence import sequence_scores as sequence_scores
 from .sharding import ShardedRefs as ShardedRefs
 from .sharding import shard_refs as shard_refs
 from .sharding import sharded_match as sharded_match

@@ -25,7 +25,11 @@ import argparse
 import sys
 from pathlib import Path
 
-DEMO_WINDOWS = ("0.125ms", "0.5ms", "2ms", "10ms")
+#: Windows of ``flash-vpr demo`` (and the ``eval`` default). The default pair is 60 s
+#: (chance Recall@1 < 2 %): at 0.125 ms its count-frame database would take 2.7 GB and
+#: the full-pixel baselines minutes per window on 2 cores, so the demo starts at 1 ms
+#: (``flash-vpr eval --windows 0.125ms,...`` for sub-ms windows).
+DEMO_WINDOWS = ("1ms", "2ms", "10ms")
 PAPER_WINDOWS = ("15.625us", "31.25us", "62.5us", "0.125ms", "0.25ms", "0.5ms", "0.75ms", "1ms")
 
 
@@ -115,6 +119,34 @@ def _methods(text: str) -> list[str]:
             f"unknown method(s) {unknown}; choose from {list(METHODS)}"
         )
     return items
+
+
+def _pairs(text: str) -> list[tuple[str, str]]:
+    out = []
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        parts = item.split(":")
+        if len(parts) != 2 or not all(p.strip() for p in parts):
+            raise argparse.ArgumentTypeError(f"expected REF:QUERY pairs, got {item!r}")
+        out.append((parts[0].strip(), parts[1].strip()))
+    if not out:
+        raise argparse.ArgumentTypeError("give at least one REF:QUERY pair")
+    return out
+
+
+def _sync_start(text: str) -> dict[str, str]:
+    from decimal import Decimal, InvalidOperation
+
+    out = {}
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        name, sep, value = item.partition("=")
+        try:
+            ok = bool(sep and name.strip()) and Decimal(value.strip()).is_finite()
+        except InvalidOperation:
+            ok = False
+        if not ok:
+            raise argparse.ArgumentTypeError(f"expected NAME=UNIX_SECONDS, got {item!r}")
+        out[name.strip()] = value.strip()
+    return out
 
 
 def _load(path, sensor_size, fmt):
@@ -318,32 +350,92 @@ def cmd_stats(args) -> int:
     return 0
 
 
-def _traverses(args):
+def _pair_names(args) -> list[tuple[str, str]]:
+    if args.pairs:
+        if args.reference or args.query:
+            raise CliError("give either --pairs or --reference/--query, not both")
+        return list(args.pairs)
+    if args.dataset == "synthetic":
+        return [(args.reference or f"{args.preset}-ref", args.query or f"{args.preset}-query")]
+    if not (args.reference and args.query):
+        raise CliError(f"--dataset {args.dataset} needs --reference and --query (or --pairs)")
+    return [(args.reference, args.query)]
+
+
+def _loader_options(args, name: str) -> dict:
+    if args.dataset == "synthetic":
+        return {"duration_s": args.duration}
+    if args.dataset == "qcr":
+        kw = {"place_percent": args.place_percent}
+        if args.annotations:
+            kw["annotations"] = args.annotations
+        return kw
+    kw = {"sync_table": args.sync_table}
+    if name in args.sync_start:
+        kw["sync_start_s"] = args.sync_start[name]
+    return kw
+
+
+def _traverses(args) -> list[tuple]:
+    """The (reference, query) traverse pairs of the options (each traverse loaded once)."""
     from .datasets import load_traverse
 
-    if args.dataset == "synthetic":
-        names = (args.reference or f"{args.preset}-ref", args.query or f"{args.preset}-query")
-        kw = {"duration_s": args.duration}
-        root = args.cache
-    else:
-        if not (args.root and args.reference and args.query):
-            raise CliError(f"--dataset {args.dataset} needs --root, --reference and --query")
-        names, kw, root = (args.reference, args.query), {}, args.root
-    return tuple(load_traverse(args.dataset, name, root=root, **kw) for name in names)
+    if args.dataset != "synthetic" and not args.root:
+        raise CliError(f"--dataset {args.dataset} needs --root")
+    if args.dataset != "qcr" and (args.annotations or args.place_percent != "mean-fraction"):
+        raise CliError("--annotations and --place-percent are QCR options (--dataset qcr)")
+    if args.dataset != "brisbane" and (args.sync_start or args.sync_table != "parquet"):
+        raise CliError("--sync-start and --sync-table are Brisbane options (--dataset brisbane)")
+    root = args.cache if args.dataset == "synthetic" else args.root
+    loaded: dict[str, object] = {}
+    pairs = []
+    for names in _pair_names(args):
+        for name in names:
+            if name not in loaded:
+                loaded[name] = load_traverse(
+                    args.dataset, name, root=root, **_loader_options(args, name)
+                )
+        pairs.append((loaded[names[0]], loaded[names[1]]))
+    return pairs
 
 
 _DEFAULT_TOLERANCE = {"metres": 0.5, "latlon": 70.0, "percent": 2.0, "frame": 2.0}
 
 
+#: The TCM figure of eval/demo reaches this far (ms); the lead-in before each run covers it.
+_TCM_PLOT_MS = 2.0
+
+
+#: Columns of the printed table of eval/demo.
+_TABLE = (
+    "method",
+    "window_ms",
+    "recall@1",
+    "recall@5",
+    "recall@10",
+    "recall@20",
+    "pr_auc",
+    "recall@99%precision",
+    "tcm_cdf@1ms",
+    "n_ref",
+    "n_query",
+    "seconds",
+)
+
+
 def _run_evaluation(args, windows, methods, out: Path) -> int:
+    import numpy as np
     from tqdm import tqdm
 
-    from .evaluation import QuerySubset, evaluate, save_table
-    from .plots import plot_recall_vs_window, plot_tcm_cdf
+    from .evaluation import QuerySubset, evaluate_pairs, save_table
+    from .metrics import tcm_cdf_subset, tcm_horizon_windows
+    from .plots import plot_pr_curves, plot_recall_vs_window, plot_tcm_cdf
+    from .precision_recall import precision_recall
 
     print(f"loading traverses ({args.dataset}) ...", flush=True)
-    ref, qry = _traverses(args)
-    tol = args.tolerance if args.tolerance is not None else _DEFAULT_TOLERANCE[ref.positions.kind]
+    pairs = _traverses(args)
+    kind = pairs[0][0].positions.kind
+    tol = args.tolerance if args.tolerance is not None else _DEFAULT_TOLERANCE[kind]
     margin = args.margin if args.margin is not None else (0.5 if args.dataset == "synthetic" else 0)
     if args.max_queries is not None:
         subset = QuerySubset(step=args.query_step, max_queries=args.max_queries, margin_s=margin)
@@ -351,64 +443,141 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
         subset = QuerySubset(
             step=args.query_step, blocks=args.blocks, block_size=args.block_size, margin_s=margin
         )
-    bar = tqdm(total=len(windows) * len(methods), unit="run", desc="evaluating")
+    if args.sequence_length is not None and args.sequence_length < 2:
+        raise CliError(f"--sequence-length must be >= 2, got {args.sequence_length}")
+    bar = tqdm(total=len(pairs) * len(windows) * len(methods), unit="run", desc="evaluating")
 
     def progress(label):
         bar.set_postfix_str(label)
         bar.update()
 
     try:
-        result = evaluate(
-            ref,
-            qry,
+        result = evaluate_pairs(
+            pairs,
             windows=windows,
             methods=methods,
             tolerance=tol,
             query_subset=subset,
+            lead_in_ms=_TCM_PLOT_MS,
+            sequence_length=args.sequence_length,
             progress=progress,
         )
     finally:
         bar.close()
-    print(
-        f"reference {ref.name}: {len(ref.events):,} events; query {qry.name}: "
-        f"{len(qry.events):,} events; tolerance {tol:g} ({ref.positions.kind})"
-    )
-    _print_table(
-        result.rows,
-        [
-            "method",
-            "window_ms",
-            "recall@1",
-            "recall@5",
-            "tcm_cdf@1ms",
-            "n_ref",
-            "n_query",
-            "seconds",
-        ],
-    )
+    for (ref, qry), res in zip(pairs, result.results, strict=True):
+        print(
+            f"\nreference {ref.name}: {len(ref.events):,} events; query {qry.name}: "
+            f"{len(qry.events):,} events; tolerance {tol:g} ({kind})"
+        )
+        _print_table(res.rows, _TABLE)
+        chance = {r["window_ms"]: r["chance_recall@1"] for r in res.rows}
+        print(
+            "chance Recall@1 (a uniformly random reference): "
+            + ", ".join(f"{c:.4f} at {w:g} ms" for w, c in chance.items())
+        )
     out.mkdir(parents=True, exist_ok=True)  # only once there is something to write
+    written = ["results.csv", "results.json"]
     save_table(result.rows, out / "results.csv")
     save_table(result.rows, out / "results.json")
+    if len(pairs) > 1:
+        print(f"\nmean over {len(pairs)} pairs:")
+        _print_table(
+            result.summary,
+            ["method", "window_ms", "n_pairs", "mean_recall@1", "mean_recall@5"]
+            + ["mean_pr_auc", "mean_tcm_cdf@1ms", "mean_chance_recall@1"],
+        )
+        save_table(result.summary, out / "summary.csv")
+        save_table(result.summary, out / "summary.json")
+        written += ["summary.csv", "summary.json"]
+    names = " + ".join(f"{r} vs {q}" for r, q in result.pairs)
+    plot_rows = [
+        {"method": r["method"], "window_ms": r["window_ms"], "recall@1": r["mean_recall@1"]}
+        for r in result.summary
+    ]
     plot_recall_vs_window(
-        result.rows,
+        plot_rows,
         path=out / "recall_vs_window.png",
-        title=f"Recall@1 vs window ({ref.name} vs {qry.name})",
+        title=f"Recall@1 vs window ({names})"
+        if len(pairs) == 1
+        else f"Recall@1 vs window, mean of {len(pairs)} pairs",
     )
-    w0 = min(float(r["window_us"]) for r in result.rows)
-    curves = {m: c for (m, w), c in result.correct.items() if w == w0}
-    step = next(r["query_step"] for r in result.rows if r["window_us"] == w0)
+    first = result.results[0]
+    w0 = min(float(r["window_us"]) for r in first.rows)
+    step = next(r["query_step"] for r in first.rows if r["window_us"] == w0)
+    taus = np.arange(tcm_horizon_windows(w0 * step, horizon_ms=_TCM_PLOT_MS) + 1)
+    curves = {
+        m: (taus, tcm_cdf_subset(c, pos, taus, scored=sc))
+        for (m, w), (c, pos, sc) in first.sequences.items()
+        if w == w0
+    }
     plot_tcm_cdf(
         curves,
         window_us=w0 * step,
+        max_ms=_TCM_PLOT_MS,
         path=out / "tcm_cdf.png",
-        title=f"TCM CDF at {w0 / 1000:g} ms windows",
+        title=f"TCM CDF at {w0 / 1000:g} ms windows ({result.pairs[0][0]} vs {result.pairs[0][1]})",
     )
-    print(f"wrote results.csv, results.json, recall_vs_window.png, tcm_cdf.png to {out}/")
+    written += ["recall_vs_window.png", "tcm_cdf.png"]
+    pr = {
+        m: precision_recall(first.correct[(m, w)], c)
+        for (m, w), c in first.confidence.items()
+        if w == w0
+    }
+    plot_pr_curves(
+        pr,
+        path=out / "pr_curves.png",
+        title=f"Precision-recall at {w0 / 1000:g} ms "
+        f"({result.pairs[0][0]} vs {result.pairs[0][1]})",
+    )
+    _similarity_figure(pairs[0], first, w0, tol, out / "similarity.png")
+    written += ["pr_curves.png", "similarity.png"]
+    print(f"wrote {', '.join(written)} to {out}/")
     return 0
 
 
+#: The similarity figure shows at most this many references (every k-th) and queries.
+_SIMILARITY_REFS, _SIMILARITY_QUERIES = 1500, 300
+
+
+def _similarity_figure(pair, result, window_us: float, tol: float, path: Path) -> None:
+    """Flash (RAC) scores of the evaluated queries against every k-th reference."""
+    import numpy as np
+
+    from .frames import packed_frames
+    from .ground_truth import match_is_correct
+    from .plots import plot_similarity_matrix
+    from .search import flash_scores
+    from .windows import window_grid
+
+    ref, qry = pair
+    n_ref = window_grid(ref.events["t"], window_us).n_windows
+    cols = np.arange(0, n_ref, max(1, -(-n_ref // _SIMILARITY_REFS)))
+    rows = result.query_windows[window_us][:_SIMILARITY_QUERIES]
+    common = dict(sensor_size=ref.sensor_size)
+    r_f, r_t = packed_frames(ref.events, window_us, windows=cols, **common)
+    q_f, q_t = packed_frames(qry.events, window_us, windows=rows, **common)
+    scores = flash_scores(q_f, r_f)
+    q_pos, r_pos = qry.positions.at(q_t), ref.positions.at(r_t)
+    every = np.broadcast_to(np.arange(len(cols)), scores.shape)
+    gt = match_is_correct(q_pos, r_pos, every, tolerance=tol, kind=ref.positions.kind)
+    plot_similarity_matrix(
+        scores,
+        true_match=gt,
+        ref_index=cols,
+        path=path,
+        title=f"Flash S_w at {window_us / 1000:g} ms (red: edge of the true matches, "
+        f"tolerance {tol:g}); reference step {cols[1] - cols[0] if len(cols) > 1 else 1}",
+    )
+
+
 def cmd_demo(args) -> int:
-    args.dataset, args.reference, args.query = "synthetic", None, None
+    args.dataset, args.reference, args.query, args.pairs = "synthetic", None, None, []
+    args.annotations, args.place_percent, args.sync_start, args.sync_table = (
+        None,
+        "mean-fraction",
+        {},
+        "parquet",
+    )
     windows = list(DEMO_WINDOWS[:2] if args.quick else DEMO_WINDOWS)
     from .methods import METHODS
 
@@ -475,7 +644,10 @@ def build_parser() -> argparse.ArgumentParser:
             help="synthetic preset (default indoor, QCR-like)",
         )
         p.add_argument(
-            "--duration", type=float, default=None, help="synthetic traverse length in seconds"
+            "--duration",
+            type=float,
+            default=None,
+            help="synthetic traverse length in seconds (default 60: chance Recall@1 < 2 %%)",
         )
         p.add_argument(
             "--cache",
@@ -506,6 +678,13 @@ def build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--query-step", type=int, default=1, help="evaluate every k-th query")
         p.add_argument(
+            "--sequence-length",
+            type=int,
+            default=None,
+            help="also report every method after sequence matching of this length "
+            "(rows '<method>+seq<L>'; velocity ratios 0.5-1.5; see flash_jax.sequence)",
+        )
+        p.add_argument(
             "--margin",
             type=float,
             default=None,
@@ -521,8 +700,10 @@ def build_parser() -> argparse.ArgumentParser:
         cmd_demo,
     )
     p.add_argument("--out", default="flash_vpr_demo", help="output folder")
-    p.add_argument("--quick", action="store_true", help="2 windows and 4 methods (~1 min)")
+    p.add_argument("--quick", action="store_true", help="2 windows and 4 methods")
     eval_options(p)
+    # fewer queries than eval's default 10 x 32: the 60 s pair's databases are large
+    p.set_defaults(blocks=5, block_size=20)
 
     p = add(
         "index",
@@ -597,6 +778,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", default=None, help="dataset folder (brisbane, qcr)")
     p.add_argument("--reference", default=None, help="reference traverse name")
     p.add_argument("--query", default=None, help="query traverse name")
+    p.add_argument(
+        "--pairs",
+        type=_pairs,
+        default=[],
+        help="several pairs instead: REF:QUERY,REF:QUERY,... (per-pair table and mean)",
+    )
+    p.add_argument(
+        "--annotations",
+        default=None,
+        help="QCR: your own place-annotation table (CSV; format: flash_jax.datasets.qcr)",
+    )
+    p.add_argument(
+        "--place-percent",
+        default="mean-fraction",
+        choices=["mean-fraction", "time-fraction", "table"],
+        help="QCR: route percent of the places (default mean-fraction: time fractions "
+        "averaged over the annotated traverses; see flash_jax.datasets.qcr)",
+    )
+    p.add_argument(
+        "--sync-table",
+        default="parquet",
+        help="Brisbane: the published start-time table (flash_jax.datasets.brisbane."
+        "SYNC_START_S; default parquet)",
+    )
+    p.add_argument(
+        "--sync-start",
+        type=_sync_start,
+        default={},
+        help="Brisbane: override start times, NAME=UNIX_SECONDS[,NAME=...] "
+        "(e.g. sunset1=1587452582.35)",
+    )
     p.add_argument(
         "--windows",
         type=_windows,

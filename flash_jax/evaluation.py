@@ -4,9 +4,17 @@
 a list of window sizes and a list of method names (:data:`flash_jax.METHODS`),
 and returns one row per (window, method)::
 
-    method, window_ms, window_us, recall@1, recall@5, tcm_cdf@1ms,
-    n_ref, n_query, n_query_windows, query_subset, query_step, seconds,
-    frame_seconds
+    method, window_ms, window_us, recall@1, recall@5, recall@10, recall@20,
+    pr_auc, recall@100%precision, recall@99%precision, chance_recall@1, tcm_cdf@1ms,
+    n_ref, n_query, n_lead_in, n_query_windows, query_subset, query_step,
+    seconds, frame_seconds
+
+Recall@N for N in :data:`RECALL_NS` (NaN where fewer than N references or
+``top_n < N``); the precision-recall columns use the best match's score as
+the confidence (higher score = more confident for Flash, lower distance for
+SAD/Zoom/sparse-pixel methods; :mod:`flash_jax.precision_recall`);
+``chance_recall@1`` is the Recall@1 of a uniformly random answer on the
+same queries (:func:`flash_jax.ground_truth.chance_recall_at_1`).
 
 Frames for one window size are built once and shared by all methods that
 need them (packed binary frames for Flash, count frames for the baselines).
@@ -18,10 +26,15 @@ denominator (empty windows included).
 Query traverses at sub-ms windows have millions of windows, so a documented
 subset can be evaluated (:class:`QuerySubset`: a time range, every k-th
 window, at most n evenly spaced queries, or runs of consecutive windows);
-the row says which subset was used. TCM is computed within each run of
-consecutive evaluated queries (spacing ``step * window``) and pooled over
-runs: evenly spaced queries far apart (spacing > 1 ms) have a TCM CDF@1ms of
-0 by definition, so use ``blocks`` for the TCM at sub-ms windows.
+the row says which subset was used. TCM is defined on the whole query
+sequence (spacing ``step * window``); before each run of scored queries,
+``ceil(lead_in / spacing)`` unscored lead-in windows are evaluated too
+(``n_lead_in`` in the row), so the first queries of a run are timed from the
+previous correct match, and the ``tcm_cdf@1ms`` column is exactly the
+whole-traverse CDF restricted to the scored queries (an unbiased estimate
+of it; restarting ``t_0`` at each run would inflate low-recall methods ~3x).
+Evenly spaced queries far apart (spacing > 1 ms) have a TCM CDF@1ms of 0 by
+definition, so use ``blocks`` for the TCM at sub-ms windows.
 """
 
 from __future__ import annotations
@@ -33,41 +46,82 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from .atomic import atomic_path
 from .frames import DEFAULT_FRAME_SIZE, count_frames, packed_frames
-from .ground_truth import match_is_correct
+from .ground_truth import chance_recall_at_1, match_is_correct
 from .methods import get_method
-from .metrics import recall_at_n, tcm_cdf_at
+from .metrics import recall_at_n, tcm_cdf_at_subset
+from .pixel_selection import mean_sampling_options
+from .precision_recall import confidence, pr_summary
+from .search import flash_scores
+from .sequence import DEFAULT_VELOCITIES, sequence_match
 from .traverse import Traverse
 from .windows import as_window_us, window_grid
 
 __all__ = [
+    "PR_COLUMNS",
+    "RECALL_NS",
     "TABLE_COLUMNS",
+    "MEAN_COLUMNS",
     "EvaluationResult",
+    "PairsResult",
+    "aggregate_pairs",
+    "evaluate_pairs",
     "QuerySubset",
+    "QuerySelection",
     "evaluate",
-    "pooled_tcm_cdf_at",
+    "safe_count_frames",
     "save_table",
 ]
+
+#: The N of the Recall@N columns.
+RECALL_NS: tuple[int, ...] = (1, 5, 10, 20)
+
+#: The precision-recall columns (:func:`flash_jax.precision_recall.pr_summary`).
+PR_COLUMNS = ("pr_auc", "recall@100%precision", "recall@99%precision")
 
 TABLE_COLUMNS = (
     "method",
     "window_ms",
     "window_us",
-    "recall@1",
-    "recall@5",
+    *(f"recall@{n}" for n in RECALL_NS),
+    *PR_COLUMNS,
+    "chance_recall@1",
     "tcm_cdf@1ms",
     "n_ref",
     "n_query",
+    "n_lead_in",
     "n_query_windows",
     "query_subset",
     "query_step",
     "seconds",
     "frame_seconds",
 )
+
+
+class QuerySelection(NamedTuple):
+    """What :meth:`QuerySubset.select_with_lead_in` selects.
+
+    Attributes:
+      indices: int ``(n,)`` window indices to evaluate (lead-in and scored), increasing.
+      positions: int64 ``(n,)`` their positions in the TCM sequence (see
+        :meth:`QuerySubset.select_with_lead_in`).
+      scored: bool ``(n,)``: counts in recall and TCM (False: lead-in only).
+      step: spacing of the sequence in windows.
+      runs: the runs as ``(begin, end)`` slices of the scored windows.
+      lead_in: lead-in windows asked for before each run.
+    """
+
+    indices: np.ndarray
+    positions: np.ndarray
+    scored: np.ndarray
+    step: int
+    runs: list
+    lead_in: int
 
 
 @dataclass(frozen=True)
@@ -85,9 +139,12 @@ class QuerySubset:
         enlarged so that at most ``max_queries`` evenly spaced windows remain.
       blocks: optional number of contiguous runs of ``block_size`` windows,
         evenly spread over the traverse. TCM needs consecutive queries, so
-        this is the subset to use for the TCM at sub-ms windows; the TCM of
-        each run starts at the run's first window (``t_0 = 0``) and the
-        distribution is pooled over runs, normalised by all evaluated queries.
+        this is the subset to use for the TCM at sub-ms windows; :func:`evaluate`
+        also evaluates unscored lead-in windows before each run, so the
+        TCM of a run's first queries is timed from the previous correct
+        match, wherever it lies (never from the run's start), and the
+        estimate is the whole-traverse CDF
+        (:func:`flash_jax.metrics.tcm_cdf_subset`).
       block_size: windows per run (with ``blocks``).
       margin_s: seconds of query windows left out at each end of the
         traverse (applied before everything else). On short routes the
@@ -118,14 +175,8 @@ class QuerySubset:
         if self.t_range_us is not None and not (self.t_range_us[0] < self.t_range_us[1]):
             raise ValueError(f"t_range_us must be (t0, t1) with t0 < t1, got {self.t_range_us}")
 
-    def select(self, starts_us: np.ndarray) -> tuple[np.ndarray, int, list[tuple[int, int]]]:
-        """Select windows from their start times.
-
-        Returns:
-          ``(indices, step, runs)``: the selected window indices (increasing),
-          the spacing between consecutive selected windows within a run (in
-          windows), and the runs as ``(begin, end)`` slices of ``indices``.
-        """
+    def _sequence(self, starts_us: np.ndarray) -> np.ndarray:
+        """Window indices after the margin and the time range (before the step)."""
         idx = np.arange(len(starts_us))
         if self.margin_s > 0 and len(starts_us):
             lo = starts_us[0] + self.margin_s * 1e6
@@ -134,23 +185,80 @@ class QuerySubset:
         if self.t_range_us is not None:
             t0, t1 = self.t_range_us
             idx = idx[(starts_us[idx] >= t0) & (starts_us[idx] < t1)]
+        return idx
+
+    def _scored_positions(self, n: int) -> tuple[np.ndarray, int, list[tuple[int, int]]]:
+        """Scored positions in the stepped sequence of ``n`` windows, the step, the runs."""
         step = int(self.step)
         if self.blocks is not None:
-            idx = idx[::step]
-            size = min(self.block_size, len(idx))
-            n_blocks = min(self.blocks, len(idx) // size) if size else 0
+            avail = len(range(0, n, step))
+            size = min(self.block_size, avail)
+            n_blocks = min(self.blocks, avail // size) if size else 0
             if n_blocks == 0:
-                return idx[:0], step, []
-            firsts = np.linspace(0, len(idx) - size, n_blocks).round().astype(int)
-            firsts = np.unique(firsts)
+                return np.zeros(0, np.int64), step, []
+            firsts = np.unique(np.linspace(0, avail - size, n_blocks).round().astype(int))
             # runs may touch but never overlap: linspace spacing >= size when n_blocks*size <= n
-            chosen = np.concatenate([idx[f : f + size] for f in firsts])
+            chosen = np.concatenate([np.arange(f, f + size) for f in firsts])
             runs = [(i * size, (i + 1) * size) for i in range(len(firsts))]
-            return chosen, step, runs
-        if self.max_queries is not None and math.ceil(len(idx) / step) > self.max_queries:
-            step = math.ceil(len(idx) / self.max_queries)
-        idx = idx[::step]
-        return idx, step, [(0, len(idx))]
+            return chosen.astype(np.int64), step, runs
+        if self.max_queries is not None and math.ceil(n / step) > self.max_queries:
+            step = math.ceil(n / self.max_queries)
+        m = len(range(0, n, step))
+        return np.arange(m, dtype=np.int64), step, [(0, m)]
+
+    def select(self, starts_us: np.ndarray) -> tuple[np.ndarray, int, list[tuple[int, int]]]:
+        """Select the scored windows from their start times.
+
+        Returns:
+          ``(indices, step, runs)``: the selected window indices (increasing),
+          the spacing between consecutive selected windows within a run (in
+          windows), and the runs as ``(begin, end)`` slices of ``indices``.
+        """
+        idx = self._sequence(np.asarray(starts_us))
+        pos, step, runs = self._scored_positions(len(idx))
+        return idx[::step][pos], step, runs
+
+    def select_with_lead_in(
+        self, starts_us: np.ndarray, *, window_us, lead_in_ms: float, extra_windows: int = 0
+    ) -> QuerySelection:
+        """The scored windows plus the unscored lead-in windows the TCM needs.
+
+        The TCM sequence is the query windows after ``margin_s`` and
+        ``t_range_us``, every ``step``-th (``t_0`` at its first window).
+        Before each run of scored windows, ``ceil(lead_in_ms / (step *
+        window))`` windows of that sequence are evaluated too, unscored (fewer
+        at the sequence start, where ``t_0`` is known), so that the previous
+        correct match of a run's first queries is seen
+        (:func:`flash_jax.metrics.tcm_cdf_subset`).
+
+        Args:
+          starts_us: window start times of the query traverse.
+          window_us: the window duration (exact, see :func:`flash_jax.as_window_us`).
+          lead_in_ms: the largest TCM horizon to be evaluated, milliseconds (>= 0).
+          extra_windows: more lead-in windows (of the sequence) on top, e.g. the
+            ``L - 1`` predecessors that sequence matching of length ``L`` needs.
+
+        Returns:
+          A :class:`QuerySelection`.
+        """
+        if not (lead_in_ms >= 0):
+            raise ValueError(f"lead_in_ms must be >= 0, got {lead_in_ms!r}")
+        idx = self._sequence(np.asarray(starts_us))
+        pos, step, runs = self._scored_positions(len(idx))
+        seq = idx[::step]
+        spacing = as_window_us(window_us) * step
+        lead = math.ceil(as_window_us(lead_in_ms) * 1000 / spacing) if lead_in_ms else 0
+        lead += int(extra_windows)
+        evaluated = np.zeros(len(seq), bool)
+        evaluated[pos] = True
+        for b, e in runs:
+            if e <= b:
+                continue
+            first = int(pos[b])
+            evaluated[max(0, first - lead) : first] = True
+        positions = np.flatnonzero(evaluated).astype(np.int64)
+        scored = np.isin(positions, pos)
+        return QuerySelection(seq[positions], positions, scored, step, runs, lead)
 
     def describe(self, step: int, runs: Sequence[tuple[int, int]] | None = None) -> str:
         """A label for the output table, e.g. ``'10 runs of 32 windows, every window'``.
@@ -177,33 +285,6 @@ def _ordinal(n: int) -> str:
     return f"{n}{suffix}"
 
 
-def pooled_tcm_cdf_at(correct, runs, window_us, *, horizon_ms=1.0) -> float:
-    """TCM CDF at the horizon, pooled over runs of consecutive queries.
-
-    ``sum over runs of #{TCM <= horizon}`` divided by all queries: each run
-    is an independent traverse segment (``t_0`` = its first window).
-    """
-    correct = np.asarray(correct)
-    if correct.dtype != bool or correct.ndim != 1:
-        raise TypeError(f"correct must be a 1-D bool array, got {correct.dtype} {correct.shape}")
-    runs = [(int(b), int(e)) for b, e in runs]
-    previous = 0
-    for begin, end in runs:
-        if not (previous <= begin <= end <= len(correct)):
-            raise ValueError(
-                f"runs must be ordered, non-overlapping (begin, end) slices of the {len(correct)} "
-                f"queries, got {runs}"
-            )
-        previous = end
-    total = 0.0
-    for begin, end in runs:
-        if end > begin:
-            total += tcm_cdf_at(correct[begin:end], window_us, horizon_ms=horizon_ms) * (
-                end - begin
-            )
-    return total / len(correct) if len(correct) else float("nan")
-
-
 @dataclass
 class EvaluationResult:
     """What :func:`evaluate` returns.
@@ -213,18 +294,98 @@ class EvaluationResult:
       correct: ``(method, window_us) -> bool (n_query,)`` top-1 correctness
         of the evaluated queries in traverse order (for TCM plots).
       matches: ``(method, window_us) -> int32 (n_query, top_n)`` best first.
+      sequences: ``(method, window_us) -> (correct, positions, scored)``:
+        top-1 correctness of every evaluated window (lead-in included), its
+        positions in the TCM sequence and which are scored, the input of
+        :func:`flash_jax.metrics.tcm_cdf_subset` (e.g. a TCM CDF curve up to
+        ``lead_in_ms``).
+      confidence: ``(method, window_us) -> float64 (n_query,)``: the best
+        match's confidence (:func:`flash_jax.precision_recall.confidence`),
+        for precision-recall curves.
+      query_windows: ``window_us -> int64 (n_query,)``: the query traverse's
+        window indices of the scored queries (e.g. to rebuild their frames).
     """
 
     rows: list[dict] = field(default_factory=list)
     correct: dict = field(default_factory=dict)
     matches: dict = field(default_factory=dict)
+    sequences: dict = field(default_factory=dict)
+    confidence: dict = field(default_factory=dict)
+    query_windows: dict = field(default_factory=dict)
 
 
 def _frames(traverse: Traverse, window, kind: str, frame_size, count_dtype, windows=None):
     common = dict(sensor_size=traverse.sensor_size, frame_size=frame_size, windows=windows)
     if kind == "binary":
         return packed_frames(traverse.events, window, **common)
-    return count_frames(traverse.events, window, dtype=count_dtype, **common)
+    return safe_count_frames(traverse.events, window, dtype=count_dtype, **common)
+
+
+def safe_count_frames(
+    events, window_us, *, sensor_size, frame_size, dtype="auto", windows=None
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`flash_jax.count_frames` that never saturates silently.
+
+    The most events of any (selected) window bounds every pixel's count. With
+    ``dtype="auto"`` the frames are uint8 when that bound is <= 255 or when,
+    built as uint16, no pixel exceeds 255; else uint16 (the count methods take
+    uint8/uint16). With an explicit dtype
+    whose maximum is below the bound, the frames are built wider and
+    checked: if a pixel's count exceeds the dtype's maximum, ValueError
+    (the count would have been clipped, so SAD and Zoom would compare wrong
+    counts); otherwise they are cast down.
+
+    Args:
+      events: the event stream.
+      window_us: window duration (exact).
+      sensor_size, frame_size, windows: as :func:`flash_jax.count_frames`.
+      dtype: ``"auto"``, ``uint8`` or ``uint16``.
+
+    Returns:
+      ``(frames, starts_us)`` as :func:`flash_jax.count_frames`.
+
+    Raises:
+      ValueError: a pixel count exceeds the dtype (or uint16 for ``"auto"``).
+      TypeError: another dtype.
+    """
+    t = events["t"]
+    grid = window_grid(t, window_us) if len(t) else None
+    bound = 0
+    if grid is not None and grid.n_windows:
+        w = grid.index_of(t)
+        w = w[(w >= 0) & (w < grid.n_windows)]
+        per_window = np.bincount(w, minlength=grid.n_windows)
+        if windows is not None:
+            per_window = per_window[np.asarray(windows, dtype=np.int64)]
+        bound = int(per_window.max()) if per_window.size else 0
+    auto = isinstance(dtype, str) and dtype == "auto"
+    if auto:
+        want = np.dtype(np.uint8 if bound <= 255 else np.uint16)
+    else:
+        want = np.dtype(dtype)
+        if want not in (np.dtype(np.uint8), np.dtype(np.uint16)):
+            raise TypeError(f"count_dtype must be 'auto', uint8 or uint16, got {dtype!r}")
+    cap = int(np.iinfo(want).max)
+    common = dict(sensor_size=sensor_size, frame_size=frame_size, windows=windows)
+    if bound <= cap:
+        frames, starts = count_frames(events, window_us, dtype=want, **common)
+        if auto and want == np.uint16 and (frames.max() if frames.size else 0) <= 255:
+            frames = frames.astype(np.uint8)  # the window bound was loose: no pixel needs 16 bits
+        return frames, starts
+    wide = np.uint16 if bound <= 65535 else np.uint32
+    frames, starts = count_frames(events, window_us, dtype=wide, **common)
+    top = int(frames.max()) if frames.size else 0
+    if top > cap:
+        raise ValueError(
+            f"a pixel of a {float(as_window_us(window_us)):g} us count frame holds {top} events, "
+            f"more than {want.name} can hold ({cap}): counts would be clipped; "
+            + (
+                "use count_dtype='auto' or uint16"
+                if want == np.uint8 and top <= 65535
+                else "use shorter windows or a smaller frame_size"
+            )
+        )
+    return frames.astype(want), starts
 
 
 def evaluate(
@@ -236,10 +397,13 @@ def evaluate(
     tolerance: float,
     frame_size=DEFAULT_FRAME_SIZE,
     query_subset: QuerySubset = QuerySubset(),
-    top_n: int = 5,
+    top_n: int = 20,
     horizon_ms: float = 1.0,
-    count_dtype=np.uint8,
+    lead_in_ms: float | None = None,
+    count_dtype="auto",
     method_options: dict | None = None,
+    sequence_length: int | None = None,
+    velocities: Sequence = DEFAULT_VELOCITIES,
     progress: Callable[[str], None] | None = None,
 ) -> EvaluationResult:
     """Evaluate every method at every window size on a reference/query pair.
@@ -253,13 +417,28 @@ def evaluate(
         (metres, percent, frames).
       frame_size: ``(width, height)`` of the frames.
       query_subset: which query windows to evaluate (see :class:`QuerySubset`).
-      top_n: how many matches to keep per query (for Recall@N; >= 5 for the
-        table's recall@5 column, which is NaN otherwise).
+      top_n: how many matches to keep per query (for Recall@N; a
+        ``recall@N`` column with ``N > top_n`` is NaN).
       horizon_ms: horizon of the TCM CDF column (1 ms in the paper).
-      count_dtype: dtype of count frames (uint8 saturates at 255; see
-        :func:`flash_jax.count_frames`).
+      lead_in_ms: unscored lead-in before each run of queries, milliseconds
+        (default ``horizon_ms``): the TCM CDF is exact up to this horizon
+        (see :meth:`QuerySubset.select_with_lead_in`).
+      count_dtype: dtype of count frames: ``"auto"`` (uint8 when no window
+        holds more than 255 events, else uint16) or an explicit uint8/uint16;
+        counts are never clipped silently: a count above the dtype raises
+        (:func:`safe_count_frames`).
       method_options: optional ``name -> dict`` of options for
-        :func:`flash_jax.get_method` (e.g. the number of pixels).
+        :func:`flash_jax.get_method` (e.g. the number of pixels). The
+        mean-sampling method's ``exclusion_radius`` and ``outlier_value``
+        default to :func:`flash_jax.pixel_selection.mean_sampling_options`
+        of the frame size, window and sensor (the original's 7 px and 0.01
+        scaled: 1.74 px on 86x65 DAVIS346 frames).
+      sequence_length: optional ``L >= 2``: also report every method after
+        sequence matching of length ``L`` (:mod:`flash_jax.sequence`), as
+        rows named ``"<method>+seq<L>"`` (e.g. ``flash+seq10``); ``L - 1``
+        more lead-in windows are evaluated before each run so that every
+        scored query has its whole sequence.
+      velocities: the velocity ratios of sequence matching.
       progress: called with a short label after each (window, method).
 
     Returns:
@@ -284,11 +463,29 @@ def evaluate(
     options = dict(method_options or {})
     resolved = {name: get_method(name, **options.get(name, {})) for name in methods}
     kind = reference.positions.kind
+    seq_len = None
+    if sequence_length is not None:
+        if isinstance(sequence_length, bool) or int(sequence_length) != sequence_length:
+            raise ValueError(f"sequence_length must be an integer >= 2, got {sequence_length!r}")
+        seq_len = int(sequence_length)
+        if seq_len < 2:
+            raise ValueError(f"sequence_length must be >= 2 (1 is the plain method), got {seq_len}")
+    lead = horizon_ms if lead_in_ms is None else lead_in_ms
+    if lead < horizon_ms:
+        raise ValueError(f"lead_in_ms={lead_in_ms} is shorter than horizon_ms={horizon_ms}")
     result = EvaluationResult()
     for window in windows:
         w = as_window_us(window)
         frames: dict[str, tuple] = {}
+        chance = None  # the same queries and references for every method of a window
         for name, method in resolved.items():
+            if getattr(method, "selection", None) == "mean-sampling":
+                # the original sampler's radius and hot-pixel weight, scaled to these
+                # frames and this window (unless given in method_options)
+                scaled = mean_sampling_options(
+                    frame_size, window_us=w, sensor_size=reference.sensor_size
+                )
+                method = get_method(name, **{**scaled, **options.get(name, {})})
             t0 = time.perf_counter()
             if method.frames not in frames:
                 ref_f, ref_t = _frames(reference, w, method.frames, frame_size, count_dtype)
@@ -301,38 +498,56 @@ def evaluate(
                         f"no complete {float(w)} us window in the "
                         f"{'reference' if len(ref_f) == 0 else 'query'} traverse"
                     )
-                sel, step, runs = query_subset.select(q_all.starts_us())
-                if len(sel) == 0:
+                chosen = query_subset.select_with_lead_in(
+                    q_all.starts_us(),
+                    window_us=w,
+                    lead_in_ms=lead,
+                    extra_windows=(seq_len - 1) if seq_len else 0,
+                )
+                if not chosen.scored.any():
                     raise ValueError(f"the query subset selects no window ({query_subset})")
-                q_f, q_t = _frames(query, w, method.frames, frame_size, count_dtype, windows=sel)
-                frames[method.frames] = (ref_f, ref_t, q_f, q_t, n_windows, step, runs)
-            ref_f, ref_t, q_f, q_t, n_windows, step, runs = frames[method.frames]
+                q_f, q_t = _frames(
+                    query, w, method.frames, frame_size, count_dtype, windows=chosen.indices
+                )
+                frames[method.frames] = (ref_f, ref_t, q_f, q_t, n_windows, chosen)
+            ref_f, ref_t, q_f, q_t, n_windows, chosen = frames[method.frames]
+            step, runs, scored = chosen.step, chosen.runs, chosen.scored
             t_build = time.perf_counter() - t0
             k = min(top_n, len(ref_f))
             t0 = time.perf_counter()
             prepared = method.prepare(ref_f)
-            idx, _ = method.match(prepared, q_f, top_k=k)
+            idx, scores = method.match(prepared, q_f, top_k=k)
             idx = np.asarray(idx)
+            best = np.asarray(scores)[scored, 0]
             seconds = time.perf_counter() - t0
-            correct = match_is_correct(
-                query.positions.at(q_t),
-                reference.positions.at(ref_t),
-                idx,
-                tolerance=tolerance,
-                kind=kind,
-            )
+            q_pos, r_pos = query.positions.at(q_t), reference.positions.at(ref_t)
+            evaluated = match_is_correct(q_pos, r_pos, idx, tolerance=tolerance, kind=kind)
+            if chance is None:
+                chance = chance_recall_at_1(q_pos[scored], r_pos, tolerance=tolerance, kind=kind)
+            correct = evaluated[scored]
             spacing = w * step
+            conf = confidence(best, higher_is_better=method.higher_is_better)
             row = {
                 "method": name,
                 "window_ms": float(w) / 1000.0,
                 "window_us": float(w),
                 "recall@1": recall_at_n(correct, 1),
-                "recall@5": recall_at_n(correct, 5) if k >= 5 else float("nan"),
-                "tcm_cdf@1ms": pooled_tcm_cdf_at(
-                    correct[:, 0], runs, spacing, horizon_ms=horizon_ms
+                **{
+                    f"recall@{n}": recall_at_n(correct, n) if k >= n else float("nan")
+                    for n in RECALL_NS
+                },
+                **pr_summary(correct[:, 0], conf),
+                "chance_recall@1": chance,
+                "tcm_cdf@1ms": tcm_cdf_at_subset(
+                    evaluated[:, 0],
+                    chosen.positions,
+                    spacing,
+                    horizon_ms=horizon_ms,
+                    scored=scored,
                 ),
                 "n_ref": int(len(ref_f)),
-                "n_query": int(len(q_f)),
+                "n_query": int(np.count_nonzero(scored)),
+                "n_lead_in": int(np.count_nonzero(~scored)),
                 "n_query_windows": int(n_windows),
                 "query_subset": query_subset.describe(step, runs),
                 "query_step": int(step),
@@ -341,10 +556,168 @@ def evaluate(
             }
             result.rows.append(row)
             result.correct[(name, float(w))] = correct[:, 0]
-            result.matches[(name, float(w))] = idx
+            result.matches[(name, float(w))] = idx[scored]
+            result.sequences[(name, float(w))] = (evaluated[:, 0], chosen.positions, scored)
+            result.confidence[(name, float(w))] = conf
+            result.query_windows[float(w)] = np.asarray(chosen.indices[scored], np.int64)
+            if seq_len:
+                t0 = time.perf_counter()
+                rows_of = _score_rows(method, prepared, ref_f, q_f)
+                known, s_idx, s_score = sequence_match(
+                    rows_of,
+                    chosen.positions,
+                    length=seq_len,
+                    higher_is_better=method.higher_is_better,
+                    velocities=velocities,
+                    step=step,
+                    top_k=k,
+                )
+                s_seconds = time.perf_counter() - t0
+                s_eval = match_is_correct(
+                    q_pos[known], r_pos, s_idx, tolerance=tolerance, kind=kind
+                )
+                s_scored = scored[known]
+                if np.count_nonzero(s_scored) != np.count_nonzero(scored):
+                    raise ValueError("a scored query lacks its sequence (lead-in too short)")
+                s_correct = s_eval[s_scored]
+                s_conf = confidence(s_score[s_scored, 0], higher_is_better=method.higher_is_better)
+                seq_name = f"{name}+seq{seq_len}"
+                s_row = dict(row)
+                s_row.update(
+                    {
+                        "method": seq_name,
+                        **{
+                            f"recall@{n}": recall_at_n(s_correct, n) if k >= n else float("nan")
+                            for n in RECALL_NS
+                        },
+                        **pr_summary(s_correct[:, 0], s_conf),
+                        "tcm_cdf@1ms": tcm_cdf_at_subset(
+                            s_eval[:, 0],
+                            chosen.positions[known],
+                            spacing,
+                            horizon_ms=horizon_ms,
+                            scored=s_scored,
+                        ),
+                        "seconds": seconds + s_seconds,
+                    }
+                )
+                result.rows.append(s_row)
+                key = (seq_name, float(w))
+                result.correct[key] = s_correct[:, 0]
+                result.matches[key] = s_idx[s_scored]
+                result.sequences[key] = (s_eval[:, 0], chosen.positions[known], s_scored)
+                result.confidence[key] = s_conf
             if progress is not None:
                 progress(f"{name} @ {float(w) / 1000:g} ms")
     return result
+
+
+#: Columns averaged over traverse pairs by :func:`aggregate_pairs`.
+MEAN_COLUMNS = (*(f"recall@{n}" for n in RECALL_NS), *PR_COLUMNS, "chance_recall@1", "tcm_cdf@1ms")
+
+
+@dataclass
+class PairsResult:
+    """What :func:`evaluate_pairs` returns.
+
+    Attributes:
+      pairs: the ``(reference name, query name)`` of each pair, in order.
+      results: one :class:`EvaluationResult` per pair.
+      rows: every pair's rows, each with ``pair`` (``"ref -> query"``),
+        ``reference`` and ``query`` added (the per-pair table).
+      summary: :func:`aggregate_pairs` of ``rows`` (the mean table).
+    """
+
+    pairs: list[tuple[str, str]]
+    results: list[EvaluationResult]
+    rows: list[dict]
+    summary: list[dict]
+
+
+def aggregate_pairs(rows: Sequence[Mapping]) -> list[dict]:
+    """The mean over traverse pairs of each (method, window) of a per-pair table.
+
+    Args:
+      rows: rows of :attr:`PairsResult.rows` (keys ``method``, ``window_us``,
+        ``pair`` and the :data:`MEAN_COLUMNS`).
+
+    Returns:
+      One row per (method, window), in first-seen order: ``method``,
+      ``window_ms``, ``window_us``, ``n_pairs``, ``pairs`` (``"; "``-joined)
+      and the plain mean of every :data:`MEAN_COLUMNS` entry over the pairs
+      (NaN when a pair's value is NaN, e.g. ``recall@20`` with fewer than 20
+      references: a mean over some pairs only would not be comparable).
+    """
+    groups: dict[tuple, list[Mapping]] = {}
+    for r in rows:
+        groups.setdefault((r["method"], float(r["window_us"])), []).append(r)
+    out = []
+    for (method, w), items in groups.items():
+        row = {
+            "method": method,
+            "window_ms": w / 1000.0,
+            "window_us": w,
+            "n_pairs": len(items),
+            "pairs": "; ".join(str(r.get("pair", "")) for r in items),
+        }
+        for c in MEAN_COLUMNS:
+            values = [float(r[c]) for r in items if c in r]
+            row[f"mean_{c}"] = float(np.mean(values)) if values else float("nan")
+        out.append(row)
+    return out
+
+
+def evaluate_pairs(pairs: Sequence[tuple[Traverse, Traverse]], **options) -> PairsResult:
+    """:func:`evaluate` on several (reference, query) traverse pairs, per pair and averaged.
+
+    The paper's tables average over traverse pairs; every pair is evaluated
+    with the same options, one after the other (memory: one pair's frames at
+    a time).
+
+    Args:
+      pairs: ``(reference, query)`` :class:`~flash_jax.Traverse` pairs (>= 1).
+      **options: keyword options of :func:`evaluate` (``windows``,
+        ``methods``, ``tolerance``...). ``progress`` labels get the pair's
+        index prefixed.
+
+    Returns:
+      A :class:`PairsResult`.
+
+    Raises:
+      ValueError: no pair, or pairs of different position kinds (their
+        tolerances would not mean the same), and as :func:`evaluate`.
+    """
+    pairs = list(pairs)
+    if not pairs:
+        raise ValueError("give at least one (reference, query) pair")
+    kinds = {ref.positions.kind for ref, _ in pairs}
+    if len(kinds) > 1:
+        raise ValueError(f"the pairs mix position kinds {sorted(kinds)}: one tolerance cannot fit")
+    progress = options.pop("progress", None)
+    results, rows, names = [], [], []
+    for i, (ref, qry) in enumerate(pairs):
+        label = f"{ref.name} -> {qry.name}"
+        cb = None if progress is None else (lambda text, i=i: progress(f"pair {i + 1}: {text}"))
+        res = evaluate(ref, qry, progress=cb, **options)
+        results.append(res)
+        names.append((ref.name, qry.name))
+        rows += [{"pair": label, "reference": ref.name, "query": qry.name, **r} for r in res.rows]
+    return PairsResult(names, results, rows, aggregate_pairs(rows))
+
+
+def _score_rows(method, prepared, ref_frames, query_frames):
+    """``rows(j)``: the method's single-window scores of queries ``j`` against all references."""
+    n_ref = len(ref_frames)
+    if method.frames == "binary":
+        return lambda j: flash_scores(query_frames[j], ref_frames, rac=method.rac)
+
+    def rows(j):
+        idx, sc = method.match(prepared, query_frames[j], top_k=n_ref)
+        out = np.empty((len(j), n_ref))
+        np.put_along_axis(out, np.asarray(idx, dtype=np.int64), np.asarray(sc, np.float64), 1)
+        return out
+
+    return rows
 
 
 def save_table(rows: Sequence[dict], path) -> Path:

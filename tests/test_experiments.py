@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 
 import flash_jax as fj
-from flash_jax.evaluation import pooled_tcm_cdf_at
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
 
 import event_statistics  # noqa: E402
+import qcr_place_percent  # noqa: E402
 import rac_ablation  # noqa: E402
 import recall_vs_window  # noqa: E402
 import subsampling  # noqa: E402
@@ -74,6 +74,7 @@ def test_recall_vs_window(cache, pair, tmp_path, capsys):
     assert str(tmp_path) in capsys.readouterr().out
     _outputs(tmp_path, "recall_vs_window", "summary")
     _png(tmp_path / "recall_vs_window.png")
+    _png(tmp_path / "pr_curves.png")
     rows = _json(tmp_path / "recall_vs_window.json")
     ref, qry = pair
     direct = fj.evaluate(
@@ -135,28 +136,28 @@ def test_tcm_cdf(cache, pair, tmp_path):
         tolerance=TOL,
         query_subset=_subset(qry, blocks=2, block_size=10),
         top_n=1,
+        lead_in_ms=5.0,
     )
+    direct_seq = {m: direct.sequences[(m, 1000.0)] for m in ("flash", "sad")}
     rows = {r["method"]: r for r in _json(tmp_path / "tcm_cdf.json")}
     for want in direct.rows:
         got = rows[want["method"]]
         assert got["tcm_cdf@1ms"] == want["tcm_cdf@1ms"]
         assert got["recall@1"] == want["recall@1"]
         assert got["n_runs"] == 2
+        # lead-in of 5 ms = 5 windows of 1 ms before the second run (the first starts at t_0)
+        assert got["n_lead_in"] == 5
+        # the 5 ms column, by brute force on the evaluated windows: correct and the
+        # previous correct window within 5 windows (t_0 before the first)
+        correct, positions, scored = direct_seq[want["method"]]
+        hits = positions[correct]
+        expect = 0
+        for p, c, s_ in zip(positions, correct, scored, strict=True):
+            before = hits[hits < p]
+            prev = before[-1] if before.size else -1
+            expect += bool(c and s_ and p - prev <= 5)
+        assert got["tcm_cdf@5ms"] == expect / scored.sum()
     assert rows["flash"]["best_baseline"] == "sad"
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_pooled_sequence_has_the_pooled_cdf(seed):
-    rng = np.random.default_rng(seed)
-    correct = rng.random(60) < rng.uniform(0.1, 0.9)
-    runs = tcm_cdf.runs_of(60, 12)
-    assert runs == [(0, 12), (12, 24), (24, 36), (36, 48), (48, 60)]
-    seq = tcm_cdf.pooled_sequence(correct, runs)
-    assert len(seq) == len(correct)
-    for window_us in (125, 250, 1000):
-        assert fj.tcm_cdf_at(seq, window_us) == pytest.approx(
-            pooled_tcm_cdf_at(correct, runs, window_us)
-        )
 
 
 def test_ultra_short_windows(cache, pair, tmp_path):
@@ -203,6 +204,20 @@ def test_subsampling(cache, pair, tmp_path):
     assert rows[1]["n_ref"] == -(-rows[0]["n_ref"] // 2)
     (summary,) = _json(tmp_path / "summary.json")
     assert summary["recall@1_full"] == rows[0]["recall@1"]
+    # storage: packed frames of 86x65 = ceil(5590 / 32) = 175 uint32 words each
+    for r in rows:
+        assert r["storage_bytes"] == r["n_ref"] * 175 * 4
+        assert r["storage_vs_full"] == r["n_ref"] / rows[0]["n_ref"]
+        assert r["search_s"] > 0
+    assert rows[0]["search_vs_full"] == 1.0
+    # "Recall@1 lost": vs the full database and vs the previous factor
+    for prev, r in zip(rows, rows[1:], strict=False):
+        if rows[0]["recall@1"]:
+            assert r["relative_drop_vs_full"] == pytest.approx(
+                1 - r["recall@1"] / rows[0]["recall@1"]
+            )
+        if prev["recall@1"]:
+            assert r["relative_drop"] == pytest.approx(1 - r["recall@1"] / prev["recall@1"])
 
 
 def test_event_statistics(cache, pair, tmp_path):
@@ -232,3 +247,37 @@ def test_event_statistics_of_a_file(pair, tmp_path):
     (want,) = fj.event_statistics(ref.events[:20000], ["1ms"], sensor_size=ref.sensor_size)
     assert row["mean_events"] == pytest.approx(want["mean_events"])
     assert row["dataset"] == "ev.h5"
+
+
+def test_qcr_place_times_and_choices_by_hand():
+    # 0..10 s at 1 m/s with a stop from 4 to 6 s (positions 0..8 m)
+    t_s = np.array([0, 4, 6, 10], float)
+    trav = fj.Traverse(
+        "hand",
+        fj.make_events(np.array([0]), np.array([0]), np.array([0]), np.array([1])),
+        (4, 4),
+        fj.Positions(t_s * 1e6, np.array([0, 4, 4, 8.0]), "metres"),
+    )
+    # 2 m at 2 s, 4 m first reached at 4 s (not 6), 6 m at 8 s
+    np.testing.assert_allclose(
+        qcr_place_percent.place_times(trav, np.array([0.0, 2, 4, 6, 8])),
+        np.array([0, 2, 4, 8, 10]) * 1e6,
+    )
+    times = {"a": np.array([0.0, 1, 4]), "b": np.array([0.0, 3, 4])}
+    fr = np.array([0.0, 50, 100])
+    got = qcr_place_percent.percent_positions(times, "mean-fraction", fr)
+    np.testing.assert_allclose(got["a"].values[:, 0], [0, 50, 100])  # (25 + 75) / 2
+    got = qcr_place_percent.percent_positions(times, "time-fraction", fr)
+    np.testing.assert_allclose(got["b"].values[:, 0], [0, 75, 100])
+    got = qcr_place_percent.percent_positions(times, "table", np.array([0.0, 10, 100]))
+    np.testing.assert_allclose(got["a"].values[:, 0], [0, 50, 100])
+
+
+def test_qcr_place_percent_runs(cache, pair, tmp_path):
+    argv = ["--windows", "5ms", "--methods", "flash", "--max-queries", "20"]
+    assert qcr_place_percent.main(_argv(cache, tmp_path, *argv, "--margin", str(MARGIN))) == 0
+    _outputs(tmp_path, "qcr_place_percent")
+    (row,) = _json(tmp_path / "qcr_place_percent.json")
+    for c in qcr_place_percent.CHOICES[1:]:
+        assert row[f"delta_{c}"] == pytest.approx(row[f"recall@1_{c}"] - row["recall@1_true"])
+        assert 0 <= row[f"jaccard_{c}"] <= 1
