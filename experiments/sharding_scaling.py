@@ -4,8 +4,8 @@ For each device count D (default 1, 2, 4) a subprocess starts JAX with
 ``XLA_FLAGS=--xla_force_host_platform_device_count=D`` (CPU), builds the same
 seeded database (N = 10^6 packed 86x65 frames, 175 words, ~87 active pixels
 per frame) and query batch (B = 64), shards it with
-:func:`flash_jax.sharding.shard_refs`, checks that
-:func:`flash_jax.sharding.sharded_match` returns exactly what
+:func:`flash_jax.search.shard_refs`, checks that
+:func:`flash_jax.search.sharded_match` returns exactly what
 :func:`flash_jax.flash_match` returns on one device, then times both (median
 of ``--repeats`` runs after a warm-up / compile call). The ratio
 ``sharded / single`` is measured within the same process.
@@ -43,8 +43,7 @@ def _child(n_ref: int, batch: int, repeats: int, seed: int, real: bool) -> dict:
     import jax
     import numpy as np
 
-    from flash_jax.search import flash_match, prepare_refs
-    from flash_jax.sharding import shard_refs, sharded_match
+    from flash_jax.search import flash_match, prepare_refs, shard_refs, sharded_match
 
     rng = np.random.default_rng(seed)
 

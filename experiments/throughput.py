@@ -1,6 +1,6 @@
 """Throughput study (issue 7, section 1): Flash vs numpy, FAISS and a dense matmul.
 
-A thin wrapper around :func:`flash_jax.benchmark.main`; see that module for the
+A thin wrapper around :func:`flash_jax.bench.main`; see that module for the
 workloads, what each peer computes, the measures and the outputs.
 
     python experiments/throughput.py --quick     # ~1 minute
@@ -10,7 +10,7 @@ workloads, what each peer computes, the measures and the outputs.
 
 import sys
 
-from flash_jax.benchmark import main
+from flash_jax.bench import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -44,10 +44,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from flash_jax import transposed as T
-from flash_jax import transposed_kernels as K
-from flash_jax._compile import CPU_OPTIONS
 from flash_jax.atomic import atomic_path
+from flash_jax.search import transposed as T
+from flash_jax.search import transposed_programs as K
+from flash_jax.search.compiled import CPU_OPTIONS
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "transposed_profile"
 N_PIXELS = 86 * 65
@@ -66,7 +66,7 @@ def _filter_lanes_one_by_one(rows, ids, inv, q_pop, *, rac):
     """The shipped filter, with the 16 lanes folded one strided slice at a time."""
 
     def one(rows, ids, inv, q_pop):
-        groups = ids.shape[0] // K._NIBBLE_ROWS
+        groups = ids.shape[0] // K.NIBBLE_ROWS
         nib = [K._nibble_group(rows, ids[g * 15 : (g + 1) * 15]) for g in range(groups)]
         s_list = K._nibble_slices(lax.optimization_barrier(jnp.stack(nib)))
         keys = K._keys(s_list, inv, q_pop) if rac else [s.astype(jnp.float32) for s in s_list]
@@ -122,7 +122,7 @@ def main():
     del bits
     pops = rng.integers(14, 41, n_seg * 512).astype(np.int32)
     inv = jnp.asarray(
-        (np.float32(K._INV_SCALE) / pops[K._position_refs(n_seg).reshape(-1)])
+        (np.float32(K.INV_SCALE) / pops[K.position_refs(n_seg).reshape(-1)])
         .astype(np.float16)
         .reshape(32, n_seg, 16)
     )
@@ -185,17 +185,17 @@ def main():
     ids, q_pop = query(27, 30)
     seg_max = shipped[True](rows, ids, inv, q_pop)
     seg = np.asarray(seg_max)[0]
-    thr = seg.max() - seg.max() * np.float32(K._SLACK)
+    thr = seg.max() - seg.max() * np.float32(K.FILTER_SLACK)
     cand = np.flatnonzero(seg >= thr)
     rows_h = np.asarray(rows)
-    pops_pos = jnp.asarray(pops[K._position_refs(n_seg).reshape(-1)].reshape(32, n_seg, 16))
+    pops_pos = jnp.asarray(pops[K.position_refs(n_seg).reshape(-1)].reshape(32, n_seg, 16))
     host = _times(
         lambda: T._host_best(rows_h, ids[0, :27], cand, pops, 27, rac=True), lambda: (), args.runs
     )
-    best = K._initial_best(1)
+    best = K.initial_best(1)
 
     def device():
-        return K._resolve_kernel(
+        return K.resolve_kernel(
             best,
             seg_max,
             None,
@@ -233,8 +233,8 @@ def main():
     # the constants of transposed._host_affordable: the host recount per active pixel and
     # segment, against the whole-block counts program the device passes start with
     segs = np.sort(rng.choice(n_seg, 64, replace=False))
-    recount = _times(lambda: T._recount(rows_h, ids[0, :27], segs), lambda: (), args.runs)
-    counts = _times(lambda: K._count_kernel(rows, ids, on_cpu=True), lambda: (), args.runs)
+    recount = _times(lambda: T.recount(rows_h, ids[0, :27], segs), lambda: (), args.runs)
+    counts = _times(lambda: K.count_kernel(rows, ids, on_cpu=True), lambda: (), args.runs)
     units = {
         "host recount, 64 segments": (recount, 27 * 64, "us per active pixel x segment"),
         "counts program (device passes)": (counts, 30 * n_seg, "us per bucket row x segment"),

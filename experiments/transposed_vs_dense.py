@@ -1,7 +1,7 @@
 """Latency of the transposed index against the dense kernel vs query sparsity (not a test).
 
 Issue 7, section 3: reference databases of 86x65 frames (175 words) with the
-0.125 ms indoor density (`flash_jax.benchmark.generate_frames`, ~27 active
+0.125 ms indoor density (`flash_jax.bench.generate_frames`, ~27 active
 pixels per frame), N = 1.3x10^6 by default (QCR scale at 0.125 ms windows);
 queries with exactly k active pixels, k = 3 .. 500; batches B = 1, 16, 64.
 For each (k, B): the p50 (median) and p90 latency of `transposed_match` and of
@@ -24,6 +24,7 @@ results/transposed/transposed_vs_dense.{json,md} (atomically); the rule of
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
 import json
 import os
@@ -35,10 +36,15 @@ import jax
 import numpy as np
 
 from flash_jax.atomic import atomic_path
-from flash_jax.benchmark import generate_frames
-from flash_jax.hybrid import prefer_transposed
-from flash_jax.search import flash_match, prepare_refs
-from flash_jax.transposed import build_transposed_index, transposed_match
+from flash_jax.bench import generate_frames
+from flash_jax.search import (
+    build_transposed_index,
+    flash_match,
+    measured_model,
+    prefer_transposed,
+    prepare_refs,
+    transposed_match,
+)
 
 FRAME = (86, 65)
 N_PIXELS = FRAME[0] * FRAME[1]
@@ -113,6 +119,9 @@ def main():
     options = {} if args.query_batch is None else {"query_batch": args.query_batch}
     if args.ranking != "auto":
         options["host_ranking"] = args.ranking == "host"
+    t0 = time.perf_counter()
+    model = measured_model(n_words=N_WORDS)  # the layout choice's cost model, measured here
+    print(f"cost model calibrated in {time.perf_counter() - t0:.1f} s: {model}", flush=True)
     rows = []
     for n in args.sizes:
         refs, _ = generate_frames(n, 27, seed=0)
@@ -152,7 +161,7 @@ def main():
                         transposed_p90_s=float(np.percentile(trans, 90)),
                         dense_p50_s=float(np.median(dense)),
                         speedup=float(np.median(dense) / np.median(trans)),
-                        rule_transposed=bool(prefer_transposed(b, k)),
+                        rule_transposed=bool(prefer_transposed(b, k, model=model)),
                         build_s=build_s,
                         runs=len(trans),
                         query_batch=options.get("query_batch", DEFAULT_QUERY_BATCH),
@@ -173,12 +182,13 @@ def main():
         machine=platform.processor() or platform.machine(),
         cpus=os.cpu_count(),
         jax=jax.__version__,
-        references="flash_jax.benchmark.generate_frames(N, 27, seed=0): 14..40 active pixels",
+        references="flash_jax.bench.generate_frames(N, 27, seed=0): 14..40 active pixels",
         note=(
             "p50/p90 over the timed calls after a warm-up; the dense time is measured once per "
             f"(B, RAC); shared noisy machine (load at end {load}); ratios from one process"
         ),
         frame=FRAME,
+        cost_model=dataclasses.asdict(model),
     )
     args.out.mkdir(parents=True, exist_ok=True)
     with atomic_path(args.out / "transposed_vs_dense.json") as tmp:

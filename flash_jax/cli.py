@@ -260,7 +260,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .benchmark import main as bench_main
+    from .bench import main as bench_main
 
     return bench_main(args.bench_args)
 
@@ -452,7 +452,7 @@ def main(argv=None) -> int:
     rest = [a for a in argv if a != "--debug"]
     if rest[:1] == ["bench"] and any(h in rest[1:] for h in ("-h", "--help")):
         # the benchmark has its own options: show them, not the wrapper's
-        from .benchmark import main as bench_main
+        from .bench import main as bench_main
 
         return bench_main(rest[1:])
     args = parser.parse_args(argv)

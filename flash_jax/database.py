@@ -14,6 +14,11 @@ A :class:`ReferenceDatabase` holds, for ``n`` reference windows:
 It saves to / loads from HDF5 (``format = "flash_jax.reference_database"``,
 ``format_version = 1``; layout in :meth:`ReferenceDatabase.save`), written
 atomically.
+
+Searching goes through an index built from it once
+(:meth:`ReferenceDatabase.index`: ``"dense"``, ``"transposed"`` or
+``"auto"`` = both, see :mod:`flash_jax.search`); the database keeps the
+layouts it has built, so repeated queries reuse them.
 """
 
 from __future__ import annotations
@@ -27,9 +32,7 @@ import numpy as np
 from .atomic import atomic_path
 from .bits import popcount
 from .frames import DEFAULT_FRAME_SIZE, FrameConfig, packed_frames
-from .hybrid import DECISION_BATCH, LAYOUTS, HybridIndex
-from .search import PreparedRefs, flash_match, prepare_refs
-from .transposed import TransposedIndex, build_transposed_index
+from .search import LAYOUTS, DenseIndex, HybridIndex, TransposedIndex
 from .traverse import POSITION_KINDS, Positions, Traverse
 
 __all__ = ["DATABASE_FORMAT", "DATABASE_FORMAT_VERSION", "ReferenceDatabase"]
@@ -38,12 +41,22 @@ DATABASE_FORMAT = "flash_jax.reference_database"
 DATABASE_FORMAT_VERSION = 1
 
 
+class _Layouts:
+    """The indexes a database has built (mutable slots inside the frozen database)."""
+
+    def __init__(self):
+        self.dense: DenseIndex | None = None
+        self.transposed: TransposedIndex | None = None
+
+
 @dataclass(frozen=True, eq=False)
 class ReferenceDatabase:
     """Packed reference frames with their times, positions and frame config.
 
-    Build one with :meth:`from_events` or :meth:`from_traverse`; query it with
-    :meth:`match` (packed frames) or :meth:`match_events` (raw events).
+    Build one with :meth:`from_events` or :meth:`from_traverse`; search it
+    through :meth:`index` (``db.index().search(packed_queries)``), or with
+    :meth:`match` (packed frames, numpy results) / :meth:`match_events` (raw
+    events).
 
     Attributes:
       packed: uint32 ``(n, n_words)``.
@@ -62,7 +75,7 @@ class ReferenceDatabase:
     positions: np.ndarray | None = None
     position_kind: str | None = None
     metadata: dict = field(default_factory=dict)
-    _prepared: dict = field(default_factory=dict, repr=False, compare=False)
+    _layouts: _Layouts = field(default_factory=lambda: _Layouts(), repr=False, compare=False)
 
     def __post_init__(self):
         packed = np.asarray(self.packed)
@@ -185,32 +198,58 @@ class ReferenceDatabase:
             times_us=self.times_us[::step].copy(),
             positions=None if self.positions is None else self.positions[::step].copy(),
             metadata=meta,
-            _prepared={},
+            _layouts=_Layouts(),
         )
 
     # ------------------------------------------------------------------ querying
 
-    def prepared(self, *, ref_chunk: int | None = None) -> PreparedRefs:
-        """The device layout for :func:`flash_jax.flash_match` (built once, cached).
+    def index(self, *, layout: str = "auto"):
+        """The search index of this database, built on first use and kept.
 
         Args:
-          ref_chunk: references per scan step; None = the kernel's default.
+          layout: ``"dense"`` (:class:`flash_jax.search.DenseIndex`, about the
+            packed size in memory), ``"transposed"``
+            (:class:`flash_jax.search.TransposedIndex`, about the packed size;
+            ~10 s per 10^6 references of 86x65 frames to build on 2 CPU cores)
+            or ``"auto"`` (:class:`flash_jax.search.HybridIndex`: both, the
+            faster per query batch). Each layout is built once per database
+            and shared (``"auto"`` reuses a dense or transposed index built
+            before).
+
+        Returns:
+          The index; ``index.search(queries, k=None, rac=True)`` gives
+          ``(indices, scores)`` (JAX arrays), identical for every layout. The
+          index knows the frame size, so queries with padding bits set (or
+          of another stated ``frame_size``) are rejected.
         """
-        if ref_chunk not in self._prepared:
-            options = {} if ref_chunk is None else {"ref_chunk": ref_chunk}
-            self._prepared[ref_chunk] = prepare_refs(self.packed, **options)
-        return self._prepared[ref_chunk]
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+        slots = self._layouts
+        size = self.config.frame_size
+        if layout in ("dense", "auto") and slots.dense is None:
+            slots.dense = DenseIndex.build(self.packed, frame_size=size)
+        if layout in ("transposed", "auto") and slots.transposed is None:
+            slots.transposed = TransposedIndex.build(self.packed, frame_size=size)
+        if layout == "dense":
+            return slots.dense
+        if layout == "transposed":
+            return slots.transposed
+        return HybridIndex(dense=slots.dense, transposed=slots.transposed)
+
+    def prepared(self, *, ref_chunk: int | None = None) -> DenseIndex:
+        """The dense index (:meth:`index` with ``layout="dense"``).
+
+        Args:
+          ref_chunk: references per scan step; None = the kernel's default
+            (the kept index); another value builds a new index, not kept.
+        """
+        if ref_chunk is None:
+            return self.index(layout="dense")
+        return DenseIndex.build(self.packed, frame_size=self.config.frame_size, ref_chunk=ref_chunk)
 
     def transposed(self) -> TransposedIndex:
-        """The bit-sliced layout for :func:`flash_jax.transposed_match` (built once, cached).
-
-        Building takes ~10 s per 10^6 references (86x65 frames) on 2 CPU cores.
-        """
-        if "transposed" not in self._prepared:
-            self._prepared["transposed"] = build_transposed_index(
-                self.packed, frame_size=self.config.frame_size
-            )
-        return self._prepared["transposed"]
+        """The transposed index (:meth:`index` with ``layout="transposed"``)."""
+        return self.index(layout="transposed")
 
     def check_compatible(self, config: FrameConfig, *, check_window: bool = False) -> None:
         """Raise ValueError if frames made with ``config`` cannot query this database."""
@@ -242,17 +281,22 @@ class ReferenceDatabase:
         ref_chunk: int | None = None,
         layout: str = "dense",
     ):
-        """Best reference(s) of packed query frames; see :func:`flash_jax.flash_match`.
+        """Best reference(s) of packed query frames, as numpy arrays.
+
+        ``self.index(layout).search(queries, k=top_k, rac=rac,
+        frame_size=frame_size)`` with numpy results (kept for existing
+        callers; the index is built once and reused).
 
         Args:
           queries: uint32 ``(n_query, n_words)`` packed frames.
           frame_size: the queries' ``(width, height)``, checked against the
-            database when given (recommended; the word count is always checked).
-          layout: ``"dense"`` (the Flash kernel, default), ``"transposed"``
-            (the bit-sliced index, for sparse queries; built on first use, see
-            :meth:`transposed`) or ``"auto"`` (per batch, by
-            :func:`flash_jax.prefer_transposed`; see :class:`flash_jax.HybridIndex`).
-            All give the same answer.
+            database when given (recommended; the word count and the padding
+            bits are always checked).
+          query_batch: queries per dense kernel call (per layout decision
+            for ``"auto"``, at most 64).
+          ref_chunk: the dense kernel's scan chunk (None = default).
+          layout: ``"dense"`` (default), ``"transposed"`` or ``"auto"``
+            (see :meth:`index`). All give the same answer.
 
         Returns:
           ``(indices, scores)`` as numpy arrays (int32, float32).
@@ -274,13 +318,14 @@ class ReferenceDatabase:
             )
         if layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
-        dense = self.prepared(ref_chunk=ref_chunk)
         if layout == "dense":
-            idx, score = flash_match(q, dense, rac=rac, top_k=top_k, query_batch=query_batch)
+            index = self.prepared(ref_chunk=ref_chunk)
+            idx, score = index.search(q, k=top_k, rac=rac, query_batch=query_batch)
+        elif layout == "transposed":
+            idx, score = self.index(layout="transposed").search(q, k=top_k, rac=rac)
         else:
-            both = HybridIndex(dense=dense, transposed=self.transposed())
-            batch = min(query_batch, DECISION_BATCH) if layout == "auto" else query_batch
-            idx, score = both.match(q, rac=rac, top_k=top_k, query_batch=batch, layout=layout)
+            batch = min(query_batch, 64)
+            idx, score = self.index(layout="auto").search(q, k=top_k, rac=rac, query_batch=batch)
         return np.asarray(idx), np.asarray(score)
 
     def query_frames(self, events, *, window_us=None, sensor_size=None, t_start=None, t_end=None):

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._chunks import check_chunk, check_positive, check_top_k, next_pow2
+from .search.checks import check_chunk, check_positive, check_top_k, next_pow2
 
 __all__ = [
     "COUNT_DTYPES",

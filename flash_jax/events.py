@@ -35,7 +35,8 @@ EVENT_DTYPE = np.dtype([("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "i1")])
 _UINT16_MAX = np.iinfo(np.uint16).max
 
 
-def _check_sensor_size(sensor_size) -> tuple[int, int]:
+def check_sensor_size(sensor_size) -> tuple[int, int]:
+    """``(width, height)`` as ints; TypeError/ValueError unless a pair fitting uint16."""
     try:
         width, height = (int(v) for v in sensor_size)
     except (TypeError, ValueError):
@@ -114,7 +115,7 @@ def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False) -> np.n
         or invalid polarity values.
       TypeError: non-numeric inputs.
     """
-    width, height = _check_sensor_size(sensor_size)
+    width, height = check_sensor_size(sensor_size)
     t = _as_integer_array("t", t)
     x = _as_integer_array("x", x)
     y = _as_integer_array("y", y)
@@ -176,7 +177,7 @@ def validate_events(events, *, sensor_size=DAVIS346) -> np.ndarray:
         raise TypeError(f"events lack the field(s) {missing}; they have {list(names)}")
     if events.ndim != 1:
         raise ValueError(f"events must be 1-D, got shape {events.shape}")
-    width, height = _check_sensor_size(sensor_size)
+    width, height = check_sensor_size(sensor_size)
     if events.dtype == EVENT_DTYPE:
         if events.size:
             for name, limit in (("x", width), ("y", height)):

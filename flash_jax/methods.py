@@ -49,7 +49,6 @@ from dataclasses import dataclass
 from typing import ClassVar, Literal, NamedTuple
 
 import jax
-import numpy as np
 
 from .distances import PreparedCounts, check_count_frames, count_match, prepare_counts
 from .pixel_selection import (
@@ -58,7 +57,8 @@ from .pixel_selection import (
     random_pixels,
     variance_pixels,
 )
-from .search import PreparedRefs, flash_match, prepare_refs
+from .search import DenseIndex, prepare_refs
+from .search.checks import check_packed
 
 __all__ = [
     "METHODS",
@@ -85,14 +85,30 @@ class Matches(NamedTuple):
 
 @dataclass(frozen=True)
 class FlashDatabase:
-    """A packed binary reference database prepared by :class:`FlashMethod`."""
+    """A packed binary reference database prepared by :class:`FlashMethod`.
 
-    refs: PreparedRefs
+    Attributes:
+      index: the search index (:class:`flash_jax.search.DenseIndex`, or any
+        index with ``search(queries, *, k, rac)``, e.g. from
+        :meth:`flash_jax.ReferenceDatabase.index`).
+      method: name of the method that prepared it.
+    """
+
+    index: object
     method: str
 
     @property
+    def refs(self):
+        """The old name of :attr:`index`."""
+        return self.index
+
+    @property
     def n_refs(self) -> int:
-        return self.refs.n_refs
+        return self.index.n_refs
+
+    @property
+    def n_words(self) -> int:
+        return self.index.n_words
 
 
 @dataclass(frozen=True)
@@ -148,7 +164,16 @@ class FlashMethod:
     query_batch: int = 256
 
     def prepare(self, ref_frames) -> FlashDatabase:
-        """Lay out packed uint32 ``(n_ref, n_words)`` reference frames."""
+        """Lay out packed uint32 ``(n_ref, n_words)`` reference frames.
+
+        ``ref_frames`` may also be a :class:`flash_jax.ReferenceDatabase`:
+        then its own index is used (:meth:`~flash_jax.ReferenceDatabase.index`,
+        dense layout, built once per database), and queries with padding
+        bits set are rejected.
+        """
+        index = getattr(ref_frames, "index", None)
+        if callable(index):  # a ReferenceDatabase
+            return FlashDatabase(index(layout="dense"), self.name)
         _check_packed(self.name, "reference frames", ref_frames)
         return FlashDatabase(prepare_refs(ref_frames, ref_chunk=self.ref_chunk), self.name)
 
@@ -156,25 +181,26 @@ class FlashMethod:
         """Best references of packed uint32 ``(n_query, n_words)`` queries (see module doc)."""
         _check_kind(self.name, db, FlashDatabase)
         _check_packed(self.name, "query frames", query_frames)
-        if query_frames.shape[1] != db.refs.n_words:
+        if query_frames.shape[1] != db.n_words:
             raise ValueError(
                 f"query frames have {query_frames.shape[1]} words but the database was built "
-                f"from frames of {db.refs.n_words} words: different frame sizes"
+                f"from frames of {db.n_words} words: different frame sizes"
             )
-        idx, scores = flash_match(
-            query_frames, db.refs, rac=self.rac, top_k=top_k, query_batch=self.query_batch
-        )
+        options = {"query_batch": self.query_batch} if isinstance(db.index, DenseIndex) else {}
+        idx, scores = db.index.search(query_frames, k=top_k, rac=self.rac, **options)
         return Matches(idx, scores)
 
 
 def _check_packed(method: str, what: str, frames) -> None:
-    dtype = getattr(frames, "dtype", None)
-    shape = getattr(frames, "shape", None)
-    if dtype != np.uint32 or shape is None or len(shape) != 2:
+    """The search's packed-frame check, with a message naming the method."""
+    try:
+        check_packed(what, frames)
+    except (TypeError, ValueError) as err:
+        dtype, shape = getattr(frames, "dtype", None), getattr(frames, "shape", None)
         raise TypeError(
             f"{method!r} takes packed binary {what}: uint32 (n, n_words) from "
-            f"flash_jax.packed_frames/pack_frames; got dtype {dtype} shape {shape}"
-        )
+            f"flash_jax.packed_frames/pack_frames; got dtype {dtype} shape {shape} ({err})"
+        ) from None
 
 
 _Selection = Literal["all", "random", "variance", "mean-sampling"]

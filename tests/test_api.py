@@ -46,3 +46,34 @@ def test_version_comes_from_the_package_metadata():
     from importlib.metadata import version
 
     assert flash_jax.__version__ == version("flash-jax")
+
+
+def test_every_index_has_the_one_interface():
+    # FAISS's habit: every index is built by build(packed_refs, *, frame_size=...) and
+    # searched by search(queries, *, k=None, rac=True) -> (indices, scores)
+    indexes = [flash_jax.DenseIndex, flash_jax.TransposedIndex, flash_jax.HybridIndex]
+    indexes.append(flash_jax.ShardedIndex)
+    for cls in indexes:
+        build = inspect.signature(cls.build).parameters
+        assert list(build)[:1] == ["packed_refs"], cls
+        assert build["frame_size"].kind is inspect.Parameter.KEYWORD_ONLY, cls
+        assert build["frame_size"].default is None, cls
+        search = inspect.signature(cls.search).parameters
+        assert list(search)[:2] == ["self", "queries"], cls
+        for name, default in (("k", None), ("rac", True), ("frame_size", None)):
+            assert search[name].kind is inspect.Parameter.KEYWORD_ONLY, (cls, name)
+            assert search[name].default is default, (cls, name)
+
+
+def test_old_names_stay_importable():
+    # the engine moved into flash_jax.search; the names users wrote keep working
+    from flash_jax.search import DenseIndex, PreparedRefs
+
+    assert flash_jax.PreparedRefs is PreparedRefs is DenseIndex
+    for name in (
+        "flash_match", "prepare_refs", "flash_overlaps", "flash_scores", "transposed_match",
+        "build_transposed_index", "shard_refs", "sharded_match", "ShardedRefs",
+        "prefer_transposed", "HybridIndex", "TransposedIndex",
+    ):  # fmt: skip
+        assert getattr(flash_jax, name) is getattr(flash_jax.search, name), name
+    assert callable(flash_jax.HybridIndex.match)  # the old method name, an alias of search

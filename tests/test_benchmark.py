@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from flash_jax import benchmark as bm
+from flash_jax import bench as bm
 from flash_jax.search import flash_match
 
 faiss = pytest.importorskip("faiss")

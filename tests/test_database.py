@@ -206,3 +206,29 @@ def test_saved_files_have_plain_open_permissions(db, tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert (path.stat().st_mode & 0o777) == (0o666 & ~mask)
+
+
+def test_index_is_built_once_per_layout_and_shared(db):
+    import flash_jax as fj
+
+    dense, trans = db.index(layout="dense"), db.index(layout="transposed")
+    assert isinstance(dense, fj.DenseIndex) and isinstance(trans, fj.TransposedIndex)
+    assert db.index(layout="dense") is dense and db.prepared() is dense
+    both = db.index(layout="auto")
+    assert both.dense is dense and both.transposed is trans  # "auto" reuses both
+    assert dense.frame_size == db.config.frame_size == trans.frame_size
+    queries = db.packed[:7]
+    want = db.match(queries)
+    for layout in ("dense", "transposed", "auto"):
+        idx, score = db.index(layout=layout).search(queries)
+        np.testing.assert_array_equal(np.asarray(idx), want[0])
+        np.testing.assert_array_equal(np.asarray(score), want[1])
+    # the Flash method searches a database through the same index
+    method = fj.get_method("flash")
+    prepared = method.prepare(db)
+    assert prepared.index is dense
+    idx, score = method.match(prepared, queries)
+    np.testing.assert_array_equal(np.asarray(idx), want[0])
+    with pytest.raises(ValueError, match="layout"):
+        db.index(layout="bitsliced")
+    assert db.subsample(2).index(layout="dense") is not dense

@@ -1,15 +1,31 @@
 """flash_jax.hybrid: both layouts agree with an independent reference; the rule's choices."""
 
+import dataclasses
+import functools
+
 import numpy as np
 import pytest
 from reference import reference_match, reference_top1
 
 import flash_jax as fj
-from flash_jax import hybrid
 from flash_jax.bits import pack_frames
+from flash_jax.search import CostModel, DenseIndex, TransposedIndex, transposed
 
 SHAPE = (45, 86)  # (H, W): 3,870 px, 121 words
 FRAME_SIZE = (86, 45)
+# a cost model with fixed coefficients (the development machine's, seconds per reference),
+# so that the choices below do not depend on this machine's calibration
+MODEL = CostModel(
+    dense_query=32e-9,
+    dense_batch=97e-9,
+    dense_batch_query=6e-9,
+    transposed_query=0.1e-9,
+    transposed_row=0.0107e-9,
+    transposed_wide_query=1.55e-9,
+    transposed_wide_row=0.0159e-9,
+    host_recount=0.1e-6,
+    device_pass=500e-6,
+)
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +34,7 @@ def data():
     refs = pack_frames(rng.random((700, *SHAPE)) < 0.01)
     sparse = pack_frames(rng.random((5, *SHAPE)) < 0.005)
     dense = pack_frames(rng.random((20, *SHAPE)) < 0.3)
-    return refs, sparse, dense, fj.HybridIndex.build(refs, frame_size=FRAME_SIZE)
+    return refs, sparse, dense, fj.HybridIndex.build(refs, frame_size=FRAME_SIZE, cost_model=MODEL)
 
 
 @pytest.mark.parametrize("layout", ["auto", "dense", "transposed"])
@@ -36,59 +52,84 @@ def test_every_layout_gives_the_reference_answer(data, layout, rac):
 def test_auto_uses_the_rule_per_batch(data, monkeypatch):
     refs, sparse, dense, index = data
     calls = []
-    real_t, real_d = hybrid.transposed_match, hybrid.flash_match
+    real_t, real_d = TransposedIndex.search, DenseIndex.search
     monkeypatch.setattr(
-        hybrid, "transposed_match", lambda q, *a, **k: calls.append("t") or real_t(q, *a, **k)
+        TransposedIndex, "search", lambda *a, **k: calls.append("t") or real_t(*a, **k)
     )
-    monkeypatch.setattr(
-        hybrid, "flash_match", lambda q, *a, **k: calls.append("d") or real_d(q, *a, **k)
-    )
+    monkeypatch.setattr(DenseIndex, "search", lambda *a, **k: calls.append("d") or real_d(*a, **k))
     queries = np.concatenate([sparse, dense])  # batches of 5: sparse, then 4 of dense queries
-    index.match(queries, query_batch=5)
+    index.search(queries, query_batch=5)
     active = np.bitwise_count(queries).sum(1)
-    want = ["t" if fj.prefer_transposed(5, active[i : i + 5]) else "d" for i in range(0, 25, 5)]
+    want = [
+        "t" if fj.prefer_transposed(5, active[i : i + 5], model=MODEL) else "d"
+        for i in range(0, 25, 5)
+    ]
     assert calls == want
     assert calls == ["t", "d", "d", "d", "d"]  # the data exercise both branches
     calls.clear()
-    idx, _ = index.match(sparse, top_k=2)  # auto sends top-k to the dense kernel
+    idx, _ = index.search(sparse, k=2)  # auto sends top-k to the dense kernel
     assert calls == ["d"]
-    t_idx, _ = index.match(sparse, top_k=2, layout="transposed")  # the host ranking's top-k
+    t_idx, _ = index.search(sparse, k=2, layout="transposed")  # the host ranking's top-k
     assert calls == ["d", "t"]
     want = reference_match(sparse, refs, rac=True, k=2)[0]
     np.testing.assert_array_equal(np.asarray(idx), want)
     np.testing.assert_array_equal(np.asarray(t_idx), want)
+    calls.clear()
+    m_idx, _ = index.match(sparse, top_k=2, layout="transposed")  # the old name: an alias
+    assert calls == ["t"]
+    np.testing.assert_array_equal(np.asarray(m_idx), want)
 
 
 def test_prefer_transposed_follows_the_cost_model():
-    # the documented model, written out here independently of hybrid.py's tables
-    def transposed(b, rows):
-        if b == 1:
-            return 0.35 + 0.0095 * rows if rows <= 240 else 1.5 + 0.0154 * rows
-        return 0.1 + 0.0107 * rows if rows <= 240 else 1.55 + 0.0159 * rows
+    # the documented model, written out here independently of choice.py
+    m = MODEL
 
-    def dense(b):
-        return 32.0 * b if b < 8 else 97.0 + 6.0 * b
+    def transposed_cost(rows):
+        if rows <= 240:
+            return m.transposed_query + m.transposed_row * rows
+        return m.transposed_wide_query + m.transposed_wide_row * rows
+
+    def dense_cost(b):
+        return m.dense_query * b if b < 8 else m.dense_batch + m.dense_batch_query * b
 
     buckets = {3: 15, 27: 30, 60: 60, 90: 90, 170: 180, 300: 480, 500: 960, 2000: 3840}
     for b in (1, 4, 16, 64):
         for k, rows in buckets.items():
-            assert fj.transposed._bucket(k) == rows
-            assert fj.prefer_transposed(b, k) == (b * transposed(b, rows) < dense(b)), (b, k)
-    # the measured winners (experiments/results/transposed, N = 1.3e6)
-    assert fj.prefer_transposed(1, 27) and fj.prefer_transposed(1, 500)
-    assert fj.prefer_transposed(64, 170) and not fj.prefer_transposed(64, 300)
-    assert fj.prefer_transposed(16, 300) and not fj.prefer_transposed(16, 500)
+            assert transposed.bucket(k) == rows
+            want = b * transposed_cost(rows) < dense_cost(b)
+            assert fj.prefer_transposed(b, k, model=MODEL) == want, (b, k)
+    # the measured winners on the development machine (experiments/results/transposed)
+    prefer = functools.partial(fj.prefer_transposed, model=MODEL)
+    assert prefer(1, 27) and prefer(1, 500)
+    assert prefer(64, 170) and not prefer(64, 300)
+    assert prefer(16, 300) and not prefer(16, 500)
     mixed = [5, 200, 1000]  # per-query active pixels: the costs add up
-    want = transposed(3, 15) + transposed(3, 240) + transposed(3, 1920) < dense(3)
-    assert fj.prefer_transposed(3, mixed) == want
+    want = transposed_cost(15) + transposed_cost(240) + transposed_cost(1920) < dense_cost(3)
+    assert prefer(3, mixed) == want
     with pytest.raises(ValueError, match="n_queries"):
-        fj.prefer_transposed(0, 5)
+        prefer(0, 5)
     with pytest.raises(ValueError, match="active_pixels"):
-        fj.prefer_transposed(2, [-1, 3])
+        prefer(2, [-1, 3])
     with pytest.raises(ValueError, match="one per query"):
-        fj.prefer_transposed(3, [5, 6])
+        prefer(3, [5, 6])
     with pytest.raises(TypeError, match="integers"):
-        fj.prefer_transposed(1, 2.5)
+        prefer(1, 2.5)
+    with pytest.raises(TypeError, match="CostModel"):
+        fj.prefer_transposed(1, 5, model="fast")
+    with pytest.raises(ValueError, match="dense_query"):
+        CostModel(**{**dataclasses.asdict(MODEL), "dense_query": -1.0})
+
+
+def test_calibrated_model_is_measured_here():
+    # the calibration times the kernels themselves: finite costs >= 0, and a bucket of
+    # 960 rows costs more than one of 30 on any backend
+    model = CostModel.calibrate(n_words=121, n_refs=1 << 13)
+    assert model.backend == "cpu"
+    for name, value in dataclasses.asdict(model).items():
+        if name != "backend":
+            assert np.isfinite(value) and value >= 0, name
+    assert model.dense_query > 0 and model.host_recount > 0
+    assert model.transposed_cost(960) > model.transposed_cost(30)
 
 
 def test_bad_input(data):
@@ -106,5 +147,5 @@ def test_bad_input(data):
     other = fj.build_transposed_index(refs[:-1], frame_size=FRAME_SIZE)
     with pytest.raises(ValueError, match="different databases"):
         fj.HybridIndex(dense=index.dense, transposed=other)
-    with pytest.raises(TypeError, match="PreparedRefs"):
+    with pytest.raises(TypeError, match="DenseIndex"):
         fj.HybridIndex(dense=refs, transposed=index.transposed)

@@ -4,9 +4,16 @@ import numpy as np
 import pytest
 from reference import reference_match, unpack
 
-from flash_jax import search
 from flash_jax.bits import pack_frames
-from flash_jax.search import PreparedRefs, flash_match, flash_overlaps, flash_scores, prepare_refs
+from flash_jax.search import (
+    PreparedRefs,
+    dense,
+    flash_match,
+    flash_overlaps,
+    flash_scores,
+    prepare_refs,
+    ranking,
+)
 
 # ------------------------------------------------ helpers (the reference: tests/reference.py)
 
@@ -204,11 +211,11 @@ def test_no_recompilation_on_new_data_of_the_same_shapes():
     for n_query in (3, 24):
         refs = prepare_refs(random_frames(rng, 100, SMALL, 0.05), ref_chunk=32)
         flash_match(random_frames(rng, n_query, SMALL, 0.05), refs)
-        before = search._TRACE_COUNT["search"]
+        before = dense._TRACE_COUNT["search"]
         refs2 = prepare_refs(random_frames(rng, 100, SMALL, 0.2), ref_chunk=32)
         flash_match(random_frames(rng, n_query, SMALL, 0.3), refs2)
         flash_match(random_frames(rng, n_query, SMALL, 0.01), refs)
-        assert search._TRACE_COUNT["search"] == before
+        assert dense._TRACE_COUNT["search"] == before
 
 
 def test_wide_full_resolution_path():
@@ -216,7 +223,7 @@ def test_wide_full_resolution_path():
     rng = np.random.default_rng(8)
     refs = random_frames(rng, 24, (260, 346), 0.3)
     queries = np.concatenate([random_frames(rng, 2, (260, 346), 0.3), refs[5:6]])
-    assert refs.shape[1] * 32 > search._SMALL_PRODUCTS
+    assert refs.shape[1] * 32 > ranking.SMALL_PRODUCTS
     for rac in (True, False):
         assert_matches(queries, refs, rac=rac, ref_chunk=8)
 

@@ -16,9 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from flash_jax import search
-from flash_jax.search import flash_match
-from flash_jax.sharding import ShardedRefs, shard_refs, sharded_match
+from flash_jax.search import ShardedRefs, dense, flash_match, shard_refs, sharded_match
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -51,7 +49,7 @@ SCRIPT = textwrap.dedent(
     """
     import numpy as np, jax
     from flash_jax.search import flash_match
-    from flash_jax.sharding import shard_refs, sharded_match
+    from flash_jax.search import shard_refs, sharded_match
     from tests.test_sharding import fraction_top_k, sparse_words, tie_database
 
     assert len(jax.devices()) == 4, jax.devices()
@@ -99,6 +97,27 @@ SCRIPT = textwrap.dedent(
         exact = fraction_top_k(queries, refs, rac=rac, k=1 if k is None else k)
         idx = np.asarray(got[0]).reshape(len(queries), -1)
         assert np.array_equal(idx, exact), (n_ref, rac, k, idx, exact)
+
+    # ShardedIndex wraps any layout: dense and transposed shards, one per device, merged
+    # exactly (ties across shard boundaries, top-k, shards smaller than k)
+    from flash_jax.search import ShardedIndex
+    refs, queries, expect = tie_database(np.random.default_rng(7))
+    for layout in ("dense", "transposed"):
+        index = ShardedIndex.build(refs, layout=layout)
+        assert len(index.shards) == 4 and index.offsets == (0, 251, 502, 753)
+        devices = {next(iter(sh.blocks[0].devices())) for sh in index.shards}
+        assert len(devices) == 4, (layout, devices)
+        for rac in (True, False):
+            same(index.search(queries, rac=rac), flash_match(queries, refs, rac=rac),
+                 (layout, rac))
+        same(index.search(queries, k=3), flash_match(queries, refs, top_k=3), (layout, 3))
+        idx = np.asarray(index.search(queries[:4], k=2)[0])
+        assert np.array_equal(idx, fraction_top_k(queries[:4], refs, rac=True, k=2)), idx
+    small = sparse_words(np.random.default_rng(3), (6, 3), ands=1)  # shards of 2 < k = 5
+    q = sparse_words(np.random.default_rng(4), (3, 3), ands=1)
+    for layout in ("dense", "transposed"):
+        got = ShardedIndex.build(small, layout=layout).search(q, k=5, rac=False)
+        same(got, flash_match(q, small, top_k=5, rac=False), ("small", layout))
 
     # no queries at all
     empty = sharded_match(np.zeros((0, 3), np.uint32), sharded, top_k=2)
@@ -198,10 +217,10 @@ def test_single_device_equals_flash_match_and_fractions(rac):
         np.testing.assert_array_equal(idx, exact)
     assert np.asarray(sharded_match(queries, sharded, rac=rac)[0])[2] == 0  # empty query
     # new data of the same shapes: no recompilation
-    traces = search._TRACE_COUNT["search"]
+    traces = dense._TRACE_COUNT["search"]
     other = shard_refs(sparse_words(rng, (7, 3), ands=1), ref_chunk=2)
     sharded_match(sparse_words(rng, (3, 3), ands=1), other, rac=rac)
-    assert search._TRACE_COUNT["search"] == traces
+    assert dense._TRACE_COUNT["search"] == traces
 
 
 @pytest.mark.parametrize(

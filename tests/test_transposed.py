@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from reference import reference_match, reference_top1, unpack
 
-from flash_jax import transposed, transposed_kernels
 from flash_jax.bits import pack_frames
-from flash_jax.search import flash_match
-from flash_jax.transposed import TransposedIndex, build_transposed_index, transposed_match
+from flash_jax.search import flash_match, ranking, transposed
+from flash_jax.search import transposed_programs as transposed_kernels
+from flash_jax.search.transposed import TransposedIndex, build_transposed_index, transposed_match
 
 SHAPE = (45, 86)  # (H, W): 3,870 px, 121 words
 FRAME_SIZE = (86, 45)
@@ -88,13 +88,13 @@ def test_ties_in_more_segments_than_the_fast_paths_rank(monkeypatch, segments, h
     monkeypatch.setattr(transposed_kernels, "_CAND_SEGMENTS", segments)
     monkeypatch.setattr(transposed, "_host_affordable", lambda *args: False)
     full_passes = []
-    slow = transposed._better_kernel
+    slow = transposed.better_kernel
 
     def counted(*args, **kwargs):
         full_passes.append(1)
         return slow(*args, **kwargs)
 
-    monkeypatch.setattr(transposed, "_better_kernel", counted)
+    monkeypatch.setattr(transposed, "better_kernel", counted)
     refs, index, queries = tie_case(np.random.default_rng(11))
     for rac in (True, False):
         check(queries, refs, index, rac=rac, dense=False, rankings=(host_ranking,))
@@ -107,7 +107,7 @@ def test_host_ranking_resolves_ties_across_segments_without_the_device_ranking(m
     def fail(*args, **kwargs):
         raise AssertionError("the device ranking ran")
 
-    monkeypatch.setattr(transposed, "_resolve_kernel", fail)
+    monkeypatch.setattr(transposed, "resolve_kernel", fail)
     refs, index, queries = tie_case(np.random.default_rng(11))
     for rac in (True, False):
         check(queries, refs, index, rac=rac, dense=False, rankings=(None, True))
@@ -210,7 +210,7 @@ def test_k_across_bucket_boundaries(ks):
     n_pixels = SHAPE[0] * SHAPE[1]
     refs = random_frames(rng, 77, 0.08)
     queries = pack_frames(sparse_queries(rng, ks, n_pixels).reshape(-1, *SHAPE))
-    buckets = {transposed._bucket(k) for k in ks}
+    buckets = {transposed.bucket(k) for k in ks}
     assert len(buckets) >= 2
     index = build_transposed_index(refs, frame_size=FRAME_SIZE)
     for rac in (True, False):
@@ -317,7 +317,7 @@ def test_full_resolution_frames_use_the_two_limb_comparison():
     refs = random_frames(rng, 600, 0.0004, shape)  # ~36 active pixels, 2 blocks of 512
     refs[[7, 550]] = refs[300]  # ties across blocks
     index = build_transposed_index(refs, frame_size=shape[::-1], ref_chunk=512)
-    assert index.n_pixels > transposed._SMALL_PRODUCTS and len(index.blocks) == 2
+    assert index.n_pixels > ranking.SMALL_PRODUCTS and len(index.blocks) == 2
     queries = np.concatenate([random_frames(rng, 3, 0.0004, shape), refs[[300]]])
     for rac in (True, False):
         check(queries, refs, index, rac=rac, dense=False)

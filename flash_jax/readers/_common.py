@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..events import _check_sensor_size, events_between, make_events
+from ..events import check_sensor_size, events_between, make_events
 
 __all__ = ["EventFile"]
 
@@ -46,9 +46,9 @@ def check_path(path) -> Path:
 def resolve_sensor_size(requested, declared, *, fmt: str, path) -> tuple[int, int]:
     """The sensor size to validate against: the file's, the caller's, or an error."""
     if requested is not None:
-        requested = _check_sensor_size(requested)
+        requested = check_sensor_size(requested)
     if declared is not None:
-        declared = _check_sensor_size(declared)
+        declared = check_sensor_size(declared)
     if requested is not None and declared is not None and requested != declared:
         raise ValueError(
             f"{path}: the file declares a {declared[0]}x{declared[1]} sensor but "

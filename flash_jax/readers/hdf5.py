@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_path
-from ..events import _check_sensor_size, validate_events
+from ..events import check_sensor_size, validate_events
 from ._common import EventFile, check_path, check_t_range, finish, resolve_sensor_size
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "read_dsec_hdf5", "read_hdf5", "save_events"]
@@ -67,7 +67,7 @@ def save_events(path, events, *, sensor_size, attrs=None, compression=None) -> P
     """
     import h5py
 
-    width, height = _check_sensor_size(sensor_size)
+    width, height = check_sensor_size(sensor_size)
     events = validate_events(events, sensor_size=(width, height))
     attrs = dict(attrs or {})
     clash = [k for k in attrs if k in _RESERVED_ATTRS]

@@ -5,23 +5,27 @@ into ``D`` contiguous shards of ``shard_len = ceil(n_ref / D)`` references, one
 per device of a 1-D :class:`jax.sharding.Mesh` (axis ``"refs"``) over the
 given devices (all visible devices by default); the last shards are padded with
 masked (never matching) references. Each shard is laid out on its own device
-exactly as :func:`flash_jax.search.prepare_refs` lays out a whole database, and
+exactly as :func:`flash_jax.prepare_refs` lays out a whole database, and
 the shards are assembled into one global array with a leading device axis,
 sharded over the mesh (``NamedSharding(mesh, P("refs"))``).
 
 :func:`sharded_match` runs, under one ``jax.jit`` + ``jax.shard_map``, the
-single-device kernel of :mod:`flash_jax.search` on every shard (queries
-replicated). Each device then recomputes, for its ``k`` winners per query, the
-exact triple ``(S, M, global index)`` (``S = |Q AND R|``, ``M = max(|R|, |Q|,
-1)`` with RAC, 1 without; a gather of ``k`` frames, cheap), the triples of all
-devices are ``all_gather``-ed and merged with the kernel's exact rule: integer
-cross-multiplication ``S1 * M2 > S2 * M1``, then the lowest global index. A
-shard's list is already in exact rank order with ties at its lowest index, and
-shards are contiguous, so a ``D``-way merge of the sorted lists gives the global
-ranking: results (indices and float32 scores, ``top_k`` included) are identical
-to :func:`flash_jax.flash_match` on one device, bit for bit, including ties
+single-device dense kernel (:func:`flash_jax.search.dense.search_block`) on
+every shard (queries replicated). It returns, per query, the shard's ``k``
+winners as exact triples ``(S, M, index)`` in rank order (``S = |Q AND R|``,
+``M = max(|R|, |Q|, 1)`` with RAC, 1 without); the triples of all devices are
+``all_gather``-ed and merged by :func:`flash_jax.search.ranking.merge_sorted`
+(integer cross-multiplication, then the lowest global index). Shards are
+contiguous, so the ``D``-way merge of the ranked lists is the global ranking:
+results (indices and float32 scores, ``top_k`` included) are identical to
+:func:`flash_jax.flash_match` on one device, bit for bit, including ties
 across shard boundaries. The merged result is replicated; it is returned as an
 array on the first local device.
+
+:class:`ShardedIndex` wraps *any* layout the same way without ``shard_map``:
+one index per device (a slice of the dense frames or of the transposed
+bit-rows), each asked for its exact ranked triples, merged on the host with
+the same rule.
 
 Conventions are those of :mod:`flash_jax.search`: scores are higher is better,
 ``indices[query]`` index the full (unsharded) database, ties go to the lowest
@@ -70,20 +74,25 @@ from jax import lax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ._chunks import check_positive, check_same_words, check_top_k, next_pow2
-from ._compile import CPU_OPTIONS
-from .search import (
-    _INVALID_INDEX,
-    _LANES,
-    _LANES_FROM,
-    _SMALL_PRODUCTS,
-    _better,
-    _check_packed,
-    _search_impl,
-    prepare_refs,
+from . import ranking
+from .checks import (
+    check_database,
+    check_devices,
+    check_flag,
+    check_frame_size,
+    check_packed,
+    check_positive,
+    check_same_words,
+    check_top_k,
+    next_pow2,
 )
+from .compiled import Compiled
+from .dense import LANES, LANES_FROM, prepare_refs, search_block
+from .dense import ranked as dense_ranked
+from .transposed import build_transposed_index
+from .transposed import ranked as transposed_ranked
 
-__all__ = ["ShardedRefs", "shard_refs", "sharded_match"]
+__all__ = ["ShardedIndex", "ShardedRefs", "shard_refs", "sharded_match"]
 
 AXIS = "refs"  #: name of the mesh axis the references are sharded over
 
@@ -148,14 +157,8 @@ def shard_refs(packed_refs, *, devices: Sequence[jax.Device] | None = None, ref_
       ValueError: wrong shape, empty database, empty or repeated ``devices``,
         invalid ``ref_chunk``.
     """
-    refs = _check_packed("refs", packed_refs)
-    if refs.shape[0] == 0:
-        raise ValueError("the reference database is empty")
-    devices = list(jax.devices() if devices is None else devices)
-    if not devices:
-        raise ValueError("devices is empty: give at least one device")
-    if len(set(devices)) != len(devices):
-        raise ValueError(f"devices must be distinct, got {devices}")
+    refs = check_database("refs", packed_refs)
+    devices = check_devices(devices)
     n_refs, n_words = (int(x) for x in refs.shape)
     n_dev = len(devices)
     shard_len = -(-n_refs // n_dev)
@@ -201,83 +204,20 @@ def shard_refs(packed_refs, *, devices: Sequence[jax.Device] | None = None, ref_
 # --------------------------------------------------------------------------- per shard
 
 
-def _winner_triples(queries, words, pops, local_idx, n_local, offset, *, rac):
-    """Exact ``(S, M, global index)`` of each query's local winners ``local_idx (n_q, k)``.
-
-    A shard with fewer than ``k`` real references has only that many valid
-    entries, first in its ranked list (real overlaps are >= 0, masked ones -1);
-    the kernel fills the rest of the list with masked or repeated entries, so
-    positions past the shard's size (and indices past it) become ``(-1, 1,
-    INVALID)``, which every real candidate beats.
-    """
-    _, n_rows, width, row = words.shape
-    chunk = n_rows * row
-    n_q, n_words = queries.shape
-    q = jnp.pad(queries, ((0, 0), (0, width - n_words))) if width > n_words else queries
-    rank = lax.broadcasted_iota(jnp.int32, local_idx.shape, 1)
-    valid = (rank < n_local) & (local_idx >= 0) & (local_idx < n_local)
-    i = jnp.where(valid, local_idx, 0)
-    c, j = i // chunk, i % chunk
-    frames = words[c, j // row, :, j % row]  # (n_q, k, width)
-    s = jnp.sum(lax.population_count(q[:, None, :] & frames), axis=-1, dtype=jnp.int32)
-    if rac:
-        q_pop = jnp.sum(lax.population_count(queries), axis=1, dtype=jnp.int32)
-        m = jnp.maximum(jnp.maximum(pops[c, j], q_pop[:, None]), 1)
-    else:
-        m = jnp.ones_like(s)
-    s = jnp.where(valid, s, -1)
-    m = jnp.where(valid, m, 1)
-    g = jnp.where(valid, local_idx + offset, _INVALID_INDEX)
-    return s, m, g
-
-
-def _merge_sorted(cands, k: int, *, wide: bool):
-    """Exact ``D``-way merge of per-shard ranked lists, each field ``(D, n_q, k)``.
-
-    Returns the global top ``k`` per query, each field ``(n_q, k)``: round ``r``
-    compares the heads of the ``D`` lists with the kernel's exact rule and
-    advances the winning list.
-    """
-    n_dev, n_q, _ = cands[0].shape
-    fields = tuple(jnp.moveaxis(x, 0, 1) for x in cands)  # (n_q, D, k)
-    sentinel = (-1, 1, _INVALID_INDEX, 0.0)
-
-    def round_(r, state):
-        ptr, out = state
-        heads = []
-        for x, fill in zip(fields, sentinel, strict=True):
-            h = jnp.take_along_axis(x, jnp.minimum(ptr, k - 1)[:, :, None], axis=2)[:, :, 0]
-            heads.append(jnp.where(ptr < k, h, jnp.asarray(fill, x.dtype)))
-        best = tuple(h[:, 0] for h in heads)
-        best_d = jnp.zeros((n_q,), jnp.int32)
-        for d in range(1, n_dev):
-            cand = tuple(h[:, d] for h in heads)
-            take = _better(cand[:3], best[:3], wide=wide)
-            best = tuple(jnp.where(take, a, b) for a, b in zip(cand, best, strict=True))
-            best_d = jnp.where(take, d, best_d)
-        ptr = ptr + (jnp.arange(n_dev, dtype=jnp.int32)[None, :] == best_d[:, None]).astype(
-            jnp.int32
-        )
-        out = tuple(o.at[:, r].set(b) for o, b in zip(out, best, strict=True))
-        return ptr, out
-
-    out0 = tuple(jnp.zeros((n_q, k), x.dtype) for x in fields)
-    _, out = lax.fori_loop(0, k, round_, (jnp.zeros((n_q, n_dev), jnp.int32), out0))
-    return out
-
-
 def _sharded_impl(queries, words, pops, sizes, offsets, *, mesh, rac, top_k, wide, lanes):
     def per_shard(queries, words, pops, sizes, offsets):
         words, pops, n_local, offset = words[0], pops[0], sizes[0], offsets[0]
-        idx, score = _search_impl(
+        best = search_block(
             queries, words, pops, n_local, rac=rac, top_k=top_k, wide=wide, lanes=lanes
         )
-        idx = idx.reshape(queries.shape[0], top_k)
-        score = score.reshape(queries.shape[0], top_k)
-        s, m, g = _winner_triples(queries, words, pops, idx, n_local, offset, rac=rac)
-        everything = tuple(lax.all_gather(x, AXIS) for x in (s, m, g, score))  # (D, n_q, k)
-        _, _, g, score = _merge_sorted(everything, top_k, wide=wide)
-        return g, score
+        s, m, i = (x.reshape(queries.shape[0], top_k) for x in best)
+        real = s >= 0  # masked (padding) entries have s = -1
+        g = jnp.where(real, i + offset, ranking.INVALID_INDEX)
+        m = jnp.where(real, m, 1)
+        everything = tuple(lax.all_gather(x, AXIS) for x in (s, m, g))  # (D, n_q, k)
+        s, m, g = ranking.merge_sorted(everything, top_k, wide=wide)
+        q_pop = jnp.sum(lax.population_count(queries), axis=1, dtype=jnp.int32)
+        return g, ranking.scores(s, m, q_pop, rac=rac)
 
     return jax.shard_map(
         per_shard,
@@ -288,9 +228,7 @@ def _sharded_impl(queries, words, pops, sizes, offsets, *, mesh, rac, top_k, wid
     )(queries, words, pops, sizes, offsets)
 
 
-_STATIC = ("mesh", "rac", "top_k", "wide", "lanes")
-_sharded_cpu = jax.jit(_sharded_impl, static_argnames=_STATIC, compiler_options=CPU_OPTIONS)
-_sharded_any = jax.jit(_sharded_impl, static_argnames=_STATIC)
+_sharded_kernel = Compiled(_sharded_impl, ("mesh", "rac", "top_k", "wide", "lanes"))
 
 
 def sharded_match(
@@ -329,7 +267,8 @@ def sharded_match(
         raise TypeError(
             f"sharded must be a ShardedRefs from shard_refs, got {type(sharded).__name__}"
         )
-    queries = _check_packed("queries", queries)
+    rac = check_flag("rac", rac)
+    queries = check_packed("queries", queries)
     check_same_words(queries.shape[1], sharded.n_words, "the references have")
     k = check_top_k(top_k, sharded.n_refs)
     query_batch = check_positive("query_batch", query_batch)
@@ -340,12 +279,11 @@ def sharded_match(
         zeros = functools.partial(jnp.zeros, out_shape, device=first)
         return zeros(dtype=jnp.int32), zeros(dtype=jnp.float32)
     batch = int(min(query_batch, n_query))
-    lanes = batch >= _LANES_FROM
+    lanes = batch >= LANES_FROM
     if lanes:
-        batch = -(-batch // _LANES) * _LANES
-    wide = sharded.n_words * 32 > _SMALL_PRODUCTS
-    platforms = {d.platform for d in sharded.mesh.devices.flat}
-    kernel = _sharded_cpu if platforms == {"cpu"} else _sharded_any
+        batch = -(-batch // LANES) * LANES
+    wide = ranking.needs_wide(sharded.n_words * 32)
+    cpu = {d.platform for d in sharded.mesh.devices.flat} == {"cpu"}
     replicated = NamedSharding(sharded.mesh, P())
     host = np.asarray(queries)
     indices, scores = [], []
@@ -354,7 +292,7 @@ def sharded_match(
         valid = min(batch, n_query - start)
         block[:valid] = host[start : start + valid]
         block = jax.make_array_from_callback(block.shape, replicated, lambda i, b=block: b[i])
-        idx, score = kernel(
+        idx, score = _sharded_kernel(
             block,
             sharded.words,
             sharded.popcounts,
@@ -365,6 +303,7 @@ def sharded_match(
             top_k=int(k),
             wide=wide,
             lanes=lanes,
+            on_cpu=cpu,
         )
         indices.append(idx.addressable_data(0)[:valid])
         scores.append(score.addressable_data(0)[:valid])
@@ -372,3 +311,117 @@ def sharded_match(
         jnp.concatenate(indices).reshape(out_shape),
         jnp.concatenate(scores).reshape(out_shape),
     )
+
+
+# --------------------------------------------------------------------------- any index
+
+
+@dataclass(frozen=True)
+class ShardedIndex:
+    """Any index split over several devices: contiguous shards, one index per device.
+
+    Each device holds the index (dense or transposed layout) of one
+    contiguous slice of the references, e.g. a slice of the bit-rows'
+    columns for the transposed layout. :meth:`search` asks every shard for
+    its exact ranked winners ``(S, M, index)`` and merges them with the one
+    rule of :mod:`flash_jax.search.ranking` (lists in rank order, ties to the
+    lowest global index), so the results equal one index over the whole
+    database, bit for bit. The shards are searched one after the other from
+    this process (their devices run asynchronously where the layout allows);
+    for the dense layout under one ``shard_map`` see :func:`shard_refs`.
+
+    Attributes:
+      shards: one index per device, in reference order.
+      offsets: global index of each shard's first reference.
+      n_refs: references in the whole database.
+      frame_words: words per packed frame.
+      frame_size: ``(width, height)`` when built with one, else None.
+      layout: ``"dense"`` or ``"transposed"``.
+    """
+
+    shards: tuple
+    offsets: tuple[int, ...]
+    n_refs: int
+    frame_words: int
+    frame_size: tuple[int, int] | None = None
+    layout: str = "dense"
+
+    @classmethod
+    def build(
+        cls,
+        packed_refs,
+        *,
+        frame_size=None,
+        layout: str = "dense",
+        devices: Sequence[jax.Device] | None = None,
+    ) -> ShardedIndex:
+        """Split ``packed_refs`` into ``len(devices)`` contiguous shards and build each.
+
+        Args:
+          packed_refs: uint32 ``(n_ref, n_words)`` packed references.
+          frame_size: optional ``(width, height)`` (see :meth:`DenseIndex.build`).
+          layout: ``"dense"`` (:class:`~flash_jax.search.DenseIndex` per shard)
+            or ``"transposed"`` (:class:`~flash_jax.search.TransposedIndex`).
+          devices: the devices, in shard order (default: ``jax.devices()``);
+            a shard is never empty, so at most ``n_ref`` devices are used.
+        """
+        if layout not in ("dense", "transposed"):
+            raise ValueError(f"layout must be 'dense' or 'transposed', got {layout!r}")
+        refs = np.asarray(check_database("packed_refs", packed_refs))
+        devices = check_devices(devices)
+        devices = devices[: refs.shape[0]]
+        shard_len = -(-refs.shape[0] // len(devices))
+        shards, offsets = [], []
+        for d, dev in enumerate(devices):
+            lo = d * shard_len
+            part = refs[lo : lo + shard_len]
+            if len(part) == 0:
+                break
+            with jax.default_device(dev):
+                if layout == "dense":
+                    shard = prepare_refs(part, frame_size=frame_size)
+                else:
+                    shard = build_transposed_index(part, frame_size=frame_size)
+            shards.append(shard)
+            offsets.append(lo)
+        return cls(
+            shards=tuple(shards),
+            offsets=tuple(offsets),
+            n_refs=int(refs.shape[0]),
+            frame_words=int(refs.shape[1]),
+            frame_size=None if frame_size is None else (int(frame_size[0]), int(frame_size[1])),
+            layout=layout,
+        )
+
+    @property
+    def n_words(self) -> int:
+        return int(self.frame_words)
+
+    def search(
+        self, queries, *, k: int | None = None, rac: bool = True, frame_size=None
+    ) -> tuple[jax.Array, jax.Array]:
+        """Best reference(s) of every query over all shards (see :meth:`DenseIndex.search`)."""
+        rac = check_flag("rac", rac)
+        queries = np.asarray(check_packed("queries", queries))
+        check_same_words(queries.shape[1], self.n_words, "the index has")
+        check_frame_size(frame_size, self.frame_size)
+        kk = check_top_k(k, self.n_refs, name="k")
+        n_query = queries.shape[0]
+        out_shape = (n_query,) if k is None else (n_query, kk)
+        q_pop = np.bitwise_count(queries).sum(axis=1, dtype=np.int64)
+        lists = []
+        for shard, offset in zip(self.shards, self.offsets, strict=True):
+            local_k = min(kk, shard.n_refs)
+            fn = dense_ranked if self.layout == "dense" else transposed_ranked
+            s, m, i = fn(queries, shard, k=local_k, rac=rac)
+            lists.append((s, m, i + offset))
+        s, m, idx = (np.concatenate(col, axis=1) for col in zip(*lists, strict=True))
+        best = [ranking.host_rank(s[q], m[q], idx[q], kk) for q in range(n_query)]
+        s, m, idx = (
+            np.array([b[f] for b in best], np.int64).reshape(n_query, kk) for f in range(3)
+        )
+        score = ranking.host_scores(s, m, q_pop, rac=rac)
+        return (
+            jnp.asarray(idx.astype(np.int32).reshape(out_shape)),
+            jnp.asarray(score.reshape(out_shape)),
+        )

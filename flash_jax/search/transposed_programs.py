@@ -1,11 +1,15 @@
-"""The XLA programs of the transposed index (:mod:`flash_jax.transposed`).
+"""The XLA programs of the transposed index (:mod:`flash_jax.search.transposed`).
 
 Counting (SWAR nibble and byte counters over a query's bit-rows), the RAC
 filter's maxima per segment of 512 references, and the device ranking (the
-first candidate segments ranked exactly, then passes for strictly better
-candidates). The layouts, the filter's guarantee and the measurements behind
-each choice are in the :mod:`flash_jax.transposed` docstring; the functions
-here are private to that module.
+first candidate segments ranked exactly with :mod:`flash_jax.search.ranking`,
+then passes for strictly better candidates). The layouts and the filter's
+guarantee are in the :mod:`flash_jax.search.transposed` docstring; the
+measurements behind each choice in ``experiments/results/transposed``.
+
+Public inside the package: :func:`bucket`, :func:`position_refs`, the
+compiled programs ``filter_kernel``, ``count_kernel``, ``resolve_kernel``,
+``better_kernel`` and the layout constants.
 """
 
 from __future__ import annotations
@@ -17,19 +21,18 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._chunks import next_pow2
-from ._compile import Compiled
-from .search import _better, _compare
+from . import ranking
+from .checks import next_pow2
+from .compiled import Compiled
 
 _TRACE_COUNT = {"match": 0}  # kernel traces (compilations), read by the tests
-_SLACK = 2.0**-8  # relative width of the fp16 candidate filter (errors are < 2**-10)
-_INV_SCALE = 1024.0  # fp16 inverse popcounts are scaled: 1024 / |R| stays a normal fp16
-_INVALID_INDEX = np.iinfo(np.int32).max
-_MIN_BLOCK = 512  # 16 words of 32 references: one 512-bit vector per row segment
+FILTER_SLACK = 2.0**-8  #: relative width of the fp16 candidate filter (errors are < 2**-10)
+INV_SCALE = 1024.0  #: fp16 inverse popcounts are scaled: 1024 / |R| stays a normal fp16
+SEGMENT = 512  #: references per row segment: 16 words of 32, one 512-bit vector
 _CAND_SEGMENTS = 16  # candidate segments of 512 references resolved exactly on the fast path
 
 
-def _position_refs(n_segments: int, xp=np):
+def position_refs(n_segments: int, xp=np):
     """Local reference index at each position ``[q, j, l]``: int32 ``(32, n_segments, 16)``."""
     q = xp.arange(32, dtype=np.int32)[:, None, None]
     j = xp.arange(n_segments, dtype=np.int32)[None, :, None]
@@ -40,20 +43,21 @@ def _position_refs(n_segments: int, xp=np):
 
 # --------------------------------------------------------------------------- vertical counting
 
-_NIBBLE_ROWS = 15  # rows per 4-bit counter group (15 is the largest count a nibble holds)
-_BYTE_GROUPS = 16  # nibble groups per byte counter (16 * 15 = 240 <= 255)
+NIBBLE_ROWS = 15  #: rows per 4-bit counter group (15 is the largest count a nibble holds)
+BYTE_GROUPS = 16  #: nibble groups per byte counter (16 * 15 = 240 <= 255)
+BYTE_ROWS = NIBBLE_ROWS * BYTE_GROUPS  #: buckets above this many rows count in int32
 _GROUP_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16)  # then 32, 64, ... groups
 _NIBBLE = 0x11111111
 _LOW_NIBBLES = 0x0F0F0F0F
 
 
-def _bucket(k: int) -> int:
+def bucket(k: int) -> int:
     """Padded row count for a query with ``k`` active pixels (a multiple of 15)."""
-    groups = -(-max(int(k), 1) // _NIBBLE_ROWS)
+    groups = -(-max(int(k), 1) // NIBBLE_ROWS)
     for g in _GROUP_BUCKETS:
         if groups <= g:
-            return g * _NIBBLE_ROWS
-    return next_pow2(groups) * _NIBBLE_ROWS
+            return g * NIBBLE_ROWS
+    return next_pow2(groups) * NIBBLE_ROWS
 
 
 def _nibble_group(rows, ids):
@@ -78,9 +82,9 @@ def _byte_counts(rows, ids):
     + l``. Each group of 15 rows is counted in nibbles (materialised first:
     letting XLA fuse them into the byte stage recomputes them per consumer).
     """
-    groups = ids.shape[0] // _NIBBLE_ROWS
+    groups = ids.shape[0] // NIBBLE_ROWS
     nibbles = [
-        _nibble_group(rows, ids[g * _NIBBLE_ROWS : (g + 1) * _NIBBLE_ROWS]) for g in range(groups)
+        _nibble_group(rows, ids[g * NIBBLE_ROWS : (g + 1) * NIBBLE_ROWS]) for g in range(groups)
     ]
     nibbles = lax.optimization_barrier(jnp.stack(nibbles))  # (groups, J, 4, 16)
     low = nibbles[0] & jnp.uint32(_LOW_NIBBLES)
@@ -114,7 +118,7 @@ def _two_groups(rows, ids):
     per slice (2.7 ms instead of 0.43 ms at 1.3x10^6 references without RAC,
     ``experiments/transposed_profile.py``).
     """
-    pad = jnp.full((_NIBBLE_ROWS,), rows.shape[0] - 1, ids.dtype)
+    pad = jnp.full((NIBBLE_ROWS,), rows.shape[0] - 1, ids.dtype)
     return jnp.concatenate([ids, pad])
 
 
@@ -124,12 +128,12 @@ def _counts(rows, ids, *, pad: bool = True):
     ``pad``: a one-group bucket gets a second group of zero rows (the last row
     of ``rows`` must then be the zero row; :func:`_two_groups`).
     """
-    if pad and ids.shape[0] == _NIBBLE_ROWS:
+    if pad and ids.shape[0] == NIBBLE_ROWS:
         ids = _two_groups(rows, ids)
-    if ids.shape[0] <= _BYTE_GROUPS * _NIBBLE_ROWS:
+    if ids.shape[0] <= BYTE_GROUPS * NIBBLE_ROWS:
         return _byte_counts(rows, ids)
     # more than 240 rows: blocks of 240 rows, byte counts widened to int32 and summed
-    block = _BYTE_GROUPS * _NIBBLE_ROWS
+    block = BYTE_GROUPS * NIBBLE_ROWS
 
     def body(i, acc):
         part = _byte_counts(rows, lax.dynamic_slice_in_dim(ids, i * block, block))
@@ -166,13 +170,12 @@ _DIRECT_GROUPS = 4  # nibble groups (60 rows) up to which the filter skips the b
 
 
 def _filter_one(rows, ids, inv, q_pop, *, rac: bool):
-    groups = ids.shape[0] // _NIBBLE_ROWS
+    groups = ids.shape[0] // NIBBLE_ROWS
     if groups == 1:
         ids, groups = _two_groups(rows, ids), 2
     if groups <= _DIRECT_GROUPS:
         nibbles = [
-            _nibble_group(rows, ids[g * _NIBBLE_ROWS : (g + 1) * _NIBBLE_ROWS])
-            for g in range(groups)
+            _nibble_group(rows, ids[g * NIBBLE_ROWS : (g + 1) * NIBBLE_ROWS]) for g in range(groups)
         ]
         s_list = _nibble_slices(lax.optimization_barrier(jnp.stack(nibbles)))
     else:
@@ -212,7 +215,7 @@ def _chain(op, xs):
 
 
 def _keys(s_list, inv, q_pop):
-    inv_q = jnp.float32(_INV_SCALE) / jnp.maximum(q_pop, 1).astype(jnp.float32)
+    inv_q = jnp.float32(INV_SCALE) / jnp.maximum(q_pop, 1).astype(jnp.float32)
     return [
         s.astype(jnp.float32) * jnp.minimum(inv[q].astype(jnp.float32), inv_q)
         for q, s in enumerate(s_list)
@@ -243,37 +246,6 @@ def _cells_one(s_list, inv, q_pop, *, rac: bool):
     keys = _keys(s_list, inv, q_pop) if rac else [s.astype(jnp.float32) for s in s_list]
     cell = _chain(jnp.maximum, keys)  # (J, 16)
     return _fold_lanes(jnp.maximum, cell)
-
-
-def _best_by_index(s, m, idx, *, wide: bool):
-    """Exact best ``(s, m, idx)`` of flat candidates (``s = -1``: none), ties -> lowest ``idx``.
-
-    ``idx`` may repeat only with equal ``(s, m)``. Lowest-index candidate of
-    the maximal integer-exact key first, then, while a candidate is strictly
-    better (cross-multiplication), the lowest-index strictly better one; with
-    ``m = 1`` (no RAC) the first step is already exact.
-    """
-    big = jnp.int32(_INVALID_INDEX)
-
-    def value(r):
-        hit = idx == r
-        return jnp.max(jnp.where(hit, s, -1)), jnp.max(jnp.where(hit, m, 1))
-
-    def better(s_c, m_c):
-        gt, _ = _compare(s, m, s_c, m_c, wide=wide)
-        return jnp.min(jnp.where(gt & (s >= 0), idx, big))
-
-    def body(state):
-        _, _, _, nxt = state
-        s_c, m_c = value(nxt)
-        return nxt, s_c, m_c, better(s_c, m_c)
-
-    key = s.astype(jnp.float32) / m.astype(jnp.float32)
-    k_max = jnp.max(key)
-    r0 = jnp.min(jnp.where(key >= k_max - jnp.abs(k_max) * jnp.float32(2.0**-20), idx, big))
-    s0, m0 = value(r0)
-    r, s_c, m_c, _ = lax.while_loop(lambda st: st[3] != big, body, (r0, s0, m0, better(s0, m0)))
-    return s_c, m_c, r
 
 
 def _first_true(mask, size: int):
@@ -308,7 +280,7 @@ def _resolve_one(seg_max, eligible, floor, rows, ids, pops, inv, q_pop, *, rac: 
     """
     n_seg = seg_max.shape[0]
     k_max = jnp.max(seg_max)
-    thr = k_max - k_max * jnp.float32(_SLACK if rac else 0.0)
+    thr = k_max - k_max * jnp.float32(FILTER_SLACK if rac else 0.0)
     cand = seg_max >= thr
     if eligible is not None:
         cand = cand & eligible
@@ -320,10 +292,10 @@ def _resolve_one(seg_max, eligible, floor, rows, ids, pops, inv, q_pop, *, rac: 
     sub_rows = rows[ids[:, None], sel[None, :]]  # (bucket, size, 16)
     sub_counts = _counts(sub_rows, jnp.arange(ids.shape[0]), pad=False)
     s_sub = jnp.stack(_slices(sub_counts)).reshape(-1)
-    refs = (_MIN_BLOCK * sel[None, :, None] + _position_refs(1, jnp)).reshape(-1)
+    refs = (SEGMENT * sel[None, :, None] + position_refs(1, jnp)).reshape(-1)
     if rac:
         m_sub = jnp.maximum(jnp.maximum(pops[:, sel].reshape(-1), q_pop), 1)
-        inv_q = jnp.float32(_INV_SCALE) / jnp.maximum(q_pop, 1).astype(jnp.float32)
+        inv_q = jnp.float32(INV_SCALE) / jnp.maximum(q_pop, 1).astype(jnp.float32)
         inv_sub = jnp.minimum(inv[:, sel].reshape(-1).astype(jnp.float32), inv_q)
         key_sub = s_sub.astype(jnp.float32) * inv_sub
     else:
@@ -331,8 +303,8 @@ def _resolve_one(seg_max, eligible, floor, rows, ids, pops, inv, q_pop, *, rac: 
         key_sub = s_sub.astype(jnp.float32)
     ok = key_sub >= thr
     if floor is not None:
-        ok = ok & _compare(s_sub, m_sub, floor[0], floor[1], wide=wide)[0]
-    s_c, m_c, r_c = _best_by_index(jnp.where(ok, s_sub, -1), m_sub, refs, wide=wide)
+        ok = ok & ranking.compare(s_sub, m_sub, floor[0], floor[1], wide=wide)[0]
+    s_c, m_c, r_c = ranking.best_by_index(jnp.where(ok, s_sub, -1), m_sub, refs, wide=wide)
     if floor is not None:  # nothing strictly better than the floor: it stays the best
         none = s_c < 0
         s_c, m_c, r_c = (jnp.where(none, f, x) for f, x in zip(floor, (s_c, m_c, r_c), strict=True))
@@ -357,18 +329,11 @@ def _better_segments(counts, pops, inv, q_pop, thr, cand, *, rac: bool, wide: bo
         m_list = [jnp.ones_like(s) for s in s_list]
     s_c, m_c, _ = cand
     hits = [
-        (k >= thr) & _compare(s, m, s_c, m_c, wide=wide)[0]
+        (k >= thr) & ranking.compare(s, m, s_c, m_c, wide=wide)[0]
         for k, s, m in zip(keys, s_list, m_list, strict=True)
     ]
     cell = _chain(jnp.logical_or, hits)  # (J, 16)
     return _fold_lanes(jnp.logical_or, cell)
-
-
-def _merge(best, new, start, *, wide: bool):
-    s, m, r = new
-    new = (s, m, jnp.where(s >= 0, start + r, _INVALID_INDEX))
-    keep = _better(best, new, wide=wide)
-    return tuple(jnp.where(keep, x, y) for x, y in zip(best, new, strict=True))
 
 
 def _resolve_impl(
@@ -391,8 +356,11 @@ def _resolve_impl(
         0,
     )
     cand, complete, thr = jax.vmap(one, axes)(seg_max, eligible, floor, rows, ids, pops, inv, q_pop)
-    merged = _merge(best, cand, start, wide=wide)
-    return cand, jnp.all(complete), thr, merged, _finish(merged, q_pop, rac=rac)
+    s, m, r = cand
+    new = (s, m, jnp.where(s >= 0, start + r, ranking.INVALID_INDEX))
+    merged = ranking.keep_better(best, new, wide=wide)
+    s, m, idx = merged
+    return cand, jnp.all(complete), thr, merged, (idx, ranking.scores(s, m, q_pop, rac=rac))
 
 
 def _better_impl(counts, pops, inv, q_pop, thr, cand, *, rac: bool, wide: bool):
@@ -401,26 +369,13 @@ def _better_impl(counts, pops, inv, q_pop, thr, cand, *, rac: bool, wide: bool):
     return jax.vmap(one, (0, None, None, 0, 0, 0))(counts, pops, inv, q_pop, thr, cand)
 
 
-def _finish(best, q_pop, *, rac: bool):
-    """``(idx, score)`` of the running best: the score is ``S_w`` (``S`` without RAC)."""
-    s, m, idx = best
-    score = s.astype(jnp.float32)
-    if rac:
-        score = q_pop.astype(jnp.float32) * score / m.astype(jnp.float32)
-    return idx, score
-
-
-_count_kernel = Compiled(_count_impl)
-_filter_kernel = Compiled(_filter_impl, ("rac",))
-_resolve_kernel = Compiled(_resolve_impl, ("rac", "wide"))
-_better_kernel = Compiled(_better_impl, ("rac", "wide"))
+count_kernel = Compiled(_count_impl)
+filter_kernel = Compiled(_filter_impl, ("rac",))
+resolve_kernel = Compiled(_resolve_impl, ("rac", "wide"))
+better_kernel = Compiled(_better_impl, ("rac", "wide"))
 
 
 @functools.lru_cache(maxsize=32)
-def _initial_best(n_q: int):
+def initial_best(n_q: int):
     """The running best before any block (immutable device arrays, so cached)."""
-    return (
-        jnp.full((n_q,), -1, jnp.int32),
-        jnp.ones((n_q,), jnp.int32),
-        jnp.full((n_q,), _INVALID_INDEX, jnp.int32),
-    )
+    return ranking.initial_best(n_q)

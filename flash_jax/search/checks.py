@@ -1,0 +1,178 @@
+"""Argument checks shared by the search engine (and the count baselines).
+
+Every check raises a TypeError for a value of the wrong type and a
+ValueError for a value out of range, naming the argument and the value.
+
+What a raw packed array can and cannot tell: a uint32 ``(n, n_words)`` array
+carries its word count only. Frames of two sizes with the same word count
+(80x70 = 5,600 pixels and 86x65 = 5,590 pixels both pack to 175 words) are
+indistinguishable unless a pixel past the smaller frame is set. An index
+that knows its frame size (built with ``frame_size``) therefore rejects
+queries with any *padding bit* set (a bit past ``W * H``, see
+:func:`check_padding`) and, when the caller states the queries' frame size,
+a different one (:func:`check_frame_size`); queries of another size whose
+padding bits happen to be zero cannot be detected from the array alone.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+MAX_PIXELS = 1 << 17  # the exact 2-limb comparison of ranking.compare holds up to here
+
+
+def next_pow2(n: int) -> int:
+    """The smallest power of two >= ``n`` (1 for ``n <= 1``)."""
+    return 1 << max(0, int(n - 1).bit_length())
+
+
+def _is_int(value) -> bool:
+    return not isinstance(value, bool | np.bool_) and isinstance(value, int | np.integer)
+
+
+def check_flag(name: str, value) -> bool:
+    """``value`` as a bool; TypeError naming ``name`` unless it is a bool (or numpy bool)."""
+    if not isinstance(value, bool | np.bool_):
+        raise TypeError(f"{name} must be True or False, got {value!r} ({type(value).__name__})")
+    return bool(value)
+
+
+def check_int(name: str, value) -> int:
+    """``value`` as an int; TypeError naming ``name`` unless it is an integer (not a bool)."""
+    if not _is_int(value):
+        raise TypeError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
+    return int(value)
+
+
+def check_chunk(ref_chunk, *, minimum: int = 1, name: str = "ref_chunk") -> int:
+    """``ref_chunk`` as an int; ValueError naming ``name`` unless a power of two >= ``minimum``."""
+    value = check_int(name, ref_chunk)
+    if value < minimum or value & (value - 1):
+        need = "a positive power of two" if minimum <= 1 else f"a power of two >= {minimum}"
+        raise ValueError(f"{name} must be {need}, got {ref_chunk!r}")
+    return value
+
+
+def check_positive(name: str, value) -> int:
+    """``value`` as an int, or ValueError naming ``name`` unless it is an integer >= 1."""
+    value = check_int(name, value)
+    if value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return value
+
+
+def check_top_k(top_k, n_refs: int, *, name: str = "top_k") -> int:
+    """``top_k`` (None = 1) as an int, or ValueError unless ``1 <= top_k <= n_refs``."""
+    k = 1 if top_k is None else top_k
+    if not _is_int(k):
+        raise TypeError(f"{name} must be a positive integer or None, got {top_k!r}")
+    if k < 1:
+        raise ValueError(f"{name} must be a positive integer or None, got {top_k!r}")
+    if k > n_refs:
+        raise ValueError(f"{name}={k} exceeds the database size {n_refs}")
+    return int(k)
+
+
+def check_same_words(query_words: int, ref_words: int, refs: str = "the references have") -> None:
+    """ValueError unless queries and references have the same words per packed frame."""
+    if query_words != ref_words:
+        raise ValueError(
+            f"queries have {query_words} words per frame but {refs} {ref_words}: "
+            "they were built with different frame sizes"
+        )
+
+
+def check_packed(name: str, arr):
+    """Packed frames: uint32 ``(n, n_words)`` with ``1 <= n_words`` and ``32 n_words <= 2**17``.
+
+    Returns ``arr`` itself (a numpy or JAX array; other sequences become numpy).
+    Raises TypeError for another dtype, ValueError for another shape.
+    """
+    if not hasattr(arr, "dtype") or not hasattr(arr, "shape"):
+        arr = np.asarray(arr)
+    if arr.dtype != np.uint32:
+        raise TypeError(
+            f"{name} must be packed uint32 frames (see flash_jax.pack_frames), "
+            f"got dtype {arr.dtype}"
+        )
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must have shape (n, n_words), got {tuple(arr.shape)}")
+    if arr.shape[1] == 0:
+        raise ValueError(f"{name} has zero words per frame")
+    if arr.shape[1] * 32 > MAX_PIXELS:
+        raise ValueError(
+            f"{name} has {arr.shape[1]} words ({arr.shape[1] * 32} bits); at most "
+            f"{MAX_PIXELS} pixels per frame are supported"
+        )
+    return arr
+
+
+def check_database(name: str, refs):
+    """:func:`check_packed` plus ValueError for an empty database; returns ``refs``."""
+    refs = check_packed(name, refs)
+    if refs.shape[0] == 0:
+        raise ValueError("the reference database is empty")
+    return refs
+
+
+def check_devices(devices) -> list:
+    """``devices`` (None = all of ``jax.devices()``) as a list; ValueError if empty or repeated."""
+    import jax  # noqa: PLC0415 (the other checks need no JAX)
+
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices is empty: give at least one device")
+    if len(set(devices)) != len(devices):
+        raise ValueError(f"devices must be distinct, got {devices}")
+    return devices
+
+
+def frame_pixels(frame_size, n_words: int, *, name: str = "packed_refs") -> int:
+    """``W * H`` of ``frame_size = (W, H)`` (``32 n_words`` for None), checked vs ``n_words``."""
+    if frame_size is None:
+        return 32 * int(n_words)
+    try:
+        width, height = frame_size
+    except (TypeError, ValueError):
+        raise TypeError(f"frame_size must be (width, height) or None, got {frame_size!r}") from None
+    width, height = check_positive("frame width", width), check_positive("frame height", height)
+    n_pixels = width * height
+    if -(-n_pixels // 32) != n_words:
+        raise ValueError(
+            f"{name} have {n_words} words per frame, but {width}x{height} frames "
+            f"need {-(-n_pixels // 32)}"
+        )
+    return n_pixels
+
+
+def check_padding(name: str, packed, n_pixels: int, frame_size=None) -> None:
+    """ValueError if a frame of ``packed`` has a bit set past pixel ``n_pixels`` (its padding).
+
+    ``packed``: uint32 ``(n, n_words)`` (numpy or JAX; only the last word is read).
+    """
+    n_words = int(packed.shape[1])
+    spare = 32 * n_words - int(n_pixels)
+    if spare <= 0 or packed.shape[0] == 0:
+        return
+    last = np.asarray(packed[:, -1])
+    bad = np.flatnonzero(last >> np.uint32(32 - spare))
+    if bad.size:
+        size = "" if frame_size is None else f" of {frame_size[0]}x{frame_size[1]} frames"
+        raise ValueError(
+            f"{name} have padding bits set past pixel {n_pixels}{size} (frame {int(bad[0])} "
+            f"and {bad.size - 1} more): they come from another frame size, or are corrupt"
+        )
+
+
+def check_frame_size(frame_size, index_frame_size, *, what: str = "the index") -> None:
+    """ValueError if queries of ``frame_size`` cannot query frames of ``index_frame_size``.
+
+    Either may be None (unknown): then nothing is checked.
+    """
+    if frame_size is None or index_frame_size is None:
+        return
+    mine, theirs = tuple(int(v) for v in index_frame_size), tuple(int(v) for v in frame_size)
+    if mine != theirs:
+        raise ValueError(
+            f"query frames are {theirs[0]}x{theirs[1]} but {what} holds {mine[0]}x{mine[1]} frames"
+        )
