@@ -38,9 +38,9 @@ import numpy as np
 from flash_jax.atomic import atomic_path
 from flash_jax.bench import generate_frames
 from flash_jax.search import (
+    CostModel,
     build_transposed_index,
     flash_match,
-    measured_model,
     prefer_transposed,
     prepare_refs,
     transposed_match,
@@ -119,10 +119,7 @@ def main():
     options = {} if args.query_batch is None else {"query_batch": args.query_batch}
     if args.ranking != "auto":
         options["host_ranking"] = args.ranking == "host"
-    t0 = time.perf_counter()
-    model = measured_model(n_words=N_WORDS)  # the layout choice's cost model, measured here
-    print(f"cost model calibrated in {time.perf_counter() - t0:.1f} s: {model}", flush=True)
-    rows = []
+    rows, models = [], {}
     for n in args.sizes:
         refs, _ = generate_frames(n, 27, seed=0)
         t0 = time.perf_counter()
@@ -131,6 +128,10 @@ def main():
         prepared = prepare_refs(refs)
         del refs
         print(f"N={n:,}: transposed index built in {build_s:.1f} s", flush=True)
+        t0 = time.perf_counter()  # the layout choice's cost model, measured on these indexes
+        model = CostModel.calibrate(dense=prepared, transposed=index)
+        models[n] = dataclasses.asdict(model)
+        print(f"cost model calibrated in {time.perf_counter() - t0:.1f} s: {model}", flush=True)
         dense_cache = {}
         for k in args.ks:
             queries = queries_with_k(rng, max(args.batches), k)
@@ -188,7 +189,7 @@ def main():
             f"(B, RAC); shared noisy machine (load at end {load}); ratios from one process"
         ),
         frame=FRAME,
-        cost_model=dataclasses.asdict(model),
+        cost_models=models,
     )
     args.out.mkdir(parents=True, exist_ok=True)
     with atomic_path(args.out / "transposed_vs_dense.json") as tmp:

@@ -47,6 +47,7 @@ class _Layouts:
     def __init__(self):
         self.dense: DenseIndex | None = None
         self.transposed: TransposedIndex | None = None
+        self.hybrid: HybridIndex | None = None  # both, with its measured cost model
 
 
 @dataclass(frozen=True, eq=False)
@@ -234,7 +235,9 @@ class ReferenceDatabase:
             return slots.dense
         if layout == "transposed":
             return slots.transposed
-        return HybridIndex(dense=slots.dense, transposed=slots.transposed)
+        if slots.hybrid is None:
+            slots.hybrid = HybridIndex(dense=slots.dense, transposed=slots.transposed)
+        return slots.hybrid
 
     def prepared(self, *, ref_chunk: int | None = None) -> DenseIndex:
         """The dense index (:meth:`index` with ``layout="dense"``).

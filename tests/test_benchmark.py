@@ -117,7 +117,7 @@ def test_main_writes_json_markdown_png(tmp_path, capsys):
     # blocks of one shape (few compilations); 1200 frames are streamed as 2 x 600
     argv = ["--quick", "--sizes", "600,1200", "--batches", "1,8", "--repeats", "1",
             "--block", "600", "--bandwidth-bytes", "4e6", "--check-queries", "1",
-            "--out", str(out)]  # fmt: skip
+            "--memory-sizes", "3000", "--out", str(out)]  # fmt: skip
     assert bm.main(argv) == 0
     report = json.loads((out / "throughput.json").read_text())
     for key in ("environment", "bandwidth", "cache", "workload", "methods", "results",
@@ -138,8 +138,14 @@ def test_main_writes_json_markdown_png(tmp_path, capsys):
     streamed = [r for r in rows if r["n_ref"] == 1200]
     assert streamed and all(r["streamed_blocks"] == 2 for r in streamed)
     assert any(s["method"] == "matmul" and s["n_ref"] == 1200 for s in report["skipped"])
+    memory = report["memory"]  # peak RSS of each layout's build, each in its own process
+    assert [m["layout"] for m in memory] == ["dense", "transposed", "hybrid"]
+    for m in memory:
+        assert m["n_refs"] == 3000 and m["packed_bytes"] == 3000 * 700
+        assert m["peak_rss"] >= m["db_peak_rss"] > m["packed_bytes"]
     md = (out / "throughput.md").read_text()
     assert "| method | N | B |" in md and "Streaming read measured here" in md
+    assert "## Memory of building each layout" in md and "| hybrid | 3,000 |" in md
     assert (out / "throughput.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "backend=" in capsys.readouterr().out
     assert not list(out.glob(".*.tmp"))

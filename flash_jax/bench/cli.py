@@ -14,6 +14,7 @@ import numpy as np
 
 from ..atomic import atomic_path
 from .machine import environment, measure_bandwidth
+from .memory import LAYOUTS, build_peak_rss
 from .report import add_ratios, markdown, measure_db_reads, plot, scaling, targets
 from .study import Config, Study, has_faiss
 from .workload import (
@@ -80,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--heavy", type=float, default=5e6, help=hidden)
     p.add_argument("--check-queries", type=int, default=8, help=hidden)
     p.add_argument("--bandwidth-bytes", type=float, default=2 << 30, help=hidden)
+    p.add_argument("--memory-sizes", type=_int_list, default=None,
+                   help="N at which to measure each layout's build peak RSS, in a child "
+                   "process (default 1e6; 1e5 with --quick; 0 = skip)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help=hidden)
     return p
 
@@ -122,9 +126,18 @@ def config_from_args(args) -> Config:
     return cfg
 
 
+def memory_sizes(args) -> list[int]:
+    """The N of the build-memory measurement (``--memory-sizes``; 0 skips it)."""
+    if args.memory_sizes is not None:
+        return [n for n in args.memory_sizes if n > 0]
+    return [100_000] if args.quick else [1_000_000]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the study; returns the exit status (0, or 1 when a peer disagrees)."""
     args = build_parser().parse_args(None if argv is None else list(argv))
+    if args.memory_sizes is not None and any(n < 0 for n in args.memory_sizes):
+        raise SystemExit(f"flash-vpr bench: --memory-sizes must be >= 0, got {args.memory_sizes}")
     cfg = config_from_args(args)
     t_start = time.perf_counter()
     env = environment()
@@ -148,6 +161,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     study.bandwidth = bw["streaming_B_per_s"]
     print(f"L3: {study.l3} bytes ({study.l3_source})", flush=True)
     db_read_s = measure_db_reads(cfg.sizes, cfg.block)
+    memory = []
+    for n in memory_sizes(args):
+        for layout in LAYOUTS:
+            row = build_peak_rss(n, layout, density=PRIMARY_DENSITY, seed=cfg.seed)
+            memory.append(row)
+            print(
+                f"build {layout:>10} N={n:,}: peak RSS {row['peak_rss'] / 2**30:.2f} GiB "
+                f"({row['excess_over_packed']:.2f}x the packed database above it) "
+                f"in {row['build_s']:.1f} s",
+                flush=True,
+            )
     try:
         study.run()
     except DisagreementError as err:
@@ -188,6 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "methods": {m: METHODS[m] for m in cfg.methods},
         "results": rows,
         "db_read_s": {int(k): v for k, v in db_read_s.items()},
+        "memory": memory,
         "scaling": scaling(rows),
         "targets": targets(rows, db_read_s),
         "skipped": cfg.skipped,

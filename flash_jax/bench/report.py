@@ -197,6 +197,24 @@ def markdown(report: dict) -> str:
             f"| {', '.join(f'{n:.0e}' for n in s['sizes'])} | {s['exponent']:.2f} "
             f"| {_fmt(s['exponent_n_ge_1e5'], '.2f')} |"
         )
+    if report.get("memory"):
+        lines += [
+            "",
+            "## Memory of building each layout (peak RSS, each in a fresh process)",
+            "",
+            "`above DB` = peak RSS after the build minus peak RSS with the database alone, "
+            "in units of the packed database (on CPU the layouts live in process memory: "
+            "about 1 per layout).",
+            "",
+            "| layout | N | packed GiB | DB alone GiB | peak GiB | above DB | build s |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        for m in report["memory"]:
+            lines.append(
+                f"| {m['layout']} | {m['n_refs']:,} | {m['packed_bytes'] / 2**30:.2f} "
+                f"| {m['db_peak_rss'] / 2**30:.2f} | {m['peak_rss'] / 2**30:.2f} "
+                f"| {m['excess_over_packed']:.2f}x | {m['build_s']:.1f} |"
+            )
     if report["skipped"]:
         lines += ["", "## Skipped", ""]
         lines += [

@@ -15,10 +15,12 @@ reference. The model has the shape of the two algorithms:
   transposed_wide_row`` above (int32 counters).
 
 The coefficients (seconds per reference) are not constants of the library:
-:meth:`CostModel.calibrate` measures them by timing the kernels themselves
-on a synthetic database on the default backend (a few seconds, compilation
-included), and :func:`measured_model` caches one model per (backend, words
-per frame). The transposed index is chosen when its summed cost is lower
+:meth:`CostModel.calibrate` measures them by timing the kernels themselves,
+on the indexes to choose between (a :class:`~flash_jax.search.HybridIndex`
+calibrates on its own two layouts at its first ``layout="auto"`` search, so
+the per-call overheads at its size are included) or on a synthetic database;
+:func:`measured_model` caches one synthetic-database model per (backend,
+words per frame). The transposed index is chosen when its summed cost is lower
 (ties go to the dense kernel). ``experiments/transposed_vs_dense.py`` checks
 the choice against the measured winner (committed under
 ``experiments/results/transposed/``).
@@ -34,8 +36,8 @@ import jax
 import numpy as np
 
 from .checks import check_positive
-from .dense import LANES_FROM, flash_match, prepare_refs
-from .transposed import build_transposed_index, recount, transposed_match
+from .dense import LANES_FROM, DenseIndex, prepare_refs
+from .transposed import TransposedIndex, build_transposed_index, recount
 from .transposed_programs import BYTE_ROWS, SEGMENT, bucket
 
 __all__ = ["CostModel", "measured_model", "prefer_transposed"]
@@ -61,8 +63,8 @@ class CostModel:
       transposed_wide_row: as ``transposed_row``, above 240 rows.
       host_recount: seconds per active pixel and candidate segment of 512
         references for the transposed host ranking's recount.
-      device_pass: seconds per query of the transposed device ranking,
-        fixed part (its programs' overhead).
+      device_pass: seconds of the transposed device ranking's extra
+        programs for one query (taken as one narrow transposed search).
       backend: the JAX backend it was measured on.
     """
 
@@ -81,6 +83,7 @@ class CostModel:
         for name, value in asdict(self).items():
             if name != "backend" and not (isinstance(value, float) and value >= 0):
                 raise ValueError(f"CostModel.{name} must be a float >= 0, got {value!r}")
+        # (infinite costs are allowed: a layout or path that must never be chosen)
 
     def dense_cost(self, n_queries: int) -> float:
         """Seconds per reference of the dense kernel for a batch of ``n_queries``."""
@@ -111,41 +114,70 @@ class CostModel:
         return self.host_recount * k * n_cand <= device
 
     @classmethod
-    def calibrate(cls, *, n_words: int = 175, n_refs: int = CALIBRATION_REFS) -> CostModel:
-        """Measure the coefficients on the default backend (a few seconds).
+    def calibrate(
+        cls,
+        *,
+        dense: DenseIndex | None = None,
+        transposed: TransposedIndex | None = None,
+        n_words: int = 175,
+        n_refs: int = CALIBRATION_REFS,
+    ) -> CostModel:
+        """Measure the coefficients on the machine at hand by timing the kernels.
 
-        Times :func:`flash_jax.flash_match` (batches of 1, 16 and 64) and
-        :func:`flash_jax.transposed_match` (buckets of 30, 240, 480 and 960
-        rows, host and device ranking) on ``n_refs`` synthetic references of
-        ``n_words`` words with 27 active pixels each; each figure is the
-        median of 3 timed calls after a warm-up (compile) call.
+        Times :meth:`DenseIndex.search` (batches of 1, 16 and 64) and
+        :meth:`TransposedIndex.search` (8 queries with the fewest active
+        pixels of the buckets of 30, 240, 480 and 960 rows); each figure is
+        the fastest of 3 timed calls after a warm-up (compile) call (other
+        processes only ever slow a call down).
+
+        Args:
+          dense, transposed: the indexes to time (both or neither), e.g. a
+            :class:`HybridIndex`'s: the costs then include the per-call
+            overheads at that database size, so the choice is right for it.
+          n_words, n_refs: without indexes, a synthetic database of
+            ``n_refs`` references of ``n_words`` words (27 active pixels each)
+            is built and timed.
+
+        Returns:
+          A :class:`CostModel` (seconds per reference of the timed database).
         """
-        n_words = check_positive("n_words", n_words)
-        n_refs = check_positive("n_refs", n_refs)
         rng = np.random.default_rng(0)
-        n_pixels = 32 * n_words
-        refs = _sparse_frames(rng, n_refs, min(CALIBRATION_ACTIVE, n_pixels), n_words)
-        dense = prepare_refs(refs)
-        trans = build_transposed_index(refs)
-        per_ref = 1.0 / n_refs
+        if (dense is None) != (transposed is None):
+            raise ValueError("give both indexes (dense and transposed) or neither")
+        if dense is None:
+            n_words = check_positive("n_words", n_words)
+            n_refs = check_positive("n_refs", n_refs)
+            refs = _sparse_frames(rng, n_refs, min(CALIBRATION_ACTIVE, 32 * n_words), n_words)
+            dense, transposed = prepare_refs(refs), build_transposed_index(refs)
+            del refs
+        n_words, n_pixels = dense.n_words, transposed.n_pixels
+        per_ref = 1.0 / dense.n_refs
+
+        def frames(n, active):
+            return _sparse_frames(rng, n, min(active, n_pixels), n_words, n_pixels=n_pixels)
 
         def dense_time(b):
-            q = _sparse_frames(rng, b, min(CALIBRATION_ACTIVE, n_pixels), n_words)
-            return _median_time(lambda: flash_match(q, dense)) * per_ref
+            q = frames(b, CALIBRATION_ACTIVE)
+            return _fastest(lambda: dense.search(q)) * per_ref
 
         d1 = dense_time(1)
         (b1, t1), (b2, t2) = ((b, dense_time(b)) for b in _BATCH_POINTS)
         slope = max((t2 - t1) / (b2 - b1), 0.0)
 
-        def trans_time(rows, **options):
-            q = _sparse_frames(rng, _TRANSPOSED_QUERIES, min(rows, n_pixels), n_words)
-            run = lambda: transposed_match(q, trans, **options)  # noqa: E731
-            return _median_time(run) * per_ref / _TRANSPOSED_QUERIES
+        def trans_time(rows, model):
+            # the fewest active pixels of the bucket (more only add ties to rank)
+            q = frames(_TRANSPOSED_QUERIES, _smallest_in_bucket(rows))
+            run = lambda: transposed.search(q, cost_model=model)  # noqa: E731
+            return _fastest(run) * per_ref / _TRANSPOSED_QUERIES
 
-        times = {rows: trans_time(rows) for rows in _ROW_POINTS}
-        narrow = _line(_ROW_POINTS[0], times[_ROW_POINTS[0]], _ROW_POINTS[1], times[_ROW_POINTS[1]])
-        wide = _line(_ROW_POINTS[2], times[_ROW_POINTS[2]], _ROW_POINTS[3], times[_ROW_POINTS[3]])
-        device = trans_time(_ROW_POINTS[0], host_ranking=False) * n_refs
+        host_recount = _recount_time(rng)
+        p = _ROW_POINTS
+        # timed with the host ranking throughout (an infinite device cost says so): the
+        # calibration queries have few candidate segments, and nothing here needs a model
+        host_only = cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, host_recount, float("inf"))
+        times = {rows: trans_time(rows, host_only) for rows in p}
+        narrow = _line(p[0], times[p[0]], p[1], times[p[1]])
+        wide = _line(p[2], times[p[2]], p[3], times[p[3]])
         return cls(
             dense_query=float(d1),
             dense_batch=float(max(t1 - slope * b1, 0.0)),
@@ -154,8 +186,8 @@ class CostModel:
             transposed_row=narrow[1],
             transposed_wide_query=wide[0],
             transposed_wide_row=wide[1],
-            host_recount=_recount_time(rng),
-            device_pass=float(device),
+            host_recount=host_recount,
+            device_pass=float(times[p[0]] * dense.n_refs),
             backend=jax.default_backend(),
         )
 
@@ -218,32 +250,42 @@ def _active_pixels(n_queries, active_pixels) -> np.ndarray:
     return ks
 
 
+def _smallest_in_bucket(rows: int) -> int:
+    """The fewest active pixels whose bucket is ``rows``."""
+    k = rows
+    while k > 1 and bucket(k - 1) == rows:
+        k -= 1
+    return k
+
+
 def _line(x1, y1, x2, y2) -> tuple[float, float]:
     """``(intercept, slope)`` through two points, both clipped at 0."""
     slope = max((y2 - y1) / (x2 - x1), 0.0)
     return float(max(y1 - slope * x1, 0.0)), float(slope)
 
 
-def _sparse_frames(rng, n: int, active: int, n_words: int) -> np.ndarray:
-    """``n`` packed frames of ``n_words`` words with exactly ``active`` pixels each."""
+def _sparse_frames(rng, n: int, active: int, n_words: int, *, n_pixels=None) -> np.ndarray:
+    """``n`` packed frames of ``n_words`` words with ``active`` of ``n_pixels`` pixels each."""
+    n_pixels = 32 * n_words if n_pixels is None else n_pixels
     out = np.zeros((n, n_words), np.uint32)
-    pix = np.argsort(rng.random((n, 32 * n_words)), axis=1)[:, :active] if n <= 64 else None
+    pix = np.argsort(rng.random((n, n_pixels)), axis=1)[:, :active] if n <= 64 else None
     if pix is None:  # many frames: sampling with rare repeats is close enough for timing
-        pix = rng.integers(0, 32 * n_words, (n, active))
+        pix = rng.integers(0, n_pixels, (n, active))
     rows = np.repeat(np.arange(n), active)
     flat = pix.reshape(-1)
     np.bitwise_or.at(out, (rows, flat // 32), np.uint32(1) << (flat % 32).astype(np.uint32))
     return out
 
 
-def _median_time(fn, repeats: int = 3) -> float:
-    jax.block_until_ready(fn())  # compile
+def _fastest(fn, repeats: int = 3) -> float:
+    """Seconds of the fastest of ``repeats`` calls after a warm-up (compile) call."""
+    jax.block_until_ready(fn())
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return float(min(times))
 
 
 def _recount_time(rng, k: int = 30, n_cand: int = 16, n_segments: int = 64) -> float:
@@ -251,4 +293,4 @@ def _recount_time(rng, k: int = 30, n_cand: int = 16, n_segments: int = 64) -> f
     rows = rng.integers(0, 1 << 32, (k + 1, n_segments, 16), dtype=np.uint32)
     pixels = np.arange(k)
     segs = np.sort(rng.choice(n_segments, n_cand, replace=False))
-    return _median_time(lambda: recount(rows, pixels, segs), repeats=5) / (k * n_cand)
+    return _fastest(lambda: recount(rows, pixels, segs), repeats=5) / (k * n_cand)

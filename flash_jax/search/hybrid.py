@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .checks import check_flag, check_frame_size, check_packed, check_positive, check_top_k
-from .choice import CostModel, measured_model
+from .choice import CostModel
 from .dense import DenseIndex, prepare_refs
 from .transposed import TransposedIndex, build_transposed_index
 
@@ -42,13 +42,14 @@ class HybridIndex:
       dense: the :class:`~flash_jax.search.DenseIndex`.
       transposed: the :class:`~flash_jax.search.TransposedIndex`.
       cost_model: the :class:`~flash_jax.search.CostModel` of the choice;
-        None = :func:`~flash_jax.search.measured_model` (calibrated on this
-        machine at the first ``layout="auto"`` search, then cached).
+        None = measured on this index at the first ``layout="auto"`` search
+        (:meth:`model`), then kept.
     """
 
     dense: DenseIndex
     transposed: TransposedIndex
     cost_model: CostModel | None = field(default=None, compare=False)
+    _calibrated: list = field(default_factory=list, init=False, compare=False, repr=False)
 
     def __post_init__(self):
         if not isinstance(self.dense, DenseIndex):
@@ -108,10 +109,18 @@ class HybridIndex:
         return self.dense.frame_size
 
     def model(self) -> CostModel:
-        """The cost model of the choice (calibrated on first use when none was given)."""
+        """The cost model of the choice: ``cost_model``, or measured on this index once.
+
+        Without a given model the first call times both layouts of this index
+        (:meth:`CostModel.calibrate`; about a dozen searches, compilation
+        included) and keeps the result.
+        """
         if self.cost_model is not None:
             return self.cost_model
-        return measured_model(n_words=self.dense.n_words)
+        if not self._calibrated:
+            model = CostModel.calibrate(dense=self.dense, transposed=self.transposed)
+            self._calibrated.append(model)
+        return self._calibrated[0]
 
     def search(
         self,

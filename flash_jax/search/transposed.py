@@ -318,17 +318,21 @@ def _search_device(ids, q_pop, index: TransposedIndex, *, rac: bool):
     return best, result
 
 
-def _host_affordable(k: int, n_cand: int, rows: int, n_segments: int, model) -> bool:
+def _host_affordable(k: int, n_cand: int, rows: int, n_segments: int, model, n_words: int) -> bool:
     """Whether ranking ``n_cand`` candidate segments on the host beats the device passes.
 
-    With a cost model (:class:`flash_jax.search.CostModel`, measured on this
-    machine) its :meth:`~flash_jax.search.CostModel.host_affordable`; without
-    one a work count: the host recounts ``k * n_cand`` (pixel, segment)
-    pairs, the device passes count ``rows * n_segments`` (row, segment)
-    pairs, 16 words each either way.
+    Recounting one segment on the host is never dearer than the device's own
+    count of the whole block; beyond that the cost model decides
+    (:meth:`flash_jax.search.CostModel.host_affordable`, measured on this
+    machine): ``model``, else the one of
+    :func:`flash_jax.search.measured_model`, calibrated on first need.
     """
+    if n_cand <= 1:
+        return True
     if model is None:
-        return k * n_cand <= rows * n_segments
+        from .choice import measured_model  # noqa: PLC0415 (choice times this module)
+
+        model = measured_model(n_words=n_words)
     return model.host_affordable(k, n_cand, rows, n_segments)
 
 
@@ -411,7 +415,8 @@ def _rank_host(launched, ids, q_pop, index: TransposedIndex, *, rac: bool, model
             cand = [c[:1] for c in cand]  # index of the maximum
         n_seg, rows_q = seg.shape[1], ids.shape[1]
         if any(
-            k_max[q] > 0 and not _host_affordable(int(q_pop[q]), len(c), rows_q, n_seg, model)
+            k_max[q] > 0
+            and not _host_affordable(int(q_pop[q]), len(c), rows_q, n_seg, model, index.n_words)
             for q, c in enumerate(cand)
         ):
             dev = tuple(jnp.asarray(np.array(col, np.int32)) for col in zip(*best, strict=True))
