@@ -162,7 +162,9 @@ class HybridIndex:
         dense = lambda q: self.dense.search(q, k=k, rac=rac, query_batch=query_batch)  # noqa: E731
         if layout == "dense" or k is not None and layout == "auto":
             return dense(queries)
-        model = self.cost_model
+        # the model known so far (given or measured here) also decides the transposed
+        # host-vs-device ranking; None lets that index use its own default
+        model = self.cost_model or (self._calibrated[0] if self._calibrated else None)
         trans = lambda q: self.transposed.search(q, k=k, rac=rac, cost_model=model)  # noqa: E731
         if layout == "transposed":
             return trans(queries)
