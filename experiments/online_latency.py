@@ -45,7 +45,7 @@ import numpy as np
 
 import flash_jax as fj
 from flash_jax.atomic import atomic_path
-from flash_jax.benchmark import environment, measure_bandwidth
+from flash_jax.bench.machine import environment, measure_bandwidth
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "online_latency"
 SEARCH_PATHS = {

@@ -590,8 +590,8 @@ def cmd_eval(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .benchmark import build_parser as bench_parser
-    from .benchmark import main as bench_main
+    from .bench.cli import build_parser as bench_parser
+    from .bench.cli import main as bench_main
 
     known, _ = bench_parser().parse_known_args(args.bench_args)
     _check_output_folder(known.out, "--out")
@@ -909,7 +909,7 @@ def main(argv=None) -> int:
     rest = [a for a in argv if a != "--debug"]
     if rest[:1] == ["bench"] and any(h in rest[1:] for h in ("-h", "--help")):
         # the benchmark has its own options: show them, not the wrapper's
-        from .benchmark import main as bench_main
+        from .bench.cli import main as bench_main
 
         return bench_main(rest[1:])
     if rest[:1] == ["bench"]:

@@ -519,7 +519,7 @@ def test_bad_options_exit_2(tmp_path, events_file, capsys, argv):
 
 @pytest.mark.parametrize("case", ["under-a-file", "file"])
 def test_bench_refuses_a_bad_out_before_running(tmp_path, capsys, monkeypatch, case):
-    import flash_jax.benchmark as benchmark
+    import flash_jax.bench.cli as benchmark
 
     def no_run(*args, **kwargs):
         raise AssertionError("the study started before --out was checked")
@@ -575,7 +575,7 @@ def test_every_exception_class_is_one_line(
 
 def test_bench_options_reach_the_benchmark(tmp_path, monkeypatch):
     # `flash-vpr bench --quick` used to be a usage error: argparse's REMAINDER dropped options
-    import flash_jax.benchmark as benchmark
+    import flash_jax.bench.cli as benchmark
 
     seen = []
     monkeypatch.setattr(benchmark, "main", lambda argv: seen.append(list(argv)) or 0)

@@ -533,3 +533,28 @@ def test_construction_accepts_exactly_what_load_reads_back(tmp_path_factory, del
     loaded = ReferenceDatabase.load(db.save(tmp_path_factory.mktemp("c") / "db.h5"))
     np.testing.assert_array_equal(loaded.packed, packed)
     np.testing.assert_array_equal(loaded.popcounts, true_counts)
+
+def test_index_is_built_once_per_layout_and_shared(db):
+    import flash_jax as fj
+
+    dense, trans = db.index(layout="dense"), db.index(layout="transposed")
+    assert isinstance(dense, fj.DenseIndex) and isinstance(trans, fj.TransposedIndex)
+    assert db.index(layout="dense") is dense and db.prepared() is dense
+    both = db.index(layout="auto")
+    assert both.dense is dense and both.transposed is trans  # "auto" reuses both
+    assert dense.frame_size == db.config.frame_size == trans.frame_size
+    queries = db.packed[:7]
+    want = db.match(queries)
+    for layout in ("dense", "transposed", "auto"):
+        idx, score = db.index(layout=layout).search(queries)
+        np.testing.assert_array_equal(np.asarray(idx), want[0])
+        np.testing.assert_array_equal(np.asarray(score), want[1])
+    # the Flash method searches a database through the same index
+    method = fj.get_method("flash")
+    prepared = method.prepare(db)
+    assert prepared.index is dense
+    idx, score = method.match(prepared, queries)
+    np.testing.assert_array_equal(np.asarray(idx), want[0])
+    with pytest.raises(ValueError, match="layout"):
+        db.index(layout="bitsliced")
+    assert db.subsample(2).index(layout="dense") is not dense

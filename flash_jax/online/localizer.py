@@ -59,12 +59,12 @@ from fractions import Fraction
 
 import numpy as np
 
-from .._chunks import check_positive
 from ..bits import pack_frames
 from ..database import ReferenceDatabase
 from ..events import EVENT_DTYPE, make_events, validate_events
 from ..frames import FrameConfig, frame_pixel_index
-from ..hybrid import LAYOUTS, HybridIndex
+from ..search import LAYOUTS, HybridIndex
+from ..search.checks import check_positive
 from ..windows import WindowGrid, as_window_us
 
 __all__ = [
