@@ -142,6 +142,30 @@ def test_top_k_matches_reference_and_flash_match(k, ref_chunk):
     assert single.shape == (1, k)
 
 
+@pytest.mark.parametrize("ref_chunk", [2048, 512], ids=["1-block", "3-blocks"])
+def test_top_k_when_fewer_segments_than_k_overlap_the_query(ref_chunk):
+    # one reference far into the database overlaps the query, all others score 0:
+    # the k best are that reference, then the lowest indices (once each)
+    frames = np.zeros((1500,) + SHAPE, bool)
+    frames[:, 0, 5] = True
+    frames[1400, 0, 5], frames[1400, 1, 1] = False, True
+    frames[700, 1, 1] = True  # a second overlap, in another segment and block
+    refs = pack_frames(frames)
+    query = np.zeros((1,) + SHAPE, bool)
+    query[0, 1, 1] = True
+    queries = pack_frames(query)
+    index = build_transposed_index(refs, frame_size=FRAME_SIZE, ref_chunk=ref_chunk)
+    for rac in (True, False):
+        for k in (1, 3, 600):
+            idx, score = transposed_match(queries, index, rac=rac, top_k=k)
+            want_idx = reference_match(queries, refs, rac=rac, k=k)[0]
+            np.testing.assert_array_equal(np.asarray(idx), want_idx)
+            d_idx, d_score = flash_match(queries, refs, rac=rac, top_k=k)
+            np.testing.assert_array_equal(np.asarray(idx), np.asarray(d_idx))
+            np.testing.assert_array_equal(np.asarray(score), np.asarray(d_score))
+    assert list(np.asarray(idx)[0, :3]) == [700, 1400, 0]  # no RAC: a tie at S = 1
+
+
 def test_top_k_of_the_whole_database_and_its_limits():
     rng = np.random.default_rng(21)
     refs = random_frames(rng, 40, 0.05)

@@ -453,6 +453,15 @@ def _host_top_k(rows, pixels, segs, pops, q_pop: int, n_valid: int, k: int, *, r
     return ranking.host_rank(s[keep], m[keep], local[keep], k)
 
 
+def _lowest_outside(segs: np.ndarray, n_valid: int, k: int) -> np.ndarray:
+    """The ``k`` lowest local indices below ``n_valid`` outside the segments ``segs`` (int64)."""
+    outside = np.ones(-(-n_valid // SEGMENT), bool)
+    outside[segs] = False
+    first = np.flatnonzero(outside)[: -(-k // SEGMENT) + 1]  # enough whole segments for k
+    local = (SEGMENT * first[:, None] + np.arange(SEGMENT)).reshape(-1)
+    return local[local < n_valid][:k].astype(np.int64)
+
+
 def _rank_host_top_k(launched, ids, q_pop, index: TransposedIndex, k: int, *, rac: bool):
     """The exact ``k`` best of a query block, ranked on the host (CPU indexes).
 
@@ -461,8 +470,10 @@ def _rank_host_top_k(launched, ids, q_pop, index: TransposedIndex, k: int, *, ra
     segments each hold a reference of at least that key, so the ``k``-th
     best reference does too, and every one of the ``k`` best lies in such a
     segment (the argument of :func:`_resolve_one`, with the ``k``-th maximum
-    for the first). They are recounted and ranked exactly; the block lists
-    merge in rank order. Returns ``(s, m, idx)``, int64 numpy ``(n_q, k)`` each.
+    for the first). When fewer than ``k`` segments have a positive maximum,
+    those are the candidates and the rest of the ``k`` are the lowest
+    indices outside them (all at key 0). They are recounted and ranked
+    exactly; the block lists merge in rank order. Returns ``(s, m, idx)``, int64 numpy ``(n_q, k)`` each.
     """
     n_q = ids.shape[0]
     slack = np.float32(FILTER_SLACK if rac else 0.0)
@@ -476,15 +487,18 @@ def _rank_host_top_k(launched, ids, q_pop, index: TransposedIndex, k: int, *, ra
         kk = min(k, seg.shape[1])
         for q in range(n_q):
             v = np.partition(seg[q], seg.shape[1] - kk)[seg.shape[1] - kk]  # kk-th largest
-            if v <= 0:  # every reference at key 0 is a candidate: the first ones win
-                local = np.arange(min(k, n_valid), dtype=np.int64)
-                s, m = np.zeros_like(local), np.ones_like(local)
-            else:
-                segs = np.flatnonzero(seg[q] >= v - v * slack)
-                pixels = ids[q, : q_pop[q]]
-                s, m, local = _host_top_k(
-                    rows_h, pixels, segs, pops_h, int(q_pop[q]), n_valid, k, rac=rac
-                )
+            # fewer than kk segments with a positive key: those are recounted, and
+            # the rest of the k come from key 0, where the lowest indices win
+            segs = np.flatnonzero(seg[q] > 0 if v <= 0 else seg[q] >= v - v * slack)
+            pixels = ids[q, : q_pop[q]]
+            s, m, local = _host_top_k(
+                rows_h, pixels, segs, pops_h, int(q_pop[q]), n_valid, k, rac=rac
+            )
+            if v <= 0:
+                fill = _lowest_outside(segs, n_valid, k)
+                s = np.concatenate([s, np.zeros_like(fill)])
+                m = np.concatenate([m, np.ones_like(fill)])
+                local = np.concatenate([local, fill])
             new = (s, m, start + local)
             merged = [np.concatenate([a, x]) for a, x in zip(lists[q], new, strict=True)]
             lists[q] = list(ranking.host_rank(*merged, k))
