@@ -170,9 +170,10 @@ def test_top_k_and_positions(db):
         assert np.array_equal(e.position, db.positions[e.index])
 
 
-def test_hybrid_index_input_and_no_rac(db):
+@pytest.mark.parametrize("kind", ["HybridIndex", "DenseIndex", "TransposedIndex"])
+def test_any_index_as_input_and_no_rac(db, kind):
     ev = _stream(np.random.default_rng(7), 200, 10_000)
-    index = fj.HybridIndex.build(db.packed, frame_size=FRAME)
+    index = getattr(fj, kind).build(db.packed, frame_size=FRAME)
     loc = Localizer(index, "1ms", frame_config=_config("1ms"), rac=False)
     ests = _run(loc, ev, [30, 90])
     packed, _ = _offline(db, ev, "1ms")
@@ -180,6 +181,8 @@ def test_hybrid_index_input_and_no_rac(db):
     idx, score = reference_top1(packed[busy], db.packed, rac=False)
     assert [e.index for e in ests if not e.empty] == idx.tolist()
     assert all(e.position is None for e in ests)
+    with pytest.raises(TypeError, match="rac"):
+        Localizer(index, "1ms", frame_config=_config("1ms"), rac="no")
     with pytest.raises(ValueError, match="words"):
         Localizer(index, "1ms")  # the default 86x65 config does not fit this index
 
@@ -332,7 +335,7 @@ def test_packet_forms_and_bad_input(db):
         Localizer(db, overload="ignore")
     with pytest.raises(ValueError, match="max_pending"):
         Localizer(db, max_pending=0)
-    with pytest.raises(TypeError, match="ReferenceDatabase or a HybridIndex"):
+    with pytest.raises(TypeError, match="ReferenceDatabase or a search index"):
         Localizer(db.packed)
     with pytest.raises(ValueError, match="frames are"):
         Localizer(db, frame_config=FrameConfig(sensor_size=SENSOR, frame_size=(8, 8)))

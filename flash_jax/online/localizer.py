@@ -64,7 +64,7 @@ from ..database import ReferenceDatabase
 from ..events import EVENT_DTYPE, make_events, validate_events
 from ..frames import FrameConfig, frame_pixel_index
 from ..search import LAYOUTS, HybridIndex
-from ..search.checks import check_positive
+from ..search.checks import check_flag, check_positive
 from ..windows import WindowGrid, as_window_us
 
 __all__ = [
@@ -220,9 +220,13 @@ class Localizer:
 
     Args:
       index_or_database: a :class:`flash_jax.ReferenceDatabase` (positions
-        and frame config come with it; the layouts ``layout`` needs are
-        built here, once, and cached in the database: ~10 s per 10^6
-        references for the transposed one) or a :class:`flash_jax.HybridIndex`.
+        and frame config come with it; its index for ``layout``,
+        :meth:`~flash_jax.ReferenceDatabase.index`, is built here, once, and
+        kept by the database: ~10 s per 10^6 references for the transposed
+        layout) or any search index (:class:`flash_jax.DenseIndex`,
+        :class:`~flash_jax.TransposedIndex`, :class:`~flash_jax.HybridIndex`,
+        :class:`~flash_jax.ShardedIndex`): every batch goes through its
+        ``search``.
       window: window duration (µs or a string such as ``"0.125ms"``); None =
         the database's (or ``frame_config``'s) window.
       frame_config: sensor and frame size of the queries; None = the
@@ -231,8 +235,9 @@ class Localizer:
       rac: Reference Activity Compensation.
       top_k: None (the best reference) or the number of best references per
         window (``Estimate.indices`` / ``scores``).
-      layout: ``"auto"``, ``"dense"`` or ``"transposed"``, as
-        :meth:`flash_jax.HybridIndex.match` (same matches, only speed differs).
+      layout: ``"auto"``, ``"dense"`` or ``"transposed"``: the database's
+        index to build, or the layout a :class:`~flash_jax.HybridIndex` uses
+        (same matches, only speed differs; ignored by single-layout indexes).
       t_start: start of window 0 (integer µs); None = the first event.
       max_batch: at most this many windows per search call (1 = every window
         searched on its own, the per-query path).
@@ -269,16 +274,16 @@ class Localizer:
         db = index_or_database
         if isinstance(db, ReferenceDatabase):
             base = db.config if frame_config is None else frame_config
-            self._database, self._index, n_refs = db, None, len(db)
+            self._database, n_refs = db, len(db)
             if n_refs == 0:
                 raise ValueError("the reference database is empty")
-        elif isinstance(db, HybridIndex):
+        elif all(hasattr(db, a) for a in ("search", "n_refs", "n_words")):
             base = FrameConfig() if frame_config is None else frame_config
-            self._database, self._index, n_refs = None, db, db.n_refs
+            self._database, n_refs = None, db.n_refs
         else:
             raise TypeError(
-                "index_or_database must be a ReferenceDatabase or a HybridIndex, got "
-                f"{type(db).__name__}"
+                "index_or_database must be a ReferenceDatabase or a search index "
+                f"(DenseIndex, TransposedIndex, HybridIndex, ShardedIndex), got {type(db).__name__}"
             )
         if not isinstance(base, FrameConfig):
             raise TypeError(f"frame_config must be a FrameConfig, got {type(base).__name__}")
@@ -288,10 +293,10 @@ class Localizer:
         )
         if self._database is not None:
             self._database.check_compatible(self.config)
-        elif self.config.n_words != db.dense.n_words:
+        elif self.config.n_words != db.n_words:
             raise ValueError(
                 f"{self.config.frame_size[0]}x{self.config.frame_size[1]} frames have "
-                f"{self.config.n_words} words but the index holds {db.dense.n_words}-word "
+                f"{self.config.n_words} words but the index holds {db.n_words}-word "
                 "references; pass the frame_config the index was built with"
             )
         if layout not in LAYOUTS:
@@ -302,7 +307,7 @@ class Localizer:
                 raise ValueError(f"top_k={top_k} exceeds the database size {n_refs}")
         if overload not in OVERLOAD_POLICIES:
             raise ValueError(f"overload must be one of {OVERLOAD_POLICIES}, got {overload!r}")
-        self.rac, self.top_k, self.layout = bool(rac), top_k, layout
+        self.rac, self.top_k, self.layout = check_flag("rac", rac), top_k, layout
         self.max_batch = check_positive("max_batch", max_batch)
         self.max_pending = (
             None if max_pending is None else check_positive("max_pending", max_pending)
@@ -314,10 +319,8 @@ class Localizer:
         self.keep_frames = bool(keep_frames)
         self._clock = clock
         self._positions = None if self._database is None else self._database.positions
-        if self._database is not None:  # build the layouts now, not in the first push
-            self._database.prepared()
-            if layout != "dense":
-                self._database.transposed()
+        # the index is built now (a database's, once), not inside the first push
+        self._index = db if self._database is None else self._database.index(layout=layout)
         num, den = self.config.window_us.numerator, self.config.window_us.denominator
         self._num, self._den = num, den
         self._t0 = None if t_start is None else _whole_us("t_start", t_start)
@@ -480,9 +483,10 @@ class Localizer:
         Returns:
           ``(indices, scores)`` as numpy arrays, ``(n,)`` (``(n, top_k)`` with top_k).
         """
-        if self._database is not None:
-            return self._database.match(packed, rac=self.rac, top_k=self.top_k, layout=self.layout)
-        idx, score = self._index.match(packed, rac=self.rac, top_k=self.top_k, layout=self.layout)
+        options = {"layout": self.layout} if isinstance(self._index, HybridIndex) else {}
+        idx, score = self._index.search(
+            packed, k=self.top_k, rac=self.rac, frame_size=self.config.frame_size, **options
+        )
         return np.asarray(idx), np.asarray(score)
 
     # ------------------------------------------------------------------ internals

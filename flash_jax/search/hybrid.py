@@ -104,6 +104,11 @@ class HybridIndex:
         return self.dense.n_refs
 
     @property
+    def n_words(self) -> int:
+        """Words per packed frame (both layouts agree)."""
+        return self.dense.n_words
+
+    @property
     def frame_size(self) -> tuple[int, int] | None:
         """``(width, height)`` when built with one, else None."""
         return self.dense.frame_size
