@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..events import check_bool, check_int
+
 MAX_PIXELS = 1 << 17  # the exact 2-limb comparison of ranking.compare holds up to here
 
 
@@ -30,18 +32,8 @@ def _is_int(value) -> bool:
     return not isinstance(value, bool | np.bool_) and isinstance(value, int | np.integer)
 
 
-def check_flag(name: str, value) -> bool:
-    """``value`` as a bool; TypeError naming ``name`` unless it is a bool (or numpy bool)."""
-    if not isinstance(value, bool | np.bool_):
-        raise TypeError(f"{name} must be True or False, got {value!r} ({type(value).__name__})")
-    return bool(value)
-
-
-def check_int(name: str, value) -> int:
-    """``value`` as an int; TypeError naming ``name`` unless it is an integer (not a bool)."""
-    if not _is_int(value):
-        raise TypeError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
-    return int(value)
+# the flag and integer rules of the whole package (bools and floats refused, never truncated)
+check_flag = check_bool
 
 
 def check_chunk(ref_chunk, *, minimum: int = 1, name: str = "ref_chunk") -> int:
