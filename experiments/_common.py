@@ -19,7 +19,7 @@ import flash_jax as fj
 
 RESULTS = Path(__file__).resolve().parent.parent / "results"
 
-#: Ground-truth tolerance per position kind (method.md section 5; synthetic: metres).
+#: Ground-truth tolerance per position kind (method specification, section 5; synthetic: m).
 DEFAULT_TOLERANCE = {"metres": 0.5, "latlon": 70.0, "percent": 2.0, "frame": 2.0}
 
 #: Synthetic traverse length of the experiments (s): a 5 m route keeps the 0.125 ms and

@@ -1,6 +1,6 @@
 """TCM CDF at 0.125 ms windows for every method (the paper's Fig. "Time between Correct Match").
 
-The time between correct matches (TCM, method.md section 5) needs queries
+The time between correct matches (TCM, the method specification, section 5) needs queries
 that are consecutive windows, so the queries are runs of consecutive windows
 (:class:`flash_jax.QuerySubset` with ``blocks``), evenly spread over the
 traverse, each preceded by unscored lead-in windows covering the largest

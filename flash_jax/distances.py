@@ -27,8 +27,9 @@ did not fit saturated when the frames were made) and is laid out once in
 pixel-major chunks ``(n_chunks, n_pixels, chunk)`` (:func:`prepare_counts`);
 each chunk is widened to int32 inside the kernel only. A ``lax.scan`` over
 chunks carries each query's running best (pipelined: step ``c`` computes the
-distances of chunk ``c`` and reduces those of chunk ``c - 1``; see
-``docs/perf-notes.md`` items 2 and 4), so scratch is O(query_batch x chunk).
+distances of chunk ``c`` and reduces those of chunk ``c - 1``: XLA:CPU runs
+the distance loop scalar when it is fused into the reduction, and twice when a
+running best is carried elementwise), so scratch is O(query_batch x chunk).
 A short last query batch is padded and the last chunk masked: repeated calls
 of the same shapes never recompile.
 """

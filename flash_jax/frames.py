@@ -11,7 +11,7 @@ Conventions:
   ``(x * W' // W, y * H' // H)`` of a ``W' x H'`` frame, so every sensor pixel
   lands in exactly one frame pixel; the default 86x65 is the 0.25 resize of
   the DAVIS346 (346x260) that the paper's percentages imply (its text says
-  86x45; see method.md section 2). ``frame_size == sensor_size`` means no
+  86x45; see the method specification, section 2). ``frame_size == sensor_size`` means no
   downsampling;
 * frame stacks are ``(n_windows, H, W)`` row-major; polarity is ignored
   (binary frames mark "any event", counts add ON and OFF);

@@ -534,6 +534,7 @@ def test_construction_accepts_exactly_what_load_reads_back(tmp_path_factory, del
     np.testing.assert_array_equal(loaded.packed, packed)
     np.testing.assert_array_equal(loaded.popcounts, true_counts)
 
+
 def test_index_is_built_once_per_layout_and_shared(db):
     import flash_jax as fj
 

@@ -1,7 +1,7 @@
 """Tests for flash_jax.frames: binary, count and packed frames.
 
 Every builder is compared with a plain Python loop over the events
-(:func:`reference_counts`), which applies the definitions of method.md
+(:func:`reference_counts`), which applies the definitions of the method specification
 sections 1-2 with ``Fraction`` window arithmetic and integer downsampling.
 """
 

@@ -52,7 +52,7 @@ def test_as_window_us_parses(value, expected):
 
 
 def test_paper_window_sizes_are_exact():
-    # method.md section 1: 0.015625 ... 1 ms; each is 1000 * ms as an exact fraction.
+    # the paper's windows, 0.015625 ... 1 ms; each is 1000 * ms as an exact fraction.
     for ms in ("0.015625", "0.03125", "0.0625", "0.125", "0.25", "0.5", "0.75", "1"):
         assert as_window_us(f"{ms}ms") == Fraction(ms) * 1000
         assert as_window_us(float(ms) * 1000) == Fraction(ms) * 1000

@@ -4,8 +4,8 @@
 ``load_traverse("qcr", "bags_2022-03-28-11-51-26", root=...)``: events from
 the dataset's files (:mod:`flash_jax.readers`) plus ground-truth positions
 (Brisbane: GPS lat/lon from NMEA, :mod:`.brisbane`; QCR: route percent from
-annotated place times, :mod:`.qcr`). Facts about the datasets:
-``docs/method.md`` section 7.
+annotated place times, :mod:`.qcr`). Each loader's docstring states its
+folder layout, clock alignment and ground truth.
 """
 
 from __future__ import annotations

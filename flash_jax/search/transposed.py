@@ -473,7 +473,8 @@ def _rank_host_top_k(launched, ids, q_pop, index: TransposedIndex, k: int, *, ra
     for the first). When fewer than ``k`` segments have a positive maximum,
     those are the candidates and the rest of the ``k`` are the lowest
     indices outside them (all at key 0). They are recounted and ranked
-    exactly; the block lists merge in rank order. Returns ``(s, m, idx)``, int64 numpy ``(n_q, k)`` each.
+    exactly; the block lists merge in rank order. Returns ``(s, m, idx)``,
+    int64 numpy ``(n_q, k)`` each.
     """
     n_q = ids.shape[0]
     slack = np.float32(FILTER_SLACK if rac else 0.0)
