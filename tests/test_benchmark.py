@@ -149,3 +149,18 @@ def test_main_writes_json_markdown_png(tmp_path, capsys):
     assert (out / "throughput.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "backend=" in capsys.readouterr().out
     assert not list(out.glob(".*.tmp"))
+
+
+def test_build_memory_is_the_childs_own_peak_not_the_parents():
+    # the child is forked from this (large) process: its peak must not include ours
+    from flash_jax.bench.memory import build_peak_rss
+
+    ballast = np.ones(1 << 30, np.uint8)  # 1 GiB resident in the parent
+    ballast[::4096] = 2
+    with open("/proc/self/status") as f:
+        parent = next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmRSS:"))
+    row = build_peak_rss(2000, "dense", density=27)
+    assert row["peak_rss"] >= row["db_peak_rss"] > row["packed_bytes"]
+    # a fresh interpreter with jax holds far less than this test process plus the ballast
+    assert row["db_peak_rss"] < parent - ballast.nbytes // 2
+    del ballast

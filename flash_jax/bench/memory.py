@@ -1,7 +1,8 @@
 """Peak resident memory of building each index layout, each in a fresh process.
 
 A child process generates the workload database (``N`` packed frames), reads
-its peak RSS, builds one layout (``dense``: :class:`flash_jax.DenseIndex`,
+its peak RSS (``VmHWM`` of ``/proc/self/status``: the peak of the child's own
+image; ``ru_maxrss`` would report the parent's RSS at the fork), builds one layout (``dense``: :class:`flash_jax.DenseIndex`,
 ``transposed``: :class:`flash_jax.TransposedIndex`, ``hybrid``: both) and
 reads the peak RSS again. The excess over the database alone is what the
 build costs; on CPU the device arrays live in the same process memory, so it
@@ -25,6 +26,15 @@ from flash_jax.bench.workload import generate_frames
 from flash_jax.search import DenseIndex, HybridIndex, TransposedIndex
 
 def peak():
+    # VmHWM is this process image's own peak: ru_maxrss carries the parent's RSS at
+    # fork over the exec, so a child of a large process reported the parent's peak
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 n, density, seed, layout, width, height = sys.argv[1:7]
