@@ -271,6 +271,7 @@ def cmd_localize(args) -> int:
     from .frames import FrameConfig
     from .online import Localizer, event_chunks, paced_packets
 
+    _check_output_file(args.out, "--out")
     db = ReferenceDatabase.load(args.database)
     chunks, sensor = event_chunks(
         args.events, sensor_size=args.sensor_size or db.config.sensor_size, format=args.format
@@ -424,6 +425,7 @@ _TABLE = (
 
 
 def _run_evaluation(args, windows, methods, out: Path) -> int:
+    _check_output_folder(out, "--out")  # before minutes of simulation and search
     import numpy as np
     from tqdm import tqdm
 

@@ -444,6 +444,34 @@ def test_bad_output_paths_are_refused_before_any_work(
     assert sorted(os.listdir(tmp_path)) == before
 
 
+@pytest.mark.parametrize("command", ["localize", "eval", "demo"])
+def test_bad_output_paths_of_localize_eval_demo_are_refused_before_any_work(
+    tmp_path, events_file, capsys, command, monkeypatch
+):
+    db = tmp_path / "db.h5"
+    assert _index(events_file, db) == 0
+    capsys.readouterr()
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    import flash_jax.cli as cli
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("work started before the output path was checked")
+
+    monkeypatch.setattr(ReferenceDatabase, "load", no_work)
+    monkeypatch.setattr(cli, "_traverses", no_work)
+    if command == "localize":
+        argv, needle = (
+            ["localize", str(db), str(events_file), "--out", str(afile / "e.csv")],
+            ("does not exist"),
+        )
+    else:  # eval / demo write a folder of tables and figures
+        argv, needle = [command, "--out", str(afile)], "is a file"
+    before = sorted(os.listdir(tmp_path))
+    _one_line_error(capsys, main(argv), needle)
+    assert sorted(os.listdir(tmp_path)) == before
+
+
 @pytest.mark.skipif(os.geteuid() == 0, reason="root may write anywhere")
 def test_an_unwritable_folder_is_refused(tmp_path, events_file, capsys):
     ro = tmp_path / "ro"
