@@ -2,9 +2,10 @@
 
 A child process generates the workload database (``N`` packed frames), reads
 its peak RSS (``VmHWM`` of ``/proc/self/status``: the peak of the child's own
-image; ``ru_maxrss`` would report the parent's RSS at the fork), builds one layout (``dense``: :class:`flash_jax.DenseIndex`,
-``transposed``: :class:`flash_jax.TransposedIndex`, ``hybrid``: both) and
-reads the peak RSS again. The excess over the database alone is what the
+image; ``ru_maxrss`` would report the parent's RSS at the fork), builds one
+layout (``dense``: :class:`flash_jax.DenseIndex`, ``transposed``:
+:class:`flash_jax.TransposedIndex`, ``hybrid``: both) and reads the peak RSS
+again. The excess over the database alone is what the
 build costs; on CPU the device arrays live in the same process memory, so it
 includes the layouts themselves (each about the packed size).
 """
