@@ -26,7 +26,7 @@ import numpy as np
 
 from .limits import check_allocation
 
-__all__ = ["WindowGrid", "as_window_us", "format_window", "window_grid"]
+__all__ = ["WindowGrid", "as_window_us", "format_window", "whole_us", "window_grid"]
 
 _UNITS = {
     "ns": Fraction(1, 1000),
@@ -194,15 +194,15 @@ def window_grid(events_t: np.ndarray, window_us, *, t_start=None, t_end=None) ->
         t_end = int(t[-1]) + 1
     if t.size > 1 and t[-1] < t[0]:
         raise ValueError("event timestamps are not sorted (the last is before the first)")
-    t_start = _as_int_time("t_start", t_start)
-    t_end = _as_int_time("t_end", t_end, exclusive_end=True)
+    t_start = whole_us("t_start", t_start)
+    t_end = whole_us("t_end", t_end, exclusive_end=True)
     if t_end < t_start:
         raise ValueError(f"t_end ({t_end}) is before t_start ({t_start})")
     n = int((t_end - t_start) // window)
     return WindowGrid(t_start=t_start, window_us=window, n_windows=n)
 
 
-def _as_int_time(name, value, *, exclusive_end: bool = False) -> int:
+def whole_us(name, value, *, exclusive_end: bool = False) -> int:
     """``value`` as a Python int of µs within int64, or TypeError/ValueError naming ``name``.
 
     An exclusive end may be ``2**63`` (one past the largest int64 timestamp).

@@ -339,6 +339,14 @@ def test_packet_forms_and_bad_input(db):
         Localizer(db.packed)
     with pytest.raises(ValueError, match="frames are"):
         Localizer(db, frame_config=FrameConfig(sensor_size=SENSOR, frame_size=(8, 8)))
+    # t_start is checked exactly, as offline: no float round trip for large integers
+    assert Localizer(db, t_start=2**62 + 1).t_start == 2**62 + 1
+    with pytest.raises(ValueError, match="whole number"):
+        Localizer(db, t_start=1.5)
+    with pytest.raises(ValueError, match="int64"):
+        Localizer(db, t_start=2.0**70)
+    with pytest.raises(TypeError, match="t_start"):
+        Localizer(db, t_start=True)
 
 
 # --------------------------------------------------------------------------- sources

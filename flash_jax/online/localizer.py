@@ -65,7 +65,7 @@ from ..events import EVENT_DTYPE, make_events, validate_events
 from ..frames import FrameConfig, frame_pixel_index
 from ..search import LAYOUTS, HybridIndex
 from ..search.checks import check_flag, check_positive
-from ..windows import WindowGrid, as_window_us
+from ..windows import WindowGrid, as_window_us, whole_us
 
 __all__ = [
     "SPAN_WINDOWS",
@@ -323,7 +323,7 @@ class Localizer:
         self._index = db if self._database is None else self._database.index(layout=layout)
         num, den = self.config.window_us.numerator, self.config.window_us.denominator
         self._num, self._den = num, den
-        self._t0 = None if t_start is None else _whole_us("t_start", t_start)
+        self._t0 = None if t_start is None else whole_us("t_start", t_start)
         self._next = 0  # the open window (all windows before it are closed)
         self._buffer = np.empty(0, EVENT_DTYPE)  # accepted events of the open windows
         self._t_last = None  # newest accepted event
@@ -425,7 +425,7 @@ class Localizer:
                     self._flushed = True
                     return []
                 t_end = self._t_last + 1
-            t_end = _whole_us("t_end", t_end)
+            t_end = whole_us("t_end", t_end, exclusive_end=True)
             if self._t0 is None:
                 self._flushed = True
                 return []
@@ -696,11 +696,3 @@ class Localizer:
         if b >= len(_LAT_EDGES):
             return self._lat_max
         return min(float(_LAT_EDGES[b]), self._lat_max)
-
-
-def _whole_us(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer | float | np.floating):
-        raise TypeError(f"{name} must be an integer number of microseconds, got {value!r}")
-    if not math.isfinite(float(value)) or float(value) != int(value):
-        raise ValueError(f"{name} must be a whole number of microseconds, got {value}")
-    return int(value)
