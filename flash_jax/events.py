@@ -23,6 +23,7 @@ import numpy as np
 __all__ = [
     "DAVIS346",
     "EVENT_DTYPE",
+    "GUARANTEES",
     "check_bool",
     "check_int",
     "check_sensor_size",
@@ -41,6 +42,7 @@ EVENT_DTYPE = np.dtype([("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "i1")])
 
 _UINT16_MAX = np.iinfo(np.uint16).max
 _INT64_MAX = np.iinfo(np.int64).max
+_INT64_MIN = np.iinfo(np.int64).min
 
 
 def check_int(name: str, value, *, minimum=None) -> int:
@@ -152,20 +154,36 @@ def _polarity(p) -> np.ndarray:
     return arr
 
 
+#: Events per block of the order check and of the record packing: the block's
+#: temporaries (a bool mask, an int64 copy of strided ``t``) stay in the L2 cache.
+_BLOCK = 1 << 14
+
+
 def _first_decrease(t: np.ndarray) -> int | None:
     """Index ``i`` of the first ``t[i] < t[i-1]``, or None; exact for any int64 range.
 
     Compares neighbours instead of ``np.diff`` (which overflows int64 when
-    the values span more than 2**63), in blocks so the temporary mask stays
-    small.
+    the values span more than 2**63), block by block into one reused mask.
+    A strided ``t`` (the field of 13-byte records) is first copied block by
+    block into a contiguous buffer: a contiguous comparison plus that copy
+    is faster than comparing two strided views.
     """
-    block = 1 << 20
     n = len(t)
-    for start in range(1, n, block):
-        stop = min(n, start + block)
-        dec = t[start:stop] < t[start - 1 : stop - 1]
+    if n < 2:
+        return None
+    mask = np.empty(min(n, _BLOCK), bool)
+    contiguous = t.strides[0] == t.itemsize
+    buf = None if contiguous else np.empty(min(n, _BLOCK + 1), t.dtype)
+    for start in range(0, n - 1, _BLOCK):
+        stop = min(n, start + _BLOCK + 1)
+        seg = t[start:stop]
+        if buf is not None:
+            seg = buf[: stop - start]
+            np.copyto(seg, t[start:stop])
+        dec = mask[: stop - start - 1]
+        np.less(seg[1:], seg[:-1], out=dec)
         if dec.any():
-            return start + _first(dec)
+            return start + 1 + _first(dec)
     return None
 
 
@@ -178,13 +196,18 @@ def _check_coordinates(name, arr, limit, width, height):
         )
 
 
-def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False, out=None) -> np.ndarray:
+def make_events(
+    t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False, out=None, t_offset: int = 0
+) -> np.ndarray:
     """Build a validated event stream from separate arrays.
 
     Validation is O(n): min/max and one comparison per element per check (no
-    ``np.unique``, no ``np.diff``); the only allocation of event size is the
-    result itself, plus boolean masks of at most 2**20 elements, and for
-    ``sort=True`` on unsorted input one permutation.
+    ``np.unique``, no ``np.diff``), on the input columns; the only allocation
+    of event size is the result itself, plus block temporaries of 2**14
+    elements, and for ``sort=True`` on unsorted input one permutation. The
+    columns are then interleaved into the 13-byte records block by block
+    (four strided field writes per block, which stay in the cache; writing
+    each whole column in turn is ~1.8x slower).
 
     Args:
       t: timestamps in microseconds, shape ``(n,)``; any integer dtype, or
@@ -199,6 +222,11 @@ def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False, out=Non
       out: optional preallocated :data:`EVENT_DTYPE` array of shape ``(n,)``
         to write into (readers fill one result chunk by chunk this way);
         it is returned, sorted in place when ``sort`` needs it.
+      t_offset: integer µs added to every timestamp while the records are
+        written (e.g. DSEC's ``/t_offset`` to its uint32 relative ``t``):
+        exact in int64, no int64 copy of ``t``; ``t`` must then have an
+        integer dtype. Order is checked on ``t`` itself (adding a constant
+        keeps it), error messages show ``t`` before the offset.
 
     Returns:
       A structured array of dtype :data:`EVENT_DTYPE`, shape ``(n,)``
@@ -207,11 +235,16 @@ def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False, out=Non
     Raises:
       ValueError: unequal lengths, coordinates outside the sensor, negative
         coordinates, unsorted timestamps (naming the first offending index),
-        values overflowing int64 or invalid polarity values.
-      TypeError: non-numeric inputs, a non-integer sensor size, a non-bool ``sort``.
+        values overflowing int64 (also ``t + t_offset``) or invalid polarity
+        values.
+      TypeError: non-numeric inputs, a non-integer sensor size or
+        ``t_offset``, a non-bool ``sort``.
     """
     width, height = check_sensor_size(sensor_size)
     sort = check_bool("sort", sort)
+    t_offset = check_int("t_offset", t_offset)
+    if not _INT64_MIN <= t_offset <= _INT64_MAX:
+        raise ValueError(f"t_offset must fit int64, got {t_offset}")
     t = _as_integer_array("t", t)
     x = _as_integer_array("x", x)
     y = _as_integer_array("y", y)
@@ -232,6 +265,14 @@ def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False, out=Non
         top = t[-1] if bad is None else t.max()
         if top > _INT64_MAX:
             raise ValueError(f"t overflows int64: max {top}")
+    if t_offset and t.size:
+        if t.dtype.kind not in "iu":
+            raise TypeError(f"t_offset needs integer timestamps, got dtype {t.dtype}")
+        lo, hi = (t[0], t[-1]) if bad is None else (t.min(), t.max())
+        if not (_INT64_MIN <= int(lo) + t_offset and int(hi) + t_offset <= _INT64_MAX):
+            raise ValueError(
+                f"t + t_offset overflows int64: t spans [{lo}, {hi}], t_offset = {t_offset}"
+            )
     if out is None:
         events = np.empty(len(t), dtype=EVENT_DTYPE)
     elif not (isinstance(out, np.ndarray) and out.dtype == EVENT_DTYPE and out.shape == (len(t),)):
@@ -241,13 +282,19 @@ def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False, out=Non
         )
     else:
         events = out
-    events["t"] = t
-    events["x"] = x
-    events["y"] = y
-    if p.dtype == bool or (p.size and p.min() >= 0):
-        events["p"] = p
-    else:
-        np.greater(p, 0, out=events["p"], casting="unsafe")
+    p_as_is = p.dtype == bool or (p.size and p.min() >= 0)
+    for start in range(0, len(t), _BLOCK):
+        stop = start + _BLOCK
+        block = events[start:stop]
+        block["t"] = t[start:stop]
+        if t_offset:
+            block["t"] += t_offset
+        block["x"] = x[start:stop]
+        block["y"] = y[start:stop]
+        if p_as_is:
+            block["p"] = p[start:stop]
+        else:
+            np.greater(p[start:stop], 0, out=block["p"], casting="unsafe")
     if bad is not None:
         order = np.argsort(events["t"], kind="stable")
         if out is None:
@@ -260,26 +307,46 @@ def make_events(t, x, y, p, *, sensor_size=DAVIS346, sort: bool = False, out=Non
 _VIEW_LAYOUT = {"t": 0, "x": 8, "y": 10}
 
 
-def make_events_from_records(records, *, sensor_size=DAVIS346, sort: bool = False, p="p"):
+#: Invariants a decoder may guarantee by contract (see make_events_from_records).
+GUARANTEES = frozenset({"sorted", "in_sensor", "polarity"})
+
+
+def make_events_from_records(
+    records, *, sensor_size=DAVIS346, sort: bool = False, p="p", guaranteed=frozenset()
+):
     """:func:`make_events` for one structured array of records, zero-copy when it can be.
 
     When ``records`` already has :data:`EVENT_DTYPE`'s byte layout (13-byte
     records: 8-byte integer ``t`` at offset 0, uint16 ``x``/``y`` at 8/10, a
     1-byte bool/int8/uint8 polarity at 12; what the ``aedat`` and ``faery``
     decoders yield) the validated result is a *view* of it: no copy, checks
-    only (O(n): order of ``t``, max of ``x``/``y``, polarity 0/1). Any other
-    layout goes through :func:`make_events` (one copy).
+    only (O(n): order of ``t``, max of ``x``/``y``, polarity 0/1, each one
+    pass over the strided field). Any other layout goes through
+    :func:`make_events` (one copy).
 
     Args:
       records: 1-D structured array with fields ``t``, ``x``, ``y`` and ``p``.
       sensor_size, sort: as :func:`make_events`.
       p: name of the polarity field (e.g. ``"on"``, ``"payload"``).
+      guaranteed: invariants the decoder that produced ``records`` already
+        guarantees, whose O(n) checks are then skipped (a subset of
+        :data:`GUARANTEES`): ``"sorted"`` (``t`` non-decreasing),
+        ``"in_sensor"`` (``x < width``, ``y < height`` for *this*
+        ``sensor_size``), ``"polarity"`` (the polarity bytes are 0/1). Only
+        for decoders whose contract says so and is tested (faery's
+        EVT/DAT/ES decoders, see :mod:`flash_jax.readers.prophesee`); the
+        O(1) checks (layout, ``t`` within int64) always run.
 
     Returns:
       An :data:`EVENT_DTYPE` array (a view of ``records`` in the zero-copy case).
     """
     width, height = check_sensor_size(sensor_size)
     sort = check_bool("sort", sort)
+    guaranteed = frozenset(guaranteed)
+    if not guaranteed <= GUARANTEES:
+        raise ValueError(
+            f"guaranteed must be a subset of {sorted(GUARANTEES)}, got {sorted(guaranteed)}"
+        )
     dt = records.dtype
     fields = dt.fields or {}
     layout_ok = (
@@ -303,7 +370,7 @@ def make_events_from_records(records, *, sensor_size=DAVIS346, sort: bool = Fals
             sort=sort,
         )
     t = records["t"]
-    bad = _first_decrease(t)
+    bad = None if "sorted" in guaranteed else _first_decrease(t)
     if bad is not None and not sort:
         raise ValueError(
             f"timestamps are not sorted: t[{bad}] = {t[bad]} < t[{bad - 1}] = {t[bad - 1]} "
@@ -313,14 +380,13 @@ def make_events_from_records(records, *, sensor_size=DAVIS346, sort: bool = Fals
         top = t[-1] if bad is None else t.max()
         if top > _INT64_MAX:
             raise ValueError(f"t overflows int64: max {top}")
-    _check_coordinates("x", records["x"], width, width, height)
-    _check_coordinates("y", records["y"], height, width, height)
+    if "in_sensor" not in guaranteed:
+        _check_coordinates("x", records["x"], width, width, height)
+        _check_coordinates("y", records["y"], height, width, height)
     pol = records[p]
-    if (
-        pol.dtype != bool
-        and pol.size
-        and (pol.max() > 1 or (pol.dtype.kind == "i" and pol.min() < 0))
-    ):
+    # One pass over the polarity bytes: 0/1 as uint8 (an int8 -1 reads as 255;
+    # a bool byte other than 0/1 is refused here too and normalised below).
+    if "polarity" not in guaranteed and pol.size and pol.view(np.uint8).max() > 1:
         return make_events(
             records["t"], records["x"], records["y"], pol, sensor_size=(width, height), sort=sort
         )
@@ -368,8 +434,7 @@ def validate_events(events, *, sensor_size=DAVIS346) -> np.ndarray:
                 raise ValueError(
                     f"timestamps are not sorted: t[{bad}] = {t[bad]} < t[{bad - 1}] = {t[bad - 1]}"
                 )
-            p = events["p"]
-            if p.min() < 0 or p.max() > 1:
+            if events["p"].view(np.uint8).max() > 1:  # one pass: int8 -1 reads as 255
                 raise ValueError("p must be 0 (OFF) or 1 (ON) in an EVENT_DTYPE stream")
         return events
     return make_events(

@@ -528,3 +528,121 @@ def test_make_events_out_is_filled_and_checked():
         make_events([0, 1], [0, 0], [0, 0], [0, 1], out=np.zeros(3, EVENT_DTYPE))
     with pytest.raises(TypeError, match="out must be"):
         make_events([0, 1], [0, 0], [0, 0], [0, 1], out=np.zeros(2, np.int64))
+
+
+def _naive_first_decrease(values):
+    return next((i for i in range(1, len(values)) if values[i] < values[i - 1]), None)
+
+
+@pytest.mark.parametrize("n", [2, 2**14, 2**14 + 1, 2**14 + 2, 3 * 2**14 + 5])
+@pytest.mark.parametrize("where", ["none", "first", "block_edge", "last"])
+def test_order_check_on_records_and_columns_across_blocks(n, where):
+    """The blocked order check (strided records copied per block, contiguous columns
+    compared in place) names the same first decrease as Python, at block edges too."""
+    from flash_jax.events import make_events_from_records
+
+    t = np.arange(n, dtype=np.int64) * 3
+    bad = {"none": None, "first": 1, "block_edge": min(n - 1, 2**14), "last": n - 1}[where]
+    if bad is not None:
+        t[bad] = t[bad - 1] - 1
+        t[bad + 1 :] = t[bad + 1 :] - 10  # keeps the rest sorted after the dip only locally
+    expected = _naive_first_decrease(t.tolist())
+    rec = np.zeros(n, EVENT_DTYPE)
+    rec["t"] = t
+    zeros = np.zeros(n, np.uint16)
+    if expected is None:
+        assert make_events_from_records(rec)["t"].tolist() == t.tolist()
+        assert make_events(t, zeros, zeros, zeros)["t"].tolist() == t.tolist()
+    else:
+        pattern = rf"t\[{expected}\] = {t[expected]} < t\[{expected - 1}\]"
+        with pytest.raises(ValueError, match=pattern):
+            make_events_from_records(rec)
+        with pytest.raises(ValueError, match=pattern):
+            make_events(t, zeros, zeros, zeros)
+        with pytest.raises(ValueError, match=pattern):
+            validate_events(rec)
+
+
+@pytest.mark.parametrize("n", [0, 1, 5, 2**14 - 1, 2**14, 2**14 + 3, 40_000])
+def test_blocked_record_packing_equals_field_by_field(n):
+    """make_events writes the records block by block: the same bytes as whole-field writes."""
+    rng = np.random.default_rng(n)
+    t = np.sort(rng.integers(-(2**62), 2**62, n))
+    x = rng.integers(0, 346, n)
+    y = rng.integers(0, 260, n)
+    p = rng.choice([-1, 1], n)
+    ref = np.zeros(n, EVENT_DTYPE)
+    ref["t"], ref["x"], ref["y"], ref["p"] = t, x, y, p > 0
+    np.testing.assert_array_equal(make_events(t, x, y, p), ref)
+    out = np.zeros(n, EVENT_DTYPE)
+    assert make_events(t, x, y, p > 0, out=out) is out
+    np.testing.assert_array_equal(out, ref)
+
+
+def test_t_offset_is_added_exactly_while_packing():
+    t = np.array([0, 5, 2**32 - 1], np.uint32)  # DSEC: relative uint32 µs + /t_offset
+    offset = 2**62 + 7
+    ev = make_events(t, [0, 1, 2], [0, 0, 0], [1, 0, 1], t_offset=offset)
+    assert ev["t"].tolist() == [offset, offset + 5, offset + 2**32 - 1]
+    n = 2**14 + 10  # across a block edge
+    ev = make_events(np.arange(n), np.zeros(n), np.zeros(n), np.ones(n), t_offset=-3)
+    assert ev["t"].tolist() == list(range(-3, n - 3))
+    top = make_events(t, [0, 1, 2], [0, 0, 0], [1, 0, 1], t_offset=2**63 - 2**32)["t"][-1]
+    assert top == 2**63 - 1  # the largest offset that fits
+    overflow = r"t \+ t_offset overflows int64: t spans \[0, 4294967295\]"
+    with pytest.raises(ValueError, match=overflow):
+        make_events(t, [0, 1, 2], [0, 0, 0], [1, 0, 1], t_offset=2**63 - 2**32 + 1)
+    with pytest.raises(ValueError, match="t_offset must fit int64"):
+        make_events([0], [0], [0], [1], t_offset=2**63)
+    with pytest.raises(TypeError, match="t_offset needs integer timestamps"):
+        make_events([0.0, 1.0], [0, 0], [0, 0], [1, 1], t_offset=5)
+    with pytest.raises(TypeError, match="t_offset must be an integer"):
+        make_events([0], [0], [0], [1], t_offset=1.0)
+    # Unsorted input: the message shows t before the offset; sort=True sorts then offsets.
+    with pytest.raises(ValueError, match=r"t\[1\] = 1 < t\[0\] = 4"):
+        make_events([4, 1], [0, 0], [0, 0], [1, 1], t_offset=100)
+    assert make_events([4, 1], [0, 0], [0, 0], [1, 0], sort=True, t_offset=100)["t"].tolist() == [
+        101,
+        104,
+    ]
+    assert len(make_events([], [], [], [], t_offset=2**62)) == 0
+
+
+def test_records_guaranteed_skips_only_the_named_checks():
+    from flash_jax.events import GUARANTEES, make_events_from_records
+
+    rec = np.zeros(3, [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("on", "?")])
+    rec["t"] = [1, 2, 3]
+    rec["x"] = [0, 400, 1]
+    with pytest.raises(ValueError, match=r"x\[1\] = 400 is outside"):
+        make_events_from_records(rec, p="on", guaranteed={"sorted", "polarity"})
+    # A caller that guarantees in_sensor gets no O(n) coordinate check (its contract).
+    assert make_events_from_records(rec, p="on", guaranteed={"in_sensor"})["x"][1] == 400
+    rec["x"][1] = 2
+    rec["t"] = [3, 1, 2]
+    with pytest.raises(ValueError, match="not sorted"):
+        make_events_from_records(rec, p="on", guaranteed={"in_sensor", "polarity"})
+    rec["t"] = [1, 2**63, 2**63 + 1]  # the O(1) int64 check always runs
+    with pytest.raises(ValueError, match="overflows int64"):
+        make_events_from_records(rec, p="on", guaranteed=GUARANTEES)
+    with pytest.raises(ValueError, match="guaranteed must be a subset"):
+        make_events_from_records(rec, p="on", guaranteed={"everything"})
+
+
+def test_record_polarity_bytes_other_than_0_1_are_normalised_or_refused():
+    from flash_jax.events import make_events_from_records
+
+    rec = np.zeros(4, [("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "u1")])
+    rec["t"] = [0, 1, 2, 3]
+    raw = rec.view(np.uint8).reshape(4, 13)
+    raw[:, 12] = [0, 1, 2, 1]
+    as_bool = rec.view([("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "?")])
+    got = make_events_from_records(as_bool)  # bool byte 2 is True: copied as 1, not kept as 2
+    assert got["p"].tolist() == [0, 1, 1, 1] and not np.shares_memory(got, rec)
+    with pytest.raises(ValueError, match=r"p must be bool, 0/1 or -1/\+1, got values \[0, 1, 2\]"):
+        make_events_from_records(rec)
+    signed = rec.view([("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "i1")])
+    raw[:, 12] = [255, 1, 255, 1]  # int8 -1/+1
+    assert make_events_from_records(signed)["p"].tolist() == [0, 1, 0, 1]
+    with pytest.raises(ValueError, match="p must be 0 \\(OFF\\) or 1 \\(ON\\)"):
+        validate_events(signed.view(EVENT_DTYPE))

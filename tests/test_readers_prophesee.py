@@ -237,3 +237,99 @@ def test_evt3_silence_across_a_wrap_is_refused_not_misread(tmp_path):
     dense = write_evt(tmp_path / "dense.raw", camera_like(), "evt3")
     assert evt3_wraps_before_last_event(dense) == 1
     assert len(load_events(dense)) == 30_000
+
+
+# faery's contract that the reader relies on instead of re-checking every event
+# (flash_jax.readers.prophesee docstring): coordinates beyond the decoding dimensions
+# raise, and timestamps come back non-decreasing. Each is pinned on hand-made files.
+
+
+def _shrink_header(data: bytes, fmt: str) -> bytes:
+    if fmt == "es":
+        i = data.index(np.array([640, 480], "<u2").tobytes())
+        return data[:i] + np.array([100, 100], "<u2").tobytes() + data[i + 4 :]
+    if fmt == "dat":
+        return data.replace(b"% Width 640", b"% Width 100")
+    data = data.replace(b"width=640", b"width=100").replace(b"height=480", b"height=100")
+    return data.replace(b"% geometry 640x480", b"% geometry 100x100")
+
+
+@pytest.mark.parametrize("fmt", ["evt2", "evt3", "dat", "es"])
+def test_faery_contract_coordinates_beyond_the_header_size_raise(tmp_path, fmt):
+    ev = camera_like(3000)
+    path = tmp_path / f"big.{fmt}"
+    if fmt in ("evt2", "evt3"):
+        write_evt(path, ev, fmt)
+    elif fmt == "dat":
+        dat = np.zeros(len(ev), [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("payload", "u1")])
+        dat["t"], dat["x"], dat["y"], dat["payload"] = ev["t"], ev["x"], ev["y"], ev["on"]
+        with faery.dat.Encoder(str(path), "dat2", "cd", False, SIZE) as enc:
+            enc.write(dat)
+    else:
+        with faery.es.Encoder(str(path), "dvs", False, SIZE) as enc:
+            enc.write(ev)
+    small = tmp_path / f"small.{'raw' if fmt.startswith('evt') else fmt}"
+    small.write_bytes(_shrink_header(path.read_bytes(), fmt))
+    first_bad = int(np.flatnonzero((ev["x"] >= 100) | (ev["y"] >= 100))[0])
+    assert first_bad < 50  # the events really are outside 100x100
+    with pytest.raises(ValueError, match=r"(x|y) overflow .*must be strictly smaller than"):
+        load_events(small)
+
+
+def _unsorted_dat(tmp_path):
+    """A DAT file whose 11th timestamp is below the 10th (faery's encoder refuses to write
+    one, so the 8-byte records of a sorted file are edited: uint32 t, uint32 x|y|p)."""
+    ev = np.zeros(50, [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("payload", "u1")])
+    ev["t"] = np.arange(50) * 100 + 1000
+    ev["x"] = np.arange(50)
+    path = tmp_path / "sorted.dat"
+    with faery.dat.Encoder(str(path), "dat2", "cd", False, (346, 260)) as enc:
+        enc.write(ev)
+    data = path.read_bytes()
+    start = data.index(b"% Height 260\n") + len(b"% Height 260\n") + 2  # + type, size bytes
+    words = np.frombuffer(data[start:], "<u4").reshape(-1, 2).copy()
+    assert words[:, 0].tolist() == ev["t"].tolist()
+    words[10, 0] = words[9, 0] - 50
+    bad = tmp_path / "unsorted.dat"
+    bad.write_bytes(data[:start] + words.tobytes())
+    return bad
+
+
+def test_faery_contract_timestamps_come_back_non_decreasing(tmp_path):
+    bad = _unsorted_dat(tmp_path)
+    with faery.dat.Decoder(str(bad), None, None) as dec:
+        alone = np.concatenate(list(dec))
+    t = alone["t"].astype(np.int64)
+    assert np.all(t[1:] >= t[:-1])  # clamped by faery: 1850 comes back as 1900
+    assert t[10] == t[9] == 1900
+    out = load_events(bad)
+    np.testing.assert_array_equal(out.events, as_reference(alone))
+    # The same for EVT 2.0/3.0 streams written without faery's monotonic check.
+    ev = camera_like(2000, t_start=0)
+    ev["t"][100] = ev["t"][99] - 500 if ev["t"][99] >= 500 else 0
+    for version in ("evt2", "evt3"):
+        path = tmp_path / f"u_{version}.raw"
+        with faery.evt.Encoder(str(path), version, False, SIZE, False) as enc:
+            enc.write({"events": ev})
+        decoded = faery_decode_evt(path)
+        t = decoded["t"].astype(np.int64)
+        assert np.all(t[1:] >= t[:-1]), version
+        np.testing.assert_array_equal(load_events(path).events, as_reference(decoded))
+
+
+def test_faery_chunks_are_taken_with_faerys_guarantees(monkeypatch, tmp_path):
+    """faery decodes with the size the reader resolved, so its guarantees apply."""
+    from flash_jax.readers import prophesee
+
+    ev = camera_like(500)
+    path = write_evt(tmp_path / "a.raw", ev, "evt2")
+    seen = []
+    real = prophesee.ChunkAssembler.add_records
+
+    def spy(self, records, *, p="p", guaranteed=frozenset()):
+        seen.append(frozenset(guaranteed))
+        return real(self, records, p=p, guaranteed=guaranteed)
+
+    monkeypatch.setattr(prophesee.ChunkAssembler, "add_records", spy)
+    np.testing.assert_array_equal(load_events(path).events, as_reference(ev))
+    assert seen and all(g == prophesee.FAERY_GUARANTEES for g in seen)

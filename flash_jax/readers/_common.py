@@ -91,10 +91,10 @@ def check_t_range(t_range_us):
     return t0, t1
 
 
-def finish(t, x, y, p, *, sensor_size, sort, t_range_us, path) -> np.ndarray:
+def finish(t, x, y, p, *, sensor_size, sort, t_range_us, path, t_offset=0) -> np.ndarray:
     """make_events with the file path in error messages, then the time range."""
     try:
-        events = make_events(t, x, y, p, sensor_size=sensor_size, sort=sort)
+        events = make_events(t, x, y, p, sensor_size=sensor_size, sort=sort, t_offset=t_offset)
     except (ValueError, TypeError) as err:
         raise type(err)(f"{path}: {err}") from None
     t0, t1 = check_t_range(t_range_us)
@@ -143,23 +143,26 @@ class ChunkAssembler:
         self.last_t = None
         self.past_end = False
 
-    def add(self, t, x, y, p, *, out=None) -> np.ndarray:
+    def add(self, t, x, y, p, *, out=None, t_offset=0) -> np.ndarray:
         """One validated chunk from columns (already cut to the time range; written
-        into ``out`` when given, see :func:`flash_jax.make_events`)."""
+        into ``out`` when given, ``t_offset`` added, see :func:`flash_jax.make_events`)."""
         try:
-            chunk = make_events(t, x, y, p, sensor_size=self.sensor_size, sort=self.sort, out=out)
+            chunk = make_events(
+                t, x, y, p, sensor_size=self.sensor_size, sort=self.sort, out=out, t_offset=t_offset
+            )
         except (ValueError, TypeError) as err:
             raise type(err)(
                 f"{self.path}: in the chunk starting at event {self.seen}: {err}"
             ) from None
         return self._accept(chunk)
 
-    def add_records(self, records, *, p="p") -> np.ndarray:
+    def add_records(self, records, *, p="p", guaranteed=frozenset()) -> np.ndarray:
         """One validated chunk from a structured array; a zero-copy view when its
-        layout is :data:`EVENT_DTYPE`'s (see :func:`flash_jax.events.make_events_from_records`)."""
+        layout is :data:`EVENT_DTYPE`'s (see :func:`flash_jax.events.make_events_from_records`,
+        also for ``guaranteed``: the invariants the decoder's tested contract ensures)."""
         try:
             chunk = make_events_from_records(
-                records, sensor_size=self.sensor_size, sort=self.sort, p=p
+                records, sensor_size=self.sensor_size, sort=self.sort, p=p, guaranteed=guaranteed
             )
         except (ValueError, TypeError) as err:
             raise type(err)(

@@ -327,10 +327,10 @@ def read_dsec_hdf5(
             raise TypeError(f"{path}: /events/t must hold integers, has dtype {t.dtype}")
         if t.size and int(t.max()) + shift > np.iinfo(np.int64).max:
             raise ValueError(f"{path}: /events/t + /t_offset overflows int64 microseconds")
-    # The offset is added in place after validation (same order; no int64 temporary).
-    events = finish(t, x, y, p, sensor_size=size, sort=sort, t_range_us=None, path=path)
-    if shift:
-        events["t"] += shift
+    # The offset is added while the records are written (same order; no int64 temporary).
+    events = finish(
+        t, x, y, p, sensor_size=size, sort=sort, t_range_us=None, path=path, t_offset=shift
+    )
     if t_range_us is not None:
         t0r, t1r = check_t_range(t_range_us)
         events = events_between(events, t0r, t1r).copy()
@@ -435,10 +435,8 @@ def iter_hdf5(
         for start in range(lo, hi, chunk_events):
             sl = slice(start, min(hi, start + chunk_events))
             t, x, y, p = (_read_dataset(f, f"events/{c}", path, sl) for c in "txyp")
-            if shift:
-                if t.dtype.kind not in "iu":
-                    raise TypeError(f"{path}: /events/t must hold integers, has dtype {t.dtype}")
-                t = t.astype(np.int64) + shift
-            chunk = assembler.add(t, x, y, p)
+            if shift and t.dtype.kind not in "iu":
+                raise TypeError(f"{path}: /events/t must hold integers, has dtype {t.dtype}")
+            chunk = assembler.add(t, x, y, p, t_offset=shift)
             if len(chunk):
                 yield chunk

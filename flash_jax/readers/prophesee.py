@@ -36,8 +36,18 @@ Formats and where the sensor size comes from:
   their change-detection events (exposure-measurement events are dropped);
   generic and colour streams are refused.
 
-Decoding speed is faery's (``experiments/reader_speed.py`` measures both);
-events are validated chunk by chunk as faery yields them.
+What faery 0.7.1 guarantees, and what is therefore not re-checked per event
+(tests in ``tests/test_readers_prophesee.py`` pin each point on hand-made
+files, so a faery release that changes it fails CI): its EVT2/EVT3/DAT/ES
+decoders raise on any ``x >= width`` or ``y >= height`` of the dimensions
+they decode with (the header's, else ``sensor_size=``), and they return
+non-decreasing timestamps (a timestamp below its predecessor comes back
+clamped to it, so an unsorted ``.dat`` cannot be recovered with
+``sort=True``). Polarity is a Rust bool (EVT, ES); the DAT payload is checked
+here. What remains per chunk is O(1): the record layout, ``t`` within
+int64, the order across chunk boundaries. The chunks are then joined by one
+byte copy. ``experiments/reader_speed.py`` measures faery alone against
+:func:`read_prophesee`.
 """
 
 from __future__ import annotations
@@ -60,6 +70,8 @@ PROPHESEE_FORMATS = {
     "es": "Event Stream .es",
 }
 _EVT_VERSIONS = ("evt2", "evt3")
+#: What faery 0.7's decoders guarantee (module docstring), so not re-checked per event.
+FAERY_GUARANTEES = frozenset({"sorted", "in_sensor", "polarity"})
 
 
 def _import_faery():
@@ -170,6 +182,11 @@ def iter_prophesee(
             info["event_type"] = decoder.event_type
     assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
     version = decoder.version if fmt == "evt" else None
+    # faery's contract (tested in tests/test_readers_prophesee.py): its decoders return
+    # non-decreasing t and raise on x >= width or y >= height of the dimensions they
+    # decode with; polarity is a Rust bool (EVT, ES) or the DAT payload checked in
+    # _records. Those O(n) checks are then not repeated.
+    guaranteed = FAERY_GUARANTEES if tuple(decoder.dimensions) == size else frozenset()
     top = -1
     with decoder:
         while True:
@@ -187,7 +204,7 @@ def iter_prophesee(
                 continue
             if sort and version == "evt3":  # chunks are sorted one by one: track the max
                 top = max(top, int(recs[0]["t"].max()))
-            chunk = assembler.add_records(recs[0], p=recs[1])
+            chunk = assembler.add_records(recs[0], p=recs[1], guaranteed=guaranteed)
             if chunk is not None and len(chunk):
                 yield chunk
             if assembler.past_end:
