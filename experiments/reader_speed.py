@@ -75,8 +75,60 @@ def peak_bytes(fn):
         tracemalloc.stop()
 
 
+def pack_whole(cols, t_offset=0):
+    t, x, y, p = (np.asarray(c) for c in cols)
+    out = np.empty(len(t), fj.EVENT_DTYPE)
+    out["t"] = t
+    if t_offset:
+        out["t"] += t_offset
+    out["x"], out["y"], out["p"] = x, y, p
+    return out
+
+
+def pack_blocked(cols, t_offset=0):
+    t, x, y, p = (np.asarray(c) for c in cols)
+    out = np.empty(len(t), fj.EVENT_DTYPE)
+    for s in range(0, len(t), 1 << 14):
+        o = out[s : s + (1 << 14)]
+        o["t"] = t[s : s + (1 << 14)]
+        if t_offset:
+            o["t"] += t_offset
+        o["x"], o["y"], o["p"] = (c[s : s + (1 << 14)] for c in (x, y, p))
+    return out
+
+
+def join_packets(packets):
+    """The bare container step of a packet decoder: its 13-byte records joined into one
+    EVENT_DTYPE array by byte copies, no checks."""
+    packets = [q for q in packets if len(q)]
+    out = np.empty(sum(len(q) for q in packets), fj.EVENT_DTYPE)
+    if packets:
+        np.concatenate([q.view(np.uint8) for q in packets], out=out.view(np.uint8))
+    return out
+
+
+def check_records(rec):
+    """The bare O(n) checks of records already in the container layout: order of t, max
+    of x and y, the polarity bytes (plain numpy reductions)."""
+    t = rec["t"]
+    return (t[1:] < t[:-1]).any(), rec["x"].max(), rec["y"].max(), rec["p"].view(np.uint8).max()
+
+
+def floor_steps(kind, t_offset=0):
+    """The container step(s) timed for the floor (the fastest of them is kept)."""
+    if kind == "columns":
+        return [lambda out: pack_whole(out, t_offset), lambda out: pack_blocked(out, t_offset)]
+    if kind == "packets":
+        return [join_packets]
+    if kind == "records":
+        return [check_records]
+    return []
+
+
 def cases(tmp: Path, n: int):
-    """(name, path, load kwargs, expected events, independent decoder, decoder name)."""
+    """(name, path, load kwargs, expected events, independent decoder, decoder name,
+    floor kind, t_offset): the floor kind says which bare container step follows the
+    decoder (see floor_steps)."""
     import h5py
 
     out = []
@@ -87,7 +139,7 @@ def cases(tmp: Path, n: int):
         with h5py.File(p, "r") as f:
             return [f[f"events/{c}"][()] for c in "txyp"]
 
-    out.append(("flash hdf5", path, {}, ev, h5_alone, "h5py"))
+    out.append(("flash hdf5", path, {}, ev, h5_alone, "h5py", "columns", 0))
 
     dsec = synthetic(n, (640, 480))
     offset = int(dsec["t"][0])
@@ -112,7 +164,9 @@ def cases(tmp: Path, n: int):
             with h5py.File(p, "r") as f:
                 return [f[f"events/{c}"][()] for c in "txyp"]
 
-        out.append((label, p, {"sensor_size": (640, 480)}, dsec, dsec_alone, "h5py"))
+        out.append(
+            (label, p, {"sensor_size": (640, 480)}, dsec, dsec_alone, "h5py", "columns", offset)
+        )
 
     np.save(tmp / "ev.npy", ev)
     out.append(
@@ -123,6 +177,8 @@ def cases(tmp: Path, n: int):
             ev,
             lambda: np.load(tmp / "ev.npy"),
             "np.load",
+            "records",
+            0,
         )
     )
 
@@ -142,7 +198,16 @@ def cases(tmp: Path, n: int):
             return [table.column(c).to_numpy() for c in "txyp"]
 
         out.append(
-            ("parquet", tmp / "ev.parquet", {"sensor_size": (346, 260)}, ev, pq_alone, "pyarrow")
+            (
+                "parquet",
+                tmp / "ev.parquet",
+                {"sensor_size": (346, 260)},
+                ev,
+                pq_alone,
+                "pyarrow",
+                "columns",
+                0,
+            )
         )
         txt = tmp / "ev.txt"
         with open(txt, "w") as fh:
@@ -177,6 +242,8 @@ def cases(tmp: Path, n: int):
                 ev,
                 csv_alone,
                 "pyarrow.csv, t as bytes",
+                None,  # the target is absolute (>= 5 M ev/s): t still has to be parsed
+                0,
             )
         )
 
@@ -196,7 +263,18 @@ def cases(tmp: Path, n: int):
         def aedat_alone():
             return [q["events"] for q in aedat.Decoder(str(tmp / "ev.aedat4")) if "events" in q]
 
-        out.append(("aedat4 (faery-written)", tmp / "ev.aedat4", {}, ev, aedat_alone, "aedat"))
+        out.append(
+            (
+                "aedat4 (faery-written)",
+                tmp / "ev.aedat4",
+                {},
+                ev,
+                aedat_alone,
+                "aedat",
+                "packets",
+                0,
+            )
+        )
     if faery is not None:
         pev = synthetic(n, (640, 480), t0=0)
         src = np.zeros(n, faery.EVENTS_DTYPE)
@@ -211,7 +289,7 @@ def cases(tmp: Path, n: int):
                 with faery.evt.Decoder(str(p), None, None) as dec:
                     return [q["events"] for q in dec if "events" in q]
 
-            out.append((f"prophesee {version}", p, {}, pev, evt_alone, "faery"))
+            out.append((f"prophesee {version}", p, {}, pev, evt_alone, "faery", "packets", 0))
         dat = np.zeros(n, [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("payload", "u1")])
         dat["t"], dat["x"], dat["y"], dat["payload"] = pev["t"], pev["x"], pev["y"], pev["p"]
         p = tmp / "ev.dat"
@@ -222,7 +300,7 @@ def cases(tmp: Path, n: int):
             with faery.dat.Decoder(str(p), None, None) as dec:
                 return list(dec)
 
-        out.append(("prophesee dat", p, {}, pev, dat_alone, "faery"))
+        out.append(("prophesee dat", p, {}, pev, dat_alone, "faery", "packets", 0))
         p = tmp / "ev.es"
         with faery.es.Encoder(str(p), "dvs", False, (640, 480)) as enc:
             enc.write(src)
@@ -231,7 +309,7 @@ def cases(tmp: Path, n: int):
             with faery.es.Decoder(str(p), 0) as dec:
                 return list(dec)
 
-        out.append(("event stream es", p, {}, pev, es_alone, "faery"))
+        out.append(("event stream es", p, {}, pev, es_alone, "faery", "packets", 0))
     return out
 
 
@@ -247,12 +325,26 @@ def main(argv=None) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="reader_speed_"))
     rows = []
+    load_start = os.getloadavg()
     try:
-        for name, path, kwargs, expected, alone, decoder in cases(tmp, args.events):
-            t_alone, _ = best(alone, args.repeats)
-            t_ours, got = best(lambda: fj.load_events(path, **kwargs), args.repeats)
+        for name, path, kwargs, expected, alone, decoder, kind, t_offset in cases(tmp, args.events):
+            # Decoder and load_events alternate, so a burst of load hits both alike.
+            t_alone = t_ours = float("inf")
+            for _ in range(args.repeats):
+                t_alone = min(t_alone, best(alone, 1)[0])
+                took, got = best(lambda: fj.load_events(path, **kwargs), 1)
+                t_ours = min(t_ours, took)
             if not np.array_equal(got.events, expected):
                 raise SystemExit(f"{name}: load_events did not return the written events")
+            decoded = alone()
+            t_step = min(
+                (
+                    best(lambda step=step, d=decoded: step(d), args.repeats)[0]
+                    for step in floor_steps(kind, t_offset)
+                ),
+                default=None,
+            )
+            del decoded
             peak = peak_bytes(lambda: fj.load_events(path, **kwargs))
             n = len(expected)
             rows.append(
@@ -264,6 +356,10 @@ def main(argv=None) -> None:
                     "decoder_Mev_s": round(n / t_alone / 1e6, 2),
                     "load_events_Mev_s": round(n / t_ours / 1e6, 2),
                     "ratio": round(t_ours / t_alone, 2),
+                    "container_step": kind,
+                    "floor_ratio": None
+                    if t_step is None
+                    else round((t_alone + t_step) / t_alone, 2),
                     "peak_over_result": round(peak / expected.nbytes, 2),
                 }
             )
@@ -271,34 +367,52 @@ def main(argv=None) -> None:
             print(
                 f"{name:22s} {r['file_MB']:7.1f} MB  {decoder:24s} {r['decoder_Mev_s']:7.2f}  "
                 f"load_events {r['load_events_Mev_s']:7.2f} M ev/s  ratio {r['ratio']:5.2f}  "
-                f"peak {r['peak_over_result']:.2f}x"
+                f"floor {r['floor_ratio'] if r['floor_ratio'] is not None else '-':>5}  "
+                f"peak {r['peak_over_result']:.2f}x",
+                flush=True,
             )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     meta = {
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.python_version()}",
+        "load_average_at_start": load_start,
         "load_average_at_end": os.getloadavg(),
         "events": args.events,
         "repeats": args.repeats,
     }
     with atomic_path(out_dir / "reader_speed.json") as tmp_json:
         tmp_json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    loads = [
+        tuple(round(v, 2) for v in meta[k])
+        for k in ("load_average_at_start", "load_average_at_end")
+    ]
     lines = [
         "# Reader speed: load_events vs the independent decoder alone",
         "",
-        f"Machine: {meta['machine']}; {args.events:,} events per file, best of {args.repeats}; "
-        "shared noisy machine, load average at end "
-        f"{tuple(round(v, 2) for v in meta['load_average_at_end'])}.",
-        "ratio = load_events time / decoder time (target <= 1.5 for binary formats); "
-        "peak = tracemalloc peak of load_events / result bytes (numpy buffers only).",
+        f"Machine: {meta['machine']}; {args.events:,} events per file, best of {args.repeats} "
+        "(decoder and load_events alternating); shared machine, load average (1, 5, 15 min) "
+        f"{loads[0]} at the start, {loads[1]} at the end.",
         "",
-        "| format | file MB | decoder | decoder M ev/s | load_events M ev/s | ratio | peak |",
-        "|---|---:|---|---:|---:|---:|---:|",
+        "* ratio = load_events time / decoder time (target <= 1.5 for binary formats).",
+        "* floor = (decoder + the bare container step) / decoder, the step timed alone on the "
+        "decoder's own output: `columns`: its four columns written into a new EVENT_DTYPE array "
+        "(the faster of whole-field and 16K-block writes; DSEC: + t_offset), `packets`: its "
+        "13-byte packets joined into one array by byte copies, `records`: the four plain numpy "
+        "reductions a record array needs (order of t, max x, max y, polarity bytes). No "
+        "validation, errors or options: a bound no reader of that decoder can beat.",
+        "* peak = tracemalloc peak of load_events / result bytes (numpy buffers only).",
+        "",
+        "| format | file MB | decoder | decoder M ev/s | load_events M ev/s | ratio | "
+        "container step | floor | peak |",
+        "|---|---:|---|---:|---:|---:|---|---:|---:|",
     ]
     for r in rows:
+        floor = "-" if r["floor_ratio"] is None else r["floor_ratio"]
+        step = r["container_step"] or "(t parse)"
         lines.append(
             f"| {r['format']} | {r['file_MB']} | {r['decoder']} | {r['decoder_Mev_s']} | "
-            f"{r['load_events_Mev_s']} | {r['ratio']} | {r['peak_over_result']}x |"
+            f"{r['load_events_Mev_s']} | {r['ratio']} | {step} | {floor} | "
+            f"{r['peak_over_result']}x |"
         )
     with atomic_path(out_dir / "reader_speed.md") as tmp_md:
         tmp_md.write_text("\n".join(lines) + "\n")

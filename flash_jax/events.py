@@ -16,6 +16,7 @@ slices a time range in O(log n).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -75,6 +76,15 @@ def check_sensor_size(sensor_size, *, name: str = "sensor_size") -> tuple[int, i
         truncated).
       ValueError: non-positive or wider than 65536.
     """
+    if (  # the common case, checked in O(1) without the general path below
+        type(sensor_size) is tuple
+        and len(sensor_size) == 2
+        and type(sensor_size[0]) is int
+        and type(sensor_size[1]) is int
+        and 0 < sensor_size[0] <= _UINT16_MAX + 1
+        and 0 < sensor_size[1] <= _UINT16_MAX + 1
+    ):
+        return sensor_size
     if isinstance(sensor_size, str | bytes) or not hasattr(sensor_size, "__len__"):
         raise TypeError(f"{name} must be a pair (width, height) of integers, got {sensor_size!r}")
     try:
@@ -307,6 +317,22 @@ def make_events(
 _VIEW_LAYOUT = {"t": 0, "x": 8, "y": 10}
 
 
+@functools.lru_cache(maxsize=64)
+def _has_event_layout(dt: np.dtype, p: str) -> bool:
+    """Whether records of dtype ``dt`` (polarity field ``p``) have EVENT_DTYPE's bytes."""
+    fields = dt.fields or {}
+    return (
+        dt.itemsize == EVENT_DTYPE.itemsize
+        and all(k in fields and fields[k][1] == off for k, off in _VIEW_LAYOUT.items())
+        and p in fields
+        and fields[p][1] == 12
+        and fields["t"][0] in (np.dtype("<i8"), np.dtype("<u8"))
+        and fields["x"][0] == np.dtype("<u2")
+        and fields["y"][0] == np.dtype("<u2")
+        and fields[p][0] in (np.dtype(bool), np.dtype("i1"), np.dtype("u1"))
+    )
+
+
 #: Invariants a decoder may guarantee by contract (see make_events_from_records).
 GUARANTEES = frozenset({"sorted", "in_sensor", "polarity"})
 
@@ -347,20 +373,7 @@ def make_events_from_records(
         raise ValueError(
             f"guaranteed must be a subset of {sorted(GUARANTEES)}, got {sorted(guaranteed)}"
         )
-    dt = records.dtype
-    fields = dt.fields or {}
-    layout_ok = (
-        records.ndim == 1
-        and dt.itemsize == EVENT_DTYPE.itemsize
-        and all(k in fields and fields[k][1] == off for k, off in _VIEW_LAYOUT.items())
-        and p in fields
-        and fields[p][1] == 12
-        and fields["t"][0] in (np.dtype("<i8"), np.dtype("<u8"))
-        and fields["x"][0] == np.dtype("<u2")
-        and fields["y"][0] == np.dtype("<u2")
-        and fields[p][0] in (np.dtype(bool), np.dtype("i1"), np.dtype("u1"))
-    )
-    if not layout_ok:
+    if not (records.ndim == 1 and _has_event_layout(records.dtype, p)):
         return make_events(
             records["t"],
             records["x"],

@@ -19,7 +19,11 @@ def test_reader_speed_tiny(tmp_path, capsys):
     assert {"flash hdf5", "dsec", "npy"} <= formats
     for r in data["rows"]:
         assert r["events"] == 3000 and r["ratio"] > 0 and r["load_events_Mev_s"] > 0
+        if r["container_step"] is None:
+            assert r["floor_ratio"] is None  # text: no bare step (t must still be parsed)
+        else:
+            assert r["floor_ratio"] >= 1  # decoder + a step of non-negative time
     md = (tmp_path / "reader_speed.md").read_text()
     assert md.count("\n| ") == len(data["rows"]) + 1  # header + one line per format
-    assert "load average" in md
+    assert "load average" in md and "at the start" in md and "| floor |" in md
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]

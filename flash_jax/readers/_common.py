@@ -196,12 +196,9 @@ class ChunkAssembler:
         else:
             # Byte copies: np.concatenate of structured arrays copies field by field.
             events = np.empty(sum(len(c) for c in chunks), EVENT_DTYPE)
-            raw = events.view(np.uint8)
-            pos = 0
-            for c in chunks:
-                c = np.ascontiguousarray(c)
-                raw[pos : pos + c.nbytes] = c.view(np.uint8)
-                pos += c.nbytes
+            np.concatenate(
+                [np.ascontiguousarray(c).view(np.uint8) for c in chunks], out=events.view(np.uint8)
+            )
         if sort:
             events = sorted_or_raise(events, sort=True, path=path)
         return events
