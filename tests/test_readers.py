@@ -383,6 +383,46 @@ def test_dsec_offsets_and_ms_to_idx_pushdown(tmp_path):
         load_events(path)
 
 
+@pytest.mark.parametrize("n", [0, 1, 2**14 + 3])
+def test_dsec_offset_added_while_packing_equals_h5py_plus_offset(tmp_path, n):
+    """The offset added block by block inside make_events equals h5py's columns + offset,
+    for an empty file, one event, a stream across a packing block and huge offsets;
+    the errors are the same as before (overflow named, coordinates named)."""
+    rng = np.random.default_rng(n)
+    t_rel = np.sort(rng.integers(0, 2**32, n)).astype(np.uint32)
+    x = rng.integers(0, 640, n).astype(np.uint16)
+    y = rng.integers(0, 480, n).astype(np.uint16)
+    p = rng.integers(0, 2, n).astype(np.uint8)
+    if n:
+        t_rel[-1], x[-1] = 2**32 - 1, 639  # the largest relative time, the last column
+    offset = 2**63 - 2**32  # the largest offset for which every uint32 t fits int64
+    path = tmp_path / "d.h5"
+    with h5py.File(path, "w") as f:
+        g = f.create_group("events")
+        g["t"], g["x"], g["y"], g["p"] = t_rel, x, y, p
+        f["t_offset"] = np.int64(offset)
+    with h5py.File(path, "r") as f:  # the independent decoder alone
+        want_t = [int(v) + offset for v in f["events/t"][()]]
+        want_x, want_y, want_p = (f[f"events/{c}"][()].tolist() for c in "xyp")
+    out = load_events(path, sensor_size=(640, 480)).events
+    assert out.dtype == EVENT_DTYPE and len(out) == n
+    assert out["t"].tolist() == want_t
+    assert out["x"].tolist() == want_x and out["y"].tolist() == want_y
+    assert out["p"].tolist() == want_p
+    if n == 0:
+        return
+    first = int(np.flatnonzero(x >= 300)[0])
+    with pytest.raises(
+        ValueError, match=rf"d\.h5: x\[{first}\] = {x[first]} is outside the sensor"
+    ):
+        load_events(path, sensor_size=(300, 480))
+    with h5py.File(path, "a") as f:
+        del f["t_offset"]
+        f["t_offset"] = np.int64(2**63 - 1)
+    with pytest.raises(ValueError, match=r"d\.h5: /events/t \+ /t_offset overflows int64"):
+        load_events(path, sensor_size=(640, 480))
+
+
 def test_dsec_corrupt_index_and_missing_field(tmp_path):
     ev = random_events(100, sensor=(640, 480), t0=0)
     ev["t"] = np.arange(100) * 100

@@ -333,3 +333,33 @@ def test_faery_chunks_are_taken_with_faerys_guarantees(monkeypatch, tmp_path):
     monkeypatch.setattr(prophesee.ChunkAssembler, "add_records", spy)
     np.testing.assert_array_equal(load_events(path).events, as_reference(ev))
     assert seen and all(g == prophesee.FAERY_GUARANTEES for g in seen)
+
+
+@pytest.mark.parametrize("fmt", ["evt2", "evt3", "dat", "es"])
+@pytest.mark.parametrize("n", [0, 1, 3])
+def test_tiny_files_equal_faery_alone(tmp_path, fmt, n):
+    """Empty files and single events through the trusted path equal faery's own output."""
+    ev = camera_like(max(n, 1), t_start=1000)[:n]  # EVT3: no silence across a wrap
+    if fmt.startswith("evt"):
+        path = write_evt(tmp_path / "a.raw", ev, fmt)
+        alone = [q["events"] for q in faery.evt.Decoder(str(path), None, None) if "events" in q]
+    elif fmt == "dat":
+        dat = np.zeros(len(ev), [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("payload", "u1")])
+        dat["t"], dat["x"], dat["y"], dat["payload"] = ev["t"], ev["x"], ev["y"], ev["on"]
+        path = tmp_path / "a.dat"
+        with faery.dat.Encoder(str(path), "dat2", "cd", False, SIZE) as enc:
+            if n:
+                enc.write(dat)
+        alone = list(faery.dat.Decoder(str(path), None, None))
+    else:
+        path = tmp_path / "a.es"
+        with faery.es.Encoder(str(path), "dvs", False, SIZE) as enc:
+            if n:
+                enc.write(ev)
+        alone = list(faery.es.Decoder(str(path), 0))
+    alone = [a for a in alone if len(a)]
+    want = as_reference(np.concatenate(alone)) if alone else np.empty(0, EVENT_DTYPE)
+    out = load_events(path)
+    assert out.events.dtype == EVENT_DTYPE and len(out.events) == len(want) == n
+    np.testing.assert_array_equal(out.events, want)
+    np.testing.assert_array_equal(out.events, as_reference(ev))
