@@ -66,6 +66,14 @@ def best(fn, repeats):
     return min(times), out
 
 
+def cpu_time(fn):
+    """Process CPU time (user + system, all threads) of one call: less disturbed than wall
+    time by other processes on a loaded machine; pyarrow's threads add up here."""
+    t0 = time.process_time()
+    fn()
+    return time.process_time() - t0
+
+
 def peak_bytes(fn):
     tracemalloc.start()
     try:
@@ -329,11 +337,13 @@ def main(argv=None) -> None:
     try:
         for name, path, kwargs, expected, alone, decoder, kind, t_offset in cases(tmp, args.events):
             # Decoder and load_events alternate, so a burst of load hits both alike.
-            t_alone = t_ours = float("inf")
+            t_alone = t_ours = c_alone = c_ours = float("inf")
             for _ in range(args.repeats):
                 t_alone = min(t_alone, best(alone, 1)[0])
                 took, got = best(lambda: fj.load_events(path, **kwargs), 1)
                 t_ours = min(t_ours, took)
+                c_alone = min(c_alone, cpu_time(alone))
+                c_ours = min(c_ours, cpu_time(lambda: fj.load_events(path, **kwargs)))
             if not np.array_equal(got.events, expected):
                 raise SystemExit(f"{name}: load_events did not return the written events")
             decoded = alone()
@@ -356,6 +366,7 @@ def main(argv=None) -> None:
                     "decoder_Mev_s": round(n / t_alone / 1e6, 2),
                     "load_events_Mev_s": round(n / t_ours / 1e6, 2),
                     "ratio": round(t_ours / t_alone, 2),
+                    "cpu_ratio": round(c_ours / c_alone, 2) if c_alone > 0 else None,
                     "container_step": kind,
                     "floor_ratio": None
                     if t_step is None
@@ -367,6 +378,7 @@ def main(argv=None) -> None:
             print(
                 f"{name:22s} {r['file_MB']:7.1f} MB  {decoder:24s} {r['decoder_Mev_s']:7.2f}  "
                 f"load_events {r['load_events_Mev_s']:7.2f} M ev/s  ratio {r['ratio']:5.2f}  "
+                f"cpu {r['cpu_ratio']}  "
                 f"floor {r['floor_ratio'] if r['floor_ratio'] is not None else '-':>5}  "
                 f"peak {r['peak_over_result']:.2f}x",
                 flush=True,
@@ -393,7 +405,10 @@ def main(argv=None) -> None:
         "(decoder and load_events alternating); shared machine, load average (1, 5, 15 min) "
         f"{loads[0]} at the start, {loads[1]} at the end.",
         "",
-        "* ratio = load_events time / decoder time (target <= 1.5 for binary formats).",
+        "* ratio = load_events time / decoder time (wall, target <= 1.5 for binary formats); "
+        "cpu = the same with process CPU time (user + system, all threads: pyarrow's "
+        "parquet/CSV baselines use two threads, the rest one), less disturbed by other "
+        "processes on a loaded machine.",
         "* floor = (decoder + the bare container step) / decoder, the step timed alone on the "
         "decoder's own output: `columns`: its four columns written into a new EVENT_DTYPE array "
         "(the faster of whole-field and 16K-block writes; DSEC: + t_offset), `packets`: its "
@@ -402,16 +417,16 @@ def main(argv=None) -> None:
         "validation, errors or options: a bound no reader of that decoder can beat.",
         "* peak = tracemalloc peak of load_events / result bytes (numpy buffers only).",
         "",
-        "| format | file MB | decoder | decoder M ev/s | load_events M ev/s | ratio | "
+        "| format | file MB | decoder | decoder M ev/s | load_events M ev/s | ratio | cpu | "
         "container step | floor | peak |",
-        "|---|---:|---|---:|---:|---:|---|---:|---:|",
+        "|---|---:|---|---:|---:|---:|---:|---|---:|---:|",
     ]
     for r in rows:
         floor = "-" if r["floor_ratio"] is None else r["floor_ratio"]
         step = r["container_step"] or "(t parse)"
         lines.append(
             f"| {r['format']} | {r['file_MB']} | {r['decoder']} | {r['decoder_Mev_s']} | "
-            f"{r['load_events_Mev_s']} | {r['ratio']} | {step} | {floor} | "
+            f"{r['load_events_Mev_s']} | {r['ratio']} | {r['cpu_ratio']} | {step} | {floor} | "
             f"{r['peak_over_result']}x |"
         )
     with atomic_path(out_dir / "reader_speed.md") as tmp_md:
