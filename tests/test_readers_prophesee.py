@@ -363,3 +363,34 @@ def test_tiny_files_equal_faery_alone(tmp_path, fmt, n):
     assert out.events.dtype == EVENT_DTYPE and len(out.events) == len(want) == n
     np.testing.assert_array_equal(out.events, want)
     np.testing.assert_array_equal(out.events, as_reference(ev))
+
+
+@settings(max_examples=80, deadline=None, phases=PHASES)
+@given(
+    st.lists(
+        st.one_of(
+            st.tuples(st.just(0x8), st.integers(0, 0xFFF)),  # TIME_HIGH
+            st.tuples(st.sampled_from([0x2, 0x4, 0x5]), st.integers(0, 0xFFF)),  # events
+            st.tuples(st.sampled_from([0x0, 0x3, 0x6, 0xA, 0xE, 0xF]), st.integers(0, 0xFFF)),
+        ),
+        max_size=60,
+    ),
+    st.sampled_from([1, 2, 3, 7, 1 << 23]),
+    st.booleans(),
+)
+def test_evt3_wrap_count_matches_a_word_by_word_reference(tmp_path_factory, words, block, odd_tail):
+    """The memory-mapped, blocked wrap count equals a plain loop over the 16-bit words."""
+    from flash_jax.readers import prophesee
+
+    last_event = max((i for i, (k, _) in enumerate(words) if k in (0x2, 0x4, 0x5)), default=None)
+    want, prev = 0, None
+    for k, v in words[: last_event or 0]:
+        if k == 0x8:
+            want += prev is not None and v < prev
+            prev = v
+    raw = np.array([(k << 12) | v for k, v in words], "<u2").tobytes()
+    path = tmp_path_factory.mktemp("evt3") / "w.raw"
+    path.write_bytes(
+        b"% evt 3.0\n% format EVT3;width=640;height=480\n% end\n" + raw + b"\x01" * odd_tail
+    )
+    assert prophesee.evt3_wraps_before_last_event(path, block_words=block) == want

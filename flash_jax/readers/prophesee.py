@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..events import check_int
 from ._common import ChunkAssembler, EventFile, check_path, resolve_sensor_size
 
 __all__ = [
@@ -216,16 +217,17 @@ def iter_prophesee(
 _WRAP = 1 << 24  # EVT3 timestamps are 24-bit µs counters
 
 
-def evt3_wraps_before_last_event(path) -> int:
+def evt3_wraps_before_last_event(path, *, block_words: int = 1 << 23) -> int:
     """How often the EVT3 time-high words wrap before the file's last CD event word.
 
     An independent count from the raw 16-bit words (type ``0x8`` = TIME_HIGH,
-    12 bits; ``0x2``/``0x4``/``0x5`` = event words), read in 16 MiB blocks.
-    The ``%`` header lines are skipped.
+    12 bits; ``0x2``/``0x4``/``0x5`` = event words), read through a memory map
+    (no copy of the file) in blocks of ``block_words`` words (temporaries:
+    ~3 bytes per word of one block): the last event word is found from the
+    end, then the time-high values before it are taken out block by block
+    and their decreases counted. The ``%`` header lines are skipped.
     """
-    wraps = 0
-    last_th = None
-    at_last_event = 0
+    block_words = check_int("block_words", block_words, minimum=1)
     with open(path, "rb") as fh:
         while True:
             pos = fh.tell()
@@ -235,43 +237,40 @@ def evt3_wraps_before_last_event(path) -> int:
                 break
             if line.strip() == b"% end":
                 break
-        carry = b""
-        while True:
-            block = fh.read(1 << 24)
-            if not block:
-                break
-            block = carry + block
-            even = len(block) // 2 * 2
-            carry = block[even:]
-            words = np.frombuffer(block[:even], "<u2")
-            kinds = words >> 12
-            th_idx = np.flatnonzero(kinds == 0x8)
-            cumulative = None
-            if th_idx.size:
-                th = (words[th_idx] & 0xFFF).astype(np.int32)
-                prev = np.empty_like(th)
-                prev[0] = th[0] if last_th is None else last_th
-                prev[1:] = th[:-1]
-                cumulative = wraps + np.cumsum(th < prev)
-                last_th = int(th[-1])
-            last_event = _last_event_word(kinds)
-            if last_event is not None:
-                k = int(np.searchsorted(th_idx, last_event)) - 1
-                at_last_event = int(cumulative[k]) if k >= 0 else wraps
-            if cumulative is not None:
-                wraps = int(cumulative[-1])
-    return at_last_event
+        header = fh.tell()
+        fh.seek(0, 2)
+        n_words = (fh.tell() - header) // 2
+    if n_words == 0:
+        return 0
+    words = np.memmap(path, dtype="<u2", mode="r", offset=header, shape=(n_words,))
+    try:
+        last_event = _last_event_word(words)
+        if last_event is None:
+            return 0
+        wraps = 0
+        last_th = None
+        for start in range(0, last_event, block_words):
+            seg = words[start : min(last_event, start + block_words)]
+            th = seg[(seg >> 12) == 0x8] & 0xFFF
+            if th.size:
+                if last_th is not None and th[0] < last_th:
+                    wraps += 1
+                wraps += int(np.count_nonzero(th[1:] < th[:-1]))
+                last_th = th[-1]
+        return wraps
+    finally:
+        del words
 
 
-def _last_event_word(kinds):
-    """Index of the last CD event word (types 0x2, 0x4, 0x5) in a block, searched from
-    its end in growing windows (events are dense, so this reads only the tail)."""
-    n = len(kinds)
+def _last_event_word(words):
+    """Index of the last CD event word (types 0x2, 0x4, 0x5), searched from the end in
+    growing windows (events are dense, so this reads only the tail)."""
+    n = len(words)
     width = 1024
     while True:
         lo = max(0, n - width)
-        tail = kinds[lo:]
-        hits = np.flatnonzero((tail == 0x2) | (tail == 0x4) | (tail == 0x5))
+        kinds = words[lo:] >> 12
+        hits = np.flatnonzero((kinds == 0x2) | (kinds == 0x4) | (kinds == 0x5))
         if hits.size:
             return lo + int(hits[-1])
         if lo == 0:
