@@ -140,13 +140,16 @@ def _as_integer_array(name: str, values) -> np.ndarray:
     return arr
 
 
-def _polarity(p) -> np.ndarray:
-    """bool / 0,1 / -1,+1 polarities, checked in O(n) with min/max (no np.unique)."""
+def _polarity(p) -> tuple[np.ndarray, bool]:
+    """bool / 0,1 / -1,+1 polarities, checked in O(n) with min/max (no np.unique).
+
+    Returns the array and whether it is the -1/+1 encoding (then ``p > 0`` is ON).
+    """
     arr = np.asarray(p)
     if arr.ndim != 1:
         raise ValueError(f"p must be a 1-D array, got shape {arr.shape}")
     if arr.dtype == bool or arr.size == 0:
-        return arr
+        return arr, False
     if arr.dtype.kind not in "iuf":
         raise TypeError(f"p must be bool, 0/1 or -1/+1, got dtype {arr.dtype}")
     lo, hi = arr.min(), arr.max()
@@ -161,7 +164,7 @@ def _polarity(p) -> np.ndarray:
     if not ok:
         values = np.unique(arr)  # only on the error path
         raise ValueError(f"p must be bool, 0/1 or -1/+1, got values {values[:8].tolist()}")
-    return arr
+    return arr, bool(lo < 0)
 
 
 #: Events per block of the order check and of the record packing: the block's
@@ -258,7 +261,7 @@ def make_events(
     t = _as_integer_array("t", t)
     x = _as_integer_array("x", x)
     y = _as_integer_array("y", y)
-    p = _polarity(p)
+    p, signed = _polarity(p)
     lengths = {"t": len(t), "x": len(x), "y": len(y), "p": len(p)}
     if len(set(lengths.values())) != 1:
         raise ValueError(f"event arrays must have equal lengths, got {lengths}")
@@ -292,7 +295,6 @@ def make_events(
         )
     else:
         events = out
-    p_as_is = p.dtype == bool or (p.size and p.min() >= 0)
     for start in range(0, len(t), _BLOCK):
         stop = start + _BLOCK
         block = events[start:stop]
@@ -301,10 +303,10 @@ def make_events(
             block["t"] += t_offset
         block["x"] = x[start:stop]
         block["y"] = y[start:stop]
-        if p_as_is:
-            block["p"] = p[start:stop]
-        else:
+        if signed:
             np.greater(p[start:stop], 0, out=block["p"], casting="unsafe")
+        else:
+            block["p"] = p[start:stop]
     if bad is not None:
         order = np.argsort(events["t"], kind="stable")
         if out is None:
