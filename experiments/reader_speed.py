@@ -414,7 +414,9 @@ def main(argv=None) -> None:
         "(the faster of whole-field and 16K-block writes; DSEC: + t_offset), `packets`: its "
         "13-byte packets joined into one array by byte copies, `records`: the four plain numpy "
         "reductions a record array needs (order of t, max x, max y, polarity bytes). No "
-        "validation, errors or options: a bound no reader of that decoder can beat.",
+        "error handling or options: the container step's own cost with plain numpy; what "
+        "the ratio has above it is validation and bookkeeping (below it: noise, or a faster "
+        "way than the plain one, e.g. the blocked order check of records).",
         "* peak = tracemalloc peak of load_events / result bytes (numpy buffers only).",
         "",
         "| format | file MB | decoder | decoder M ev/s | load_events M ev/s | ratio | cpu | "
