@@ -184,11 +184,12 @@ def _first_decrease(t: np.ndarray) -> int | None:
     n = len(t)
     if n < 2:
         return None
-    mask = np.empty(min(n, _BLOCK), bool)
     contiguous = t.strides[0] == t.itemsize
-    buf = None if contiguous else np.empty(min(n, _BLOCK + 1), t.dtype)
-    for start in range(0, n - 1, _BLOCK):
-        stop = min(n, start + _BLOCK + 1)
+    step = 4 * _BLOCK if contiguous else _BLOCK  # a contiguous block needs no copy
+    mask = np.empty(min(n, step), bool)
+    buf = None if contiguous else np.empty(min(n, step + 1), t.dtype)
+    for start in range(0, n - 1, step):
+        stop = min(n, start + step + 1)
         seg = t[start:stop]
         if buf is not None:
             seg = buf[: stop - start]

@@ -163,9 +163,11 @@ def _open(path):
         raise ValueError(f"{path}: HDF5 file is truncated or corrupt ({err})") from None
 
 
-def _read_dataset(f, name, path, sl=slice(None)):
+def _read_dataset(f, name, path, sl=slice(None), datasets=None):
+    """``f[name][sl]`` (the dataset object from ``datasets`` when given: h5py's name
+    lookups cost ~0.1 ms each), with errors that name the missing filter or dataset."""
     try:
-        return f[name][sl]
+        return (datasets[name] if datasets else f[name])[sl]
     except KeyError:
         raise ValueError(f"{path}: missing dataset /{name}; found {_listing(f)}") from None
     except OSError as err:
@@ -184,12 +186,15 @@ def _listing(f) -> list[str]:
     return names
 
 
-def _check_lengths(f, names, path) -> int:
+def _check_lengths(f, names, path, datasets=None) -> int:
+    """The common length of the 1-D datasets ``names`` (their objects go into ``datasets``)."""
     lengths = {}
     for name in names:
-        if name not in f:
+        dset = f.get(name)
+        if dset is None:
             raise ValueError(f"{path}: missing dataset /{name}; found {_listing(f)}")
-        dset = f[name]
+        if datasets is not None:
+            datasets[name] = dset
         if dset.ndim != 1:
             raise ValueError(f"{path}: /{name} must be 1-D, has shape {dset.shape}")
         lengths[name] = dset.shape[0]
@@ -229,9 +234,10 @@ def read_hdf5(path, *, sensor_size=None, sort=False, t_range_us=None, **options)
             raise TypeError(f"unexpected options for a flash_jax HDF5 file: {sorted(options)}")
         version, size = _flash_header(f, fmt, sensor_size, path)
         names = [f"events/{c}" for c in "txyp"]
-        n = _check_lengths(f, names, path)
+        dsets: dict = {}
+        n = _check_lengths(f, names, path, dsets)
         t0, t1 = check_t_range(t_range_us)
-        t = _read_dataset(f, "events/t", path)
+        t = _read_dataset(f, "events/t", path, datasets=dsets)
         sl = slice(None)
         if (t0 is not None or t1 is not None) and not sort and n:
             # Sorted on disk (checked below): slice the other columns.
@@ -240,7 +246,7 @@ def read_hdf5(path, *, sensor_size=None, sort=False, t_range_us=None, **options)
             if np.all(t[1:] >= t[:-1]):
                 sl = slice(lo, max(lo, hi))
                 t = t[sl]
-        x, y, p = (_read_dataset(f, f"events/{c}", path, sl) for c in "xyp")
+        x, y, p = (_read_dataset(f, f"events/{c}", path, sl, dsets) for c in "xyp")
         attrs = {k: _plain(v) for k, v in f.attrs.items() if k not in _RESERVED_ATTRS}
     events = finish(t, x, y, p, sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
     meta = {"format": "flash-hdf5", "path": str(path), "format_version": version, "attrs": attrs}
@@ -298,7 +304,8 @@ def read_dsec_hdf5(
     t0, t1 = check_t_range(t_range_us)
     with _open(path) as f:
         names = [f"events/{c}" for c in "xytp"]
-        n = _check_lengths(f, names, path)
+        dsets: dict = {}
+        n = _check_lengths(f, names, path, dsets)
         offset = _t_offset(f, path)
         shift = offset if apply_t_offset else 0
         lo, hi = 0, n
@@ -318,7 +325,7 @@ def read_dsec_hdf5(
             hi = max(lo, hi)
             pushed = True
         sl = slice(lo, hi)
-        t, x, y, p = (_read_dataset(f, f"events/{c}", path, sl) for c in "txyp")
+        t, x, y, p = (_read_dataset(f, f"events/{c}", path, sl, dsets) for c in "txyp")
     t = np.asarray(t)
     if t.size and not np.issubdtype(t.dtype, np.integer):
         t = t.astype(np.float64)
@@ -423,8 +430,9 @@ def iter_hdf5(
             _, size = _flash_header(f, fmt, sensor_size, path)
             names = [f"events/{c}" for c in "txyp"]
             shift = 0
-        n = _check_lengths(f, names, path)
-        tds = f["events/t"]
+        dsets: dict = {}
+        n = _check_lengths(f, names, path, dsets)
+        tds = dsets["events/t"]
         lo, hi = 0, n
         if n and not sort:
             if t0 is not None:
@@ -434,7 +442,7 @@ def iter_hdf5(
         assembler = ChunkAssembler(sensor_size=size, sort=sort, t_range_us=t_range_us, path=path)
         for start in range(lo, hi, chunk_events):
             sl = slice(start, min(hi, start + chunk_events))
-            t, x, y, p = (_read_dataset(f, f"events/{c}", path, sl) for c in "txyp")
+            t, x, y, p = (_read_dataset(f, f"events/{c}", path, sl, dsets) for c in "txyp")
             if shift and t.dtype.kind not in "iu":
                 raise TypeError(f"{path}: /events/t must hold integers, has dtype {t.dtype}")
             chunk = assembler.add(t, x, y, p, t_offset=shift)
