@@ -9,7 +9,10 @@ For each (k, B): the p50 (median) and p90 latency of `transposed_match` and of
 and without RAC at B = 1. Both layouts must return identical indices and
 scores before anything is timed. Prints a table and writes
 results/transposed/transposed_vs_dense.{json,md} (atomically); the rule of
-`flash_jax.prefer_transposed` is checked against the measured winner.
+`flash_jax.prefer_transposed`, with the `CostModel` that
+`CostModel.calibrate(n_words=175)` measures in this process before the
+sweep (its wall time, compilation included, is recorded), is checked against
+the measured winner: the table ends with how many picks matched.
 
     python experiments/transposed_vs_dense.py               # ~3 minutes on 2 cores
     python experiments/transposed_vs_dense.py --sizes 100000 1300000 --ks 3 27 90
@@ -92,6 +95,13 @@ def markdown(meta, rows):
             f"| {'transposed' if r['rule_transposed'] else 'dense'} "
             f"| {'transposed' if r['speedup'] > 1 else 'dense'} |"
         )
+    right = sum(r["rule_transposed"] == (r["speedup"] > 1) for r in rows)
+    seconds = ", ".join(f"{m['calibration_s']:.3f} s" for m in meta["cost_models"].values())
+    lines += [
+        "",
+        f"The rule picked the faster layout in {right} of {len(rows)} cases "
+        f"(cost model calibrated in {seconds}, compilation included).",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -126,12 +136,14 @@ def main():
         index = build_transposed_index(refs, frame_size=FRAME)
         build_s = time.perf_counter() - t0
         prepared = prepare_refs(refs)
+        jax.block_until_ready((prepared.blocks, index.blocks))  # nothing queued before timing
         del refs
         print(f"N={n:,}: transposed index built in {build_s:.1f} s", flush=True)
-        t0 = time.perf_counter()  # the layout choice's cost model, measured on these indexes
-        model = CostModel.calibrate(dense=prepared, transposed=index)
-        models[n] = dataclasses.asdict(model)
-        print(f"cost model calibrated in {time.perf_counter() - t0:.1f} s: {model}", flush=True)
+        t0 = time.perf_counter()  # the layout choice's cost model, measured here and now
+        model = CostModel.calibrate(n_words=N_WORDS)
+        calibration_s = time.perf_counter() - t0
+        models[n] = dict(dataclasses.asdict(model), calibration_s=calibration_s)
+        print(f"cost model calibrated in {calibration_s:.3f} s: {model}", flush=True)
         dense_cache = {}
         for k in args.ks:
             queries = queries_with_k(rng, max(args.batches), k)

@@ -3,13 +3,15 @@
 import dataclasses
 import functools
 
+import jax
 import numpy as np
 import pytest
 from reference import reference_match, reference_top1
 
 import flash_jax as fj
 from flash_jax.bits import pack_frames
-from flash_jax.search import CostModel, DenseIndex, TransposedIndex, transposed
+from flash_jax.search import CostModel, DenseIndex, Rates, TransposedIndex, choice, transposed
+from flash_jax.search.choice import measure_rates
 
 SHAPE = (45, 86)  # (H, W): 3,870 px, 121 words
 FRAME_SIZE = (86, 45)
@@ -121,15 +123,57 @@ def test_prefer_transposed_follows_the_cost_model():
 
 
 def test_calibrated_model_is_measured_here():
-    # the calibration times the kernels themselves: finite costs >= 0, and a bucket of
-    # 960 rows costs more than one of 30 on any backend
-    model = CostModel.calibrate(n_words=121, n_refs=1 << 13)
-    assert model.backend == "cpu"
-    for name, value in dataclasses.asdict(model).items():
+    # the calibration times its programs here: finite rates > 0, and a bucket of 960
+    # rows costs more than one of 30 on any backend
+    rates = measure_rates()
+    assert rates.backend == "cpu"
+    for name, value in dataclasses.asdict(rates).items():
         if name != "backend":
-            assert np.isfinite(value) and value >= 0, name
-    assert model.dense_query > 0 and model.host_recount > 0
+            assert np.isfinite(value) and value > 0, name
+    model = CostModel.calibrate(n_words=121)
+    assert model.backend == "cpu" and model.dense_query > 0 and model.host_recount > 0
     assert model.transposed_cost(960) > model.transposed_cost(30)
+    with pytest.raises(ValueError, match="n_words"):
+        CostModel.calibrate(n_words=0)
+
+
+def test_rates_extrapolate_by_the_bytes_model():
+    # the documented bytes model, written out here independently of choice.py
+    rates = Rates(
+        stream_word=3e-10,
+        loop_word=7e-10,
+        lane_word=8e-10,
+        program_call=4e-4,
+        host_recount=8e-8,
+        backend="cpu",
+    )
+    for n_words in (1, 121, 175):
+        m = rates.model(n_words=n_words)
+        assert m.dense_query == pytest.approx(n_words * 3e-10)
+        assert m.dense_batch == pytest.approx(n_words * 3e-10)  # one pass over the database
+        assert m.dense_batch_query == pytest.approx(n_words * 8e-10 / 16)  # 16 queries a lane
+        assert m.transposed_row == pytest.approx(3e-10 / 32)  # one bit per reference and row
+        assert m.transposed_wide_row == pytest.approx(7e-10 / 32)
+        assert m.transposed_query == m.transposed_wide_query == pytest.approx(3 / 4 * 3e-10)
+        assert (m.host_recount, m.device_pass, m.backend) == (8e-8, 4e-4, "cpu")
+    # the per-reference model does not depend on the database size, only on its words
+    assert rates.model(n_words=350).dense_cost(64) == pytest.approx(
+        2 * rates.model(n_words=175).dense_cost(64)
+    )
+    with pytest.raises(ValueError, match="n_words"):
+        rates.model(n_words=0)
+
+
+def test_measured_model_is_cached_per_backend(monkeypatch):
+    fixed = Rates(3e-10, 7e-10, 8e-10, 4e-4, 8e-8, "cpu")
+    calls = []
+    monkeypatch.setattr(choice, "measure_rates", lambda: calls.append(1) or fixed)
+    monkeypatch.setattr(jax, "default_backend", lambda: "backend-of-this-test")
+    a = fj.search.measured_model(n_words=121)
+    b = fj.search.measured_model(n_words=175)
+    assert len(calls) == 1  # one measurement per backend, a model per word count
+    assert a == fixed.model(n_words=121) and b == fixed.model(n_words=175)
+    assert fj.search.measured_model(n_words=121) == a and len(calls) == 1
 
 
 def test_bad_input(data):

@@ -32,6 +32,8 @@ Modules, top-down:
 """
 
 from .choice import CostModel as CostModel
+from .choice import Rates as Rates
+from .choice import measure_rates as measure_rates
 from .choice import measured_model as measured_model
 from .choice import prefer_transposed as prefer_transposed
 from .dense import DenseIndex as DenseIndex
@@ -53,6 +55,7 @@ from .transposed import transposed_match as transposed_match
 __all__ = [
     "LAYOUTS",
     "CostModel",
+    "Rates",
     "DenseIndex",
     "HybridIndex",
     "PreparedRefs",
@@ -63,6 +66,7 @@ __all__ = [
     "flash_match",
     "flash_overlaps",
     "flash_scores",
+    "measure_rates",
     "measured_model",
     "prefer_transposed",
     "prepare_refs",

@@ -2,51 +2,79 @@
 
 Both layouts cost time linear in the database size ``N`` and return
 identical results, so the choice is only about speed and is made per
-reference. The model has the shape of the two algorithms:
+reference. The model has the shape of the two algorithms (seconds per
+reference; ``B`` queries, ``rows`` = a query's active pixels padded to its
+bucket: 15, 30, 45, 60, 90, 120, 180, 240, 480, 960, ...):
 
-* dense (:mod:`flash_jax.search.dense`), a batch of ``B`` queries:
-  ``B * dense_query`` for ``B < 8`` (one pass over the database per query),
-  ``dense_batch + B * dense_batch_query`` from 8 on (queries in lanes: one
-  pass per batch);
-* transposed (:mod:`flash_jax.search.transposed`), per query, with ``rows``
-  = the query's active pixels padded to its bucket (15, 30, 45, 60, 90, 120,
-  180, 240, 480, 960, ...): ``transposed_query + rows * transposed_row`` up
-  to 240 rows (byte counters), ``transposed_wide_query + rows *
-  transposed_wide_row`` above (int32 counters).
+* dense (:mod:`flash_jax.search.dense`): ``B * dense_query`` for ``B < 8``
+  (one pass over the database per query), ``dense_batch + B *
+  dense_batch_query`` from 8 on (queries in lanes: one pass per batch);
+* transposed (:mod:`flash_jax.search.transposed`), per query:
+  ``transposed_query + rows * transposed_row`` up to 240 rows (byte
+  counters), ``transposed_wide_query + rows * transposed_wide_row`` above
+  (the rows are counted in a loop over blocks of 240).
 
-The coefficients (seconds per reference) are not constants of the library:
-:meth:`CostModel.calibrate` measures them by timing the kernels themselves,
-on the indexes to choose between (a :class:`~flash_jax.search.HybridIndex`
-calibrates on its own two layouts at its first ``layout="auto"`` search, so
-the per-call overheads at its size are included) or on a synthetic database;
-:func:`measured_model` caches one synthetic-database model per (backend,
-words per frame). The transposed index is chosen when its summed cost is lower
-(ties go to the dense kernel). ``experiments/transposed_vs_dense.py`` checks
-the choice against the measured winner (committed under
-``experiments/results/transposed/``).
+The coefficients are not constants of the library. :func:`measure_rates`
+times three small fixed-shape XLA programs on synthetic data, each the
+inner loop of a kernel (compiled once per process and backend, concurrently;
+well under a second in all on a quiet 2-core CPU, compilation included:
+``experiments/results/calibration/``):
+
+* *stream*: one query against 65,536 references of 32 words, 16 references
+  per vector (the dense kernel's per-query pass), at the top level of a
+  program: seconds per reference word;
+* *loop*: the same pass inside a loop over blocks of references (XLA:CPU
+  splits a top-level loop over the cores, not a loop body): seconds per
+  reference word;
+* *lanes*: 4 blocks of 16 queries in vector lanes against 64 chunks of 512
+  references of 32 words (the batched dense kernel's scan): seconds per
+  reference word and block of 16 queries.
+
+A bytes model extrapolates them to a database of ``n_words`` words per frame
+(:meth:`Rates.model`). The dense kernel reads ``4 n_words`` bytes per
+reference and query (``dense_query = n_words * stream``), a batch reads them
+once (``dense_batch = dense_query``) and adds ``n_words`` lane steps per
+reference and block of 16 queries (``dense_batch_query = n_words * lanes /
+16``). The transposed index reads one bit per reference and row
+(``transposed_row = stream / 32``; ``transposed_wide_row = loop / 32``, as its
+wide path loops) plus ~3 bytes per reference for its filter
+(``transposed_query = transposed_wide_query = 3/4 stream``). Per-call
+overheads (microseconds, not per reference) are left out: they matter only
+for databases small enough that both layouts answer within a millisecond.
+:func:`measured_model` caches the rates per backend. The transposed index is
+chosen when its summed cost is lower (ties go to the dense kernel);
+``experiments/transposed_vs_dense.py`` checks the choice against the
+measured winner (``experiments/results/transposed/``).
 """
 
 from __future__ import annotations
 
 import functools
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from .checks import check_positive
-from .dense import LANES_FROM, DenseIndex, prepare_refs
-from .transposed import TransposedIndex, build_transposed_index, recount
+from .compiled import Compiled, default_on_cpu
+from .dense import LANES, LANES_FROM
+from .transposed import recount
 from .transposed_programs import BYTE_ROWS, SEGMENT, bucket
 
-__all__ = ["CostModel", "measured_model", "prefer_transposed"]
+__all__ = ["CostModel", "Rates", "measure_rates", "measured_model", "prefer_transposed"]
 
-CALIBRATION_REFS = 1 << 16  # references of the calibration database
-CALIBRATION_ACTIVE = 27  # active pixels per calibration reference (sparse frames)
-_ROW_POINTS = (30, 240, 480, 960)  # buckets timed: two per counter regime
-_BATCH_POINTS = (16, 64)  # dense batches timed in the queries-in-lanes layout
-_TRANSPOSED_QUERIES = 8  # queries per transposed timing (pipelined, as in a batch)
+STREAM_WORDS = 32  #: words per reference of the stream and loop programs
+STREAM_REFS = 1 << 16  #: references of the stream program (8 MiB: past the per-core caches)
+LOOP_BLOCKS = 4  #: blocks of STREAM_REFS / 4 references the loop program runs over at most
+LANE_WORDS = 32  #: words per reference of the lanes program
+LANE_CHUNKS = 64  #: chunks of 512 references the lanes program scans
+LANE_BLOCKS = 4  #: blocks of 16 queries of the lanes program
+FILTER_BYTES = 3  #: bytes per reference the transposed filter writes and reads
+_CHUNK = 512  # references per scan step, as the dense kernel's default chunk
 
 
 @dataclass(frozen=True)
@@ -64,7 +92,7 @@ class CostModel:
       host_recount: seconds per active pixel and candidate segment of 512
         references for the transposed host ranking's recount.
       device_pass: seconds of the transposed device ranking's extra
-        programs for one query (taken as one narrow transposed search).
+        programs for one query (one call of a small compiled program).
       backend: the JAX backend it was measured on.
     """
 
@@ -114,95 +142,159 @@ class CostModel:
         return self.host_recount * k * n_cand <= device
 
     @classmethod
-    def calibrate(
-        cls,
-        *,
-        dense: DenseIndex | None = None,
-        transposed: TransposedIndex | None = None,
-        n_words: int = 175,
-        n_refs: int = CALIBRATION_REFS,
-    ) -> CostModel:
-        """Measure the coefficients on the machine at hand by timing the kernels.
+    def calibrate(cls, *, n_words: int = 175) -> CostModel:
+        """A fresh measurement: :func:`measure_rates`, then :meth:`Rates.model` for ``n_words``.
 
-        Times :meth:`DenseIndex.search` (batches of 1, 16 and 64) and
-        :meth:`TransposedIndex.search` (8 queries with the fewest active
-        pixels of the buckets of 30, 240, 480 and 960 rows); each figure is
-        the fastest of 3 timed calls after a warm-up (compile) call (other
-        processes only ever slow a call down).
-
-        Args:
-          dense, transposed: the indexes to time (both or neither), e.g. a
-            :class:`HybridIndex`'s: the costs then include the per-call
-            overheads at that database size, so the choice is right for it.
-          n_words, n_refs: without indexes, a synthetic database of
-            ``n_refs`` references of ``n_words`` words (27 active pixels each)
-            is built and timed.
-
-        Returns:
-          A :class:`CostModel` (seconds per reference of the timed database).
+        :func:`measured_model` is the cached form (one measurement per
+        backend and process).
         """
-        rng = np.random.default_rng(0)
-        if (dense is None) != (transposed is None):
-            raise ValueError("give both indexes (dense and transposed) or neither")
-        if dense is None:
-            n_words = check_positive("n_words", n_words)
-            n_refs = check_positive("n_refs", n_refs)
-            refs = _sparse_frames(rng, n_refs, min(CALIBRATION_ACTIVE, 32 * n_words), n_words)
-            dense, transposed = prepare_refs(refs), build_transposed_index(refs)
-            del refs
-        n_words, n_pixels = dense.n_words, transposed.n_pixels
-        per_ref = 1.0 / dense.n_refs
+        n_words = check_positive("n_words", n_words)
+        return measure_rates().model(n_words=n_words)
 
-        def frames(n, active):
-            return _sparse_frames(rng, n, min(active, n_pixels), n_words, n_pixels=n_pixels)
 
-        def dense_time(b):
-            q = frames(b, CALIBRATION_ACTIVE)
-            return _fastest(lambda: dense.search(q)) * per_ref
+@dataclass(frozen=True)
+class Rates:
+    """Seconds per unit of the calibration programs on one backend (module docstring).
 
-        d1 = dense_time(1)
-        (b1, t1), (b2, t2) = ((b, dense_time(b)) for b in _BATCH_POINTS)
-        slope = max((t2 - t1) / (b2 - b1), 0.0)
+    Attributes:
+      stream_word: one query, per reference word, references in lanes, at
+        the top level of a program.
+      loop_word: the same inside a loop.
+      lane_word: queries in lanes, per reference word and block of 16 queries.
+      program_call: seconds of one call of the loop program over one block
+        (2 MiB).
+      host_recount: as :attr:`CostModel.host_recount` (numpy, no compilation).
+      backend: the JAX backend they were measured on.
+    """
 
-        def trans_time(rows, model):
-            # the fewest active pixels of the bucket (more only add ties to rank)
-            q = frames(_TRANSPOSED_QUERIES, _smallest_in_bucket(rows))
-            run = lambda: transposed.search(q, cost_model=model)  # noqa: E731
-            return _fastest(run) * per_ref / _TRANSPOSED_QUERIES
+    stream_word: float
+    loop_word: float
+    lane_word: float
+    program_call: float
+    host_recount: float
+    backend: str
 
-        host_recount = _recount_time(rng)
-        p = _ROW_POINTS
-        # timed with the host ranking throughout (an infinite device cost says so): the
-        # calibration queries have few candidate segments, and nothing here needs a model
-        host_only = cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, host_recount, float("inf"))
-        times = {rows: trans_time(rows, host_only) for rows in p}
-        narrow = _line(p[0], times[p[0]], p[1], times[p[1]])
-        wide = _line(p[2], times[p[2]], p[3], times[p[3]])
-        return cls(
-            dense_query=float(d1),
-            dense_batch=float(max(t1 - slope * b1, 0.0)),
-            dense_batch_query=float(slope),
-            transposed_query=narrow[0],
-            transposed_row=narrow[1],
-            transposed_wide_query=wide[0],
-            transposed_wide_row=wide[1],
-            host_recount=host_recount,
-            device_pass=float(times[p[0]] * dense.n_refs),
-            backend=jax.default_backend(),
+    def model(self, *, n_words: int) -> CostModel:
+        """The :class:`CostModel` of a database of ``n_words`` words per frame (bytes model)."""
+        n_words = check_positive("n_words", n_words)
+        transposed_query = FILTER_BYTES / 4 * self.stream_word
+        return CostModel(
+            dense_query=n_words * self.stream_word,
+            dense_batch=n_words * self.stream_word,
+            dense_batch_query=n_words * self.lane_word / LANES,
+            transposed_query=transposed_query,
+            transposed_row=self.stream_word / 32,
+            transposed_wide_query=transposed_query,
+            transposed_wide_row=self.loop_word / 32,
+            host_recount=self.host_recount,
+            device_pass=self.program_call,
+            backend=self.backend,
         )
 
 
+# --------------------------------------------------------------------------- calibration programs
+
+
+def _stream_pass(q, rows):
+    """``popcount(q AND r)`` summed over the words, 16 references per vector: ``(n / 16, 16)``."""
+    acc = lax.population_count(q[0] & rows[:, 0, :])
+    for w in range(1, rows.shape[1]):
+        acc = acc + lax.population_count(q[w] & rows[:, w, :])
+    return acc
+
+
+def _loop_pass(q, blocks, n_blocks):
+    """:func:`_stream_pass` over the first ``n_blocks`` blocks, one loop step each."""
+
+    def body(b, acc):
+        return acc + _stream_pass(q, lax.dynamic_index_in_dim(blocks, b, 0, keepdims=False))
+
+    return lax.fori_loop(0, n_blocks, body, jnp.zeros(blocks.shape[1:2] + (16,), jnp.uint32))
+
+
+def _lanes_pass(q_t, chunks):
+    """Queries in lanes: each reference word against ``q_t (blocks, words, 16)``, per chunk."""
+
+    def step(best, chunk):
+        n_rows, n_words, row = chunk.shape
+        refs = chunk.transpose(0, 2, 1).reshape(n_rows * row, n_words)  # reference-major copy
+        acc = lax.population_count(refs[:, None, 0, None] & q_t[None, :, 0, :])
+        for w in range(1, n_words):
+            acc = acc + lax.population_count(refs[:, None, w, None] & q_t[None, :, w, :])
+        return jnp.maximum(best, jnp.max(acc, axis=0)), None
+
+    best, _ = lax.scan(step, jnp.zeros((q_t.shape[0], q_t.shape[2]), jnp.uint32), chunks)
+    return best
+
+
+_stream_program = Compiled(_stream_pass)
+_loop_program = Compiled(_loop_pass)
+_lanes_program = Compiled(_lanes_pass)
+
+
+def measure_rates() -> Rates:
+    """Time the calibration programs on the default backend (module docstring).
+
+    The three programs are compiled concurrently (threads), then each
+    figure is the fastest of 7 timed calls after a warm-up call (other
+    processes only ever slow a call down). Synthetic data: 8 MiB of random
+    words; no compilation outside these programs, nothing of an index.
+
+    Returns:
+      The :class:`Rates` of the default backend.
+    """
+    rng = np.random.default_rng(0)
+    cpu = default_on_cpu()
+    words = rng.integers(0, 1 << 32, (STREAM_REFS // 16, STREAM_WORDS, 16), dtype=np.uint32)
+    rows = jax.device_put(words)
+    q = jax.device_put(words[0, :, 0])
+    blocks = jax.device_put(words.reshape(LOOP_BLOCKS, -1, STREAM_WORDS, 16))
+    lane_refs = words[:, :LANE_WORDS].reshape(-1, _CHUNK // 16, LANE_WORDS, 16)
+    chunks = jax.device_put(lane_refs[:LANE_CHUNKS])
+    q_lanes = jax.device_put(words[:LANE_BLOCKS, :LANE_WORDS, :])
+    jobs = {
+        "stream": (_stream_program, (q, rows)),
+        "loop": (_loop_program, (q, blocks, np.int32(1))),
+        "lanes": (_lanes_program, (q_lanes, chunks)),
+    }
+    with ThreadPoolExecutor(len(jobs)) as pool:
+        futures = {
+            name: pool.submit(_compile, program, args, cpu=cpu)
+            for name, (program, args) in jobs.items()
+        }
+        run = {name: f.result() for name, f in futures.items()}
+    stream = _fastest(lambda: run["stream"](q, rows)) / (STREAM_REFS * STREAM_WORDS)
+    loop = {n: _fastest(lambda: run["loop"](q, blocks, np.int32(n))) for n in (1, LOOP_BLOCKS)}  # noqa: B023
+    per_block = STREAM_REFS // LOOP_BLOCKS * STREAM_WORDS
+    if loop[LOOP_BLOCKS] > loop[1]:  # the cost of a loop step, without the call's own
+        loop_word = (loop[LOOP_BLOCKS] - loop[1]) / ((LOOP_BLOCKS - 1) * per_block)
+    else:  # (timing noise) the mean over the steps
+        loop_word = loop[LOOP_BLOCKS] / (LOOP_BLOCKS * per_block)
+    lanes = _fastest(lambda: run["lanes"](q_lanes, chunks))
+    return Rates(
+        stream_word=float(stream),
+        loop_word=float(loop_word),
+        lane_word=float(lanes / (LANE_BLOCKS * LANE_CHUNKS * _CHUNK * LANE_WORDS)),
+        program_call=float(loop[1]),
+        host_recount=_recount_time(rng),
+        backend=jax.default_backend(),
+    )
+
+
 @functools.lru_cache(maxsize=8)
-def _cached_model(backend: str, n_words: int) -> CostModel:
-    return CostModel.calibrate(n_words=n_words)
+def _cached_rates(backend: str) -> Rates:
+    return measure_rates()
 
 
 def measured_model(*, n_words: int = 175) -> CostModel:
-    """The :class:`CostModel` of the default backend, calibrated on first use and cached.
+    """The :class:`CostModel` of the default backend for ``n_words`` words per frame.
 
-    One calibration per (backend, ``n_words``) and process (a few seconds).
+    The rates are measured on first use (:func:`measure_rates`, a fraction
+    of a second) and cached per backend for the process; the model for each
+    ``n_words`` is derived from them.
     """
-    return _cached_model(jax.default_backend(), check_positive("n_words", n_words))
+    n_words = check_positive("n_words", n_words)
+    return _cached_rates(jax.default_backend()).model(n_words=n_words)
 
 
 def prefer_transposed(
@@ -215,7 +307,7 @@ def prefer_transposed(
       active_pixels: active pixels per query: an int (every query) or a
         sequence of ``n_queries`` ints.
       model: the :class:`CostModel` to use; None = :func:`measured_model`
-        (calibrated on this machine on first use).
+        (measured on this machine on first use).
       n_words: words per frame, for the default model.
 
     Returns:
@@ -250,34 +342,12 @@ def _active_pixels(n_queries, active_pixels) -> np.ndarray:
     return ks
 
 
-def _smallest_in_bucket(rows: int) -> int:
-    """The fewest active pixels whose bucket is ``rows``."""
-    k = rows
-    while k > 1 and bucket(k - 1) == rows:
-        k -= 1
-    return k
+def _compile(program: Compiled, args, *, cpu: bool):
+    """``program`` compiled for ``args`` (the jitted form for this backend kind)."""
+    return (program.cpu if cpu else program.other).lower(*args).compile()
 
 
-def _line(x1, y1, x2, y2) -> tuple[float, float]:
-    """``(intercept, slope)`` through two points, both clipped at 0."""
-    slope = max((y2 - y1) / (x2 - x1), 0.0)
-    return float(max(y1 - slope * x1, 0.0)), float(slope)
-
-
-def _sparse_frames(rng, n: int, active: int, n_words: int, *, n_pixels=None) -> np.ndarray:
-    """``n`` packed frames of ``n_words`` words with ``active`` of ``n_pixels`` pixels each."""
-    n_pixels = 32 * n_words if n_pixels is None else n_pixels
-    out = np.zeros((n, n_words), np.uint32)
-    pix = np.argsort(rng.random((n, n_pixels)), axis=1)[:, :active] if n <= 64 else None
-    if pix is None:  # many frames: sampling with rare repeats is close enough for timing
-        pix = rng.integers(0, n_pixels, (n, active))
-    rows = np.repeat(np.arange(n), active)
-    flat = pix.reshape(-1)
-    np.bitwise_or.at(out, (rows, flat // 32), np.uint32(1) << (flat % 32).astype(np.uint32))
-    return out
-
-
-def _fastest(fn, repeats: int = 3) -> float:
+def _fastest(fn, repeats: int = 7) -> float:
     """Seconds of the fastest of ``repeats`` calls after a warm-up (compile) call."""
     jax.block_until_ready(fn())
     times = []

@@ -8,7 +8,8 @@ windows, online localisation) are much faster transposed; dense or large
 batches (offline evaluation) on the dense kernel, whose queries-in-lanes
 layout shares each database load among 16 queries. Both return identical
 indices and scores, so the choice (:mod:`flash_jax.search.choice`, a cost
-model measured on the machine at hand) is only about speed.
+model measured on the machine at hand, a fraction of a second once per
+process and backend) is only about speed.
 
 Memory: both layouts, about twice the packed database, plus 10 bytes per
 reference. With less memory, use one layout alone (``DenseIndex`` or
@@ -24,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .checks import check_flag, check_frame_size, check_packed, check_positive, check_top_k
-from .choice import CostModel
+from .choice import CostModel, measured_model
 from .dense import DenseIndex, prepare_refs
 from .transposed import TransposedIndex, build_transposed_index
 
@@ -42,14 +43,13 @@ class HybridIndex:
       dense: the :class:`~flash_jax.search.DenseIndex`.
       transposed: the :class:`~flash_jax.search.TransposedIndex`.
       cost_model: the :class:`~flash_jax.search.CostModel` of the choice;
-        None = measured on this index at the first ``layout="auto"`` search
-        (:meth:`model`), then kept.
+        None = :func:`~flash_jax.search.measured_model` for this index's
+        words per frame (:meth:`model`).
     """
 
     dense: DenseIndex
     transposed: TransposedIndex
     cost_model: CostModel | None = field(default=None, compare=False)
-    _calibrated: list = field(default_factory=list, init=False, compare=False, repr=False)
 
     def __post_init__(self):
         if not isinstance(self.dense, DenseIndex):
@@ -114,18 +114,16 @@ class HybridIndex:
         return self.dense.frame_size
 
     def model(self) -> CostModel:
-        """The cost model of the choice: ``cost_model``, or measured on this index once.
+        """The cost model of the choice: ``cost_model``, or the measured one.
 
-        Without a given model the first call times both layouts of this index
-        (:meth:`CostModel.calibrate`; about a dozen searches, compilation
-        included) and keeps the result.
+        Without a given model: :func:`~flash_jax.search.measured_model` for
+        ``n_words`` (the backend's rates are measured by small synthetic
+        programs on the first call in the process, a fraction of a second,
+        compilation included; nothing of this index is timed or compiled).
         """
         if self.cost_model is not None:
             return self.cost_model
-        if not self._calibrated:
-            model = CostModel.calibrate(dense=self.dense, transposed=self.transposed)
-            self._calibrated.append(model)
-        return self._calibrated[0]
+        return measured_model(n_words=self.n_words)
 
     def search(
         self,
@@ -167,10 +165,9 @@ class HybridIndex:
         dense = lambda q: self.dense.search(q, k=k, rac=rac, query_batch=query_batch)  # noqa: E731
         if layout == "dense" or k is not None and layout == "auto":
             return dense(queries)
-        # the model known so far (given or measured here) also decides the transposed
-        # host-vs-device ranking; None lets that index use its own default
-        model = self.cost_model or (self._calibrated[0] if self._calibrated else None)
-        trans = lambda q: self.transposed.search(q, k=k, rac=rac, cost_model=model)  # noqa: E731
+        # the given model also decides the transposed host-vs-device ranking; None lets
+        # that index use its own default (the measured model, when it needs one)
+        trans = lambda q: self.transposed.search(q, k=k, rac=rac, cost_model=self.cost_model)  # noqa: E731
         if layout == "transposed":
             return trans(queries)
         if queries.shape[1] != self.dense.n_words or len(queries) == 0:
