@@ -181,13 +181,35 @@ class ReferenceDatabase:
             t_start=t_start,
             t_end=t_end,
         )
-        pos = positions.at(starts) if positions is not None else None
+        return cls.from_frames(
+            packed, starts, config=config, positions=positions, metadata=metadata
+        )
+
+    @classmethod
+    def from_frames(
+        cls,
+        packed,
+        times_us,
+        *,
+        config: FrameConfig,
+        positions: Positions | None = None,
+        metadata: dict | None = None,
+    ) -> ReferenceDatabase:
+        """A database of frames already packed with ``config`` (:func:`flash_jax.packed_frames`).
+
+        Args:
+          packed: uint32 ``(n, n_words)`` frames.
+          times_us: ``(n,)`` their window starts (µs).
+          config: the :class:`~flash_jax.frames.FrameConfig` they were made with.
+          positions: optional ground truth; sampled at each window **start**.
+          metadata: extra facts to store with the database.
+        """
         return cls(
             packed=packed,
             popcounts=popcount(packed),
-            times_us=starts,
+            times_us=times_us,
             config=config,
-            positions=pos,
+            positions=positions.at(times_us) if positions is not None else None,
             position_kind=positions.kind if positions is not None else None,
             metadata=dict(metadata or {}),
         )

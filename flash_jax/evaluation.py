@@ -17,7 +17,12 @@ SAD/Zoom/sparse-pixel methods; :mod:`flash_jax.precision_recall`);
 same queries (:func:`flash_jax.ground_truth.chance_recall_at_1`).
 
 Frames for one window size are built once and shared by all methods that
-need them (packed binary frames for Flash, count frames for the baselines).
+need them: for Flash-family methods a :class:`~flash_jax.ReferenceDatabase`
+of the reference traverse (packed frames, window starts, positions), whose
+search index is built once and reused by every Flash method of that window
+(:meth:`~flash_jax.ReferenceDatabase.index`); count frames for the baselines.
+The ``seconds`` column times each method's ``prepare`` and ``match``; a
+Flash method after the first of a window reuses the index already built.
 Ground truth is the traverses' positions at the window **starts**; a match is
 correct within ``tolerance`` (units of the position kind; edge inclusive, see
 :func:`flash_jax.match_is_correct`). Recall uses all evaluated queries as the
@@ -51,7 +56,8 @@ from typing import NamedTuple
 import numpy as np
 
 from .atomic import atomic_path
-from .frames import DEFAULT_FRAME_SIZE, count_frames, packed_frames
+from .database import ReferenceDatabase
+from .frames import DEFAULT_FRAME_SIZE, FrameConfig, count_frames, packed_frames
 from .ground_truth import chance_recall_at_1, match_is_correct
 from .methods import get_method
 from .metrics import recall_at_n, tcm_cdf_at_subset
@@ -509,13 +515,25 @@ def evaluate(
                 q_f, q_t = _frames(
                     query, w, method.frames, frame_size, count_dtype, windows=chosen.indices
                 )
-                frames[method.frames] = (ref_f, ref_t, q_f, q_t, n_windows, chosen)
-            ref_f, ref_t, q_f, q_t, n_windows, chosen = frames[method.frames]
+                refs = ref_f
+                if method.frames == "binary":  # the database: one search index per window
+                    config = FrameConfig(
+                        sensor_size=reference.sensor_size, frame_size=frame_size, window_us=w
+                    )
+                    refs = ReferenceDatabase.from_frames(
+                        ref_f,
+                        ref_t,
+                        config=config,
+                        positions=reference.positions,
+                        metadata={"traverse": reference.name},
+                    )
+                frames[method.frames] = (refs, ref_f, ref_t, q_f, q_t, n_windows, chosen)
+            refs, ref_f, ref_t, q_f, q_t, n_windows, chosen = frames[method.frames]
             step, runs, scored = chosen.step, chosen.runs, chosen.scored
             t_build = time.perf_counter() - t0
             k = min(top_n, len(ref_f))
             t0 = time.perf_counter()
-            prepared = method.prepare(ref_f)
+            prepared = method.prepare(refs)
             idx, scores = method.match(prepared, q_f, top_k=k)
             idx = np.asarray(idx)
             best = np.asarray(scores)[scored, 0]

@@ -4,13 +4,19 @@
     method = get_method("randpix-sad", n_pixels=100, seed=3)
     method.frames                               # "binary" or "count": what to feed it
     db = method.prepare(ref_frames)             # once per reference traverse
+    db = METHODS["flash"].prepare(reference_db) # Flash: a ReferenceDatabase (its index)
     idx, scores = method.match(db, query_frames)            # idx int32 (n_query,)
     idx, scores = method.match(db, query_frames, top_k=5)   # (n_query, 5), best first
 
 Frames:
 
-* ``method.frames == "binary"`` (Flash): **packed** uint32 ``(n, n_words)``
-  (:func:`flash_jax.frames.packed_frames` or :func:`flash_jax.bits.pack_frames`);
+* ``method.frames == "binary"`` (Flash): a :class:`flash_jax.ReferenceDatabase`
+  (the database concept of the package: Flash methods search its index, built
+  once per database and shared by every Flash method; what
+  :func:`flash_jax.evaluate` passes), or **packed** uint32 ``(n, n_words)``
+  frames (:func:`flash_jax.frames.packed_frames` or
+  :func:`flash_jax.bits.pack_frames`), laid out for this method alone; queries
+  are always packed frames;
 * ``method.frames == "count"`` (all others): uint8/uint16 ``(n, H, W)``
   (:func:`flash_jax.frames.count_frames`; counts above the dtype saturate).
 
@@ -50,6 +56,7 @@ from typing import ClassVar, Literal, NamedTuple
 
 import jax
 
+from .database import ReferenceDatabase
 from .distances import PreparedCounts, check_count_frames, count_match, prepare_counts
 from .pixel_selection import (
     PixelSelection,
@@ -92,10 +99,13 @@ class FlashDatabase:
         index with ``search(queries, *, k, rac)``, e.g. from
         :meth:`flash_jax.ReferenceDatabase.index`).
       method: name of the method that prepared it.
+      database: the :class:`flash_jax.ReferenceDatabase` whose index it is,
+        or None when prepared from packed frames.
     """
 
     index: object
     method: str
+    database: ReferenceDatabase | None = None
 
     @property
     def refs(self):
@@ -151,7 +161,10 @@ class FlashMethod:
     Attributes:
       name: registry name.
       rac: Reference Activity Compensation.
-      ref_chunk: references per scan step (power of two).
+      ref_chunk: references per scan step of the dense kernel (power of two);
+        None = the kernel's default, with which a
+        :class:`~flash_jax.ReferenceDatabase`'s kept index is reused (another
+        value builds an index of its own; results are identical either way).
       query_batch: queries per compiled call.
     """
 
@@ -160,22 +173,32 @@ class FlashMethod:
 
     name: str = "flash"
     rac: bool = True
-    ref_chunk: int = 2048
+    ref_chunk: int | None = None
     query_batch: int = 256
 
     def prepare(self, ref_frames) -> FlashDatabase:
-        """Lay out packed uint32 ``(n_ref, n_words)`` reference frames.
+        """The dense index of a :class:`flash_jax.ReferenceDatabase` or of packed frames.
 
-        ``ref_frames`` may also be a :class:`flash_jax.ReferenceDatabase`:
-        then its own index is used (:meth:`~flash_jax.ReferenceDatabase.index`,
-        dense layout, built once per database), and queries with padding
-        bits set are rejected.
+        Args:
+          ref_frames: a :class:`flash_jax.ReferenceDatabase`: its dense index
+            (:meth:`~flash_jax.ReferenceDatabase.index`, built on the first
+            call and kept by the database, so every Flash method shares it;
+            it knows the frame size and rejects queries with padding bits
+            set); or packed uint32 ``(n_ref, n_words)`` frames, laid out
+            here (:func:`flash_jax.prepare_refs`).
+
+        Returns:
+          A :class:`FlashDatabase` for :meth:`match`.
+
+        Raises:
+          TypeError: anything else (count frames, wrong dtype or shape).
         """
-        index = getattr(ref_frames, "index", None)
-        if callable(index):  # a ReferenceDatabase
-            return FlashDatabase(index(layout="dense"), self.name)
+        if isinstance(ref_frames, ReferenceDatabase):
+            index = ref_frames.prepared(ref_chunk=self.ref_chunk)
+            return FlashDatabase(index, self.name, database=ref_frames)
         _check_packed(self.name, "reference frames", ref_frames)
-        return FlashDatabase(prepare_refs(ref_frames, ref_chunk=self.ref_chunk), self.name)
+        options = {} if self.ref_chunk is None else {"ref_chunk": self.ref_chunk}
+        return FlashDatabase(prepare_refs(ref_frames, **options), self.name)
 
     def match(self, db: FlashDatabase, query_frames, *, top_k: int | None = None) -> Matches:
         """Best references of packed uint32 ``(n_query, n_words)`` queries (see module doc)."""

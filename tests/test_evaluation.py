@@ -29,6 +29,7 @@ from flash_jax import (
     EVENT_DTYPE,
     Positions,
     QuerySubset,
+    ReferenceDatabase,
     Traverse,
     count_frames,
     evaluate,
@@ -41,6 +42,7 @@ from flash_jax import (
 from flash_jax import tcm_cdf_at as fj_tcm_cdf_at
 from flash_jax.evaluation import TABLE_COLUMNS
 from flash_jax.metrics import tcm_cdf_at_subset
+from flash_jax.search import DenseIndex
 
 SENSOR = (32, 16)  # 2x2 sensor pixels per frame pixel
 FRAME = (16, 8)  # 128 pixels = 4 packed words
@@ -176,7 +178,8 @@ def test_rows_match_calling_each_method_directly(pair):
 
 class _ExactLookup:
     """A stand-in method (no kernel to compile): the first reference frame equal to
-    the query frame (index 0 if none); records the frames it was given."""
+    the query frame (index 0 if none); records the frames it was given (binary
+    methods get the reference database, as Flash does)."""
 
     higher_is_better = True
 
@@ -189,7 +192,8 @@ class _ExactLookup:
 
     def match(self, db, query_frames, *, top_k=None):
         self.log.append((self.name, "match", query_frames))
-        ref = np.asarray(db).reshape(len(db), -1)
+        ref = np.asarray(db.packed if isinstance(db, ReferenceDatabase) else db)
+        ref = ref.reshape(len(ref), -1)
         idx = np.zeros(len(query_frames), np.int32)
         for q, frame in enumerate(np.asarray(query_frames).reshape(len(query_frames), -1)):
             hits = np.flatnonzero((ref == frame).all(axis=1))
@@ -252,7 +256,14 @@ def test_frames_built_once_per_window_and_shared(pair, monkeypatch, fake_methods
         for what in ("prepare", "match"):
             assert given[("bin-a", what)] is given[("bin-b", what)]
             assert given[("cnt-a", what)] is given[("cnt-b", what)]
-        assert given[("bin-a", "prepare")].dtype == np.uint32
+        database = given[("bin-a", "prepare")]
+        assert isinstance(database, ReferenceDatabase) and database.packed.dtype == np.uint32
+        window = 250 * (w + 1)
+        want, starts = packed_frames(ref.events, window, sensor_size=SENSOR, frame_size=FRAME)
+        np.testing.assert_array_equal(database.packed, want)
+        np.testing.assert_array_equal(database.times_us, starts)
+        np.testing.assert_array_equal(database.positions, ref.positions.at(starts))
+        assert database.config.frame_size == FRAME and database.config.window_us == window
         assert given[("cnt-a", "prepare")].shape == (N_PLACES // (w + 1), FRAME[1], FRAME[0])
     by_window = {w: [r for r in result.rows if r["window_us"] == w] for w in (250.0, 500.0)}
     assert {(r["n_ref"], r["n_query"]) for r in by_window[250.0]} == {(200, 6)}
@@ -261,6 +272,32 @@ def test_frames_built_once_per_window_and_shared(pair, monkeypatch, fake_methods
     for r in by_window[250.0]:
         np.testing.assert_array_equal(result.matches[(r["method"], 250.0)][:, 0], SHOWN)
         assert r["recall@1"] == RECALL1 and r["tcm_cdf@1ms"] == TCM_CDF_1MS
+
+
+def test_flash_methods_share_one_database_index_per_window(pair, monkeypatch):
+    ref, qry = pair
+    built = []
+    real = DenseIndex.build.__func__
+
+    def counting(cls, packed_refs, **options):
+        built.append(len(packed_refs))
+        return real(cls, packed_refs, **options)
+
+    monkeypatch.setattr(DenseIndex, "build", classmethod(counting))
+    result = evaluate(
+        ref,
+        qry,
+        windows=[250, "0.5ms"],
+        methods=["flash", "flash-norac"],
+        tolerance=0.5,
+        frame_size=FRAME,
+        top_n=3,
+    )
+    assert built == [N_PLACES, N_PLACES // 2]  # one dense index per window, shared
+    for name in ("flash", "flash-norac"):  # what a user gets calling the method directly
+        idx, _ = _direct(ref, qry, name, W, 3)
+        np.testing.assert_array_equal(result.matches[(name, 250.0)], idx)
+    np.testing.assert_array_equal(result.matches[("flash", 250.0)][:, 0], SHOWN)
 
 
 # --------------------------------------------------------------------------- subsets

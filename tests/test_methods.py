@@ -7,9 +7,9 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from flash_jax import distances
+from flash_jax import FrameConfig, ReferenceDatabase, distances
 from flash_jax.bits import pack_frames
-from flash_jax.methods import METHODS, CountMethod, FlashMethod, get_method
+from flash_jax.methods import METHODS, CountMethod, FlashDatabase, FlashMethod, get_method
 
 H, W = 16, 20  # 320 pixels: room for 150 selected pixels
 
@@ -141,3 +141,33 @@ def test_wrong_frames_are_refused_clearly():
     fdb = METHODS["flash"].prepare(pack_frames(counts > 0))
     with pytest.raises(ValueError, match="words"):
         METHODS["flash"].match(fdb, pack_frames(np.zeros((1, 8, 10), bool)))
+
+
+def test_flash_methods_search_a_reference_database_index():
+    rng = np.random.default_rng(4)
+    refs = rng.random((37, H, W)) < rng.random((37, 1, 1)) * 0.4
+    queries = rng.random((5, H, W)) < 0.15
+    config = FrameConfig(sensor_size=(W, H), frame_size=(W, H), window_us=100)
+    database = ReferenceDatabase.from_frames(
+        pack_frames(refs), np.arange(37) * 100.0, config=config
+    )
+    a = METHODS["flash"].prepare(database)
+    b = METHODS["flash-norac"].prepare(database)
+    assert isinstance(a, FlashDatabase) and a.database is database and b.database is database
+    assert a.index is b.index is database.index(layout="dense")  # built once, shared
+    assert METHODS["flash"].prepare(pack_frames(refs)).database is None
+    for method, db, rac in ((METHODS["flash"], a, True), (METHODS["flash-norac"], b, False)):
+        idx, scores = method.match(db, pack_frames(queries), top_k=3)
+        np.testing.assert_array_equal(np.asarray(idx), flash_reference(queries, refs, rac=rac, k=3))
+        idx_p, scores_p = method.match(
+            method.prepare(pack_frames(refs)), pack_frames(queries), top_k=3
+        )
+        np.testing.assert_array_equal(np.asarray(idx), np.asarray(idx_p))
+        np.testing.assert_array_equal(np.asarray(scores), np.asarray(scores_p))
+    # an explicit ref_chunk builds an index of its own (not the database's), same answers
+    own = get_method("flash", ref_chunk=16).prepare(database)
+    assert own.index is not a.index and own.index.chunk == 16
+    idx, _ = METHODS["flash"].match(own, pack_frames(queries))
+    np.testing.assert_array_equal(
+        np.asarray(idx), flash_reference(queries, refs, rac=True, k=1)[:, 0]
+    )
