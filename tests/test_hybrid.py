@@ -11,6 +11,7 @@ from reference import reference_match, reference_top1
 import flash_jax as fj
 from flash_jax.bits import pack_frames
 from flash_jax.search import CostModel, DenseIndex, Rates, TransposedIndex, choice, transposed
+from flash_jax.search import dense as dense_module
 from flash_jax.search.choice import measure_rates
 
 SHAPE = (45, 86)  # (H, W): 3,870 px, 121 words
@@ -174,6 +175,17 @@ def test_measured_model_is_cached_per_backend(monkeypatch):
     assert len(calls) == 1  # one measurement per backend, a model per word count
     assert a == fixed.model(n_words=121) and b == fixed.model(n_words=175)
     assert fj.search.measured_model(n_words=121) == a and len(calls) == 1
+
+
+def test_model_of_an_index_is_the_measured_one_and_compiles_none_of_it(data):
+    refs, sparse, _, _ = data
+    index = fj.HybridIndex.build(refs, frame_size=FRAME_SIZE)  # no cost_model given
+    before = dense_module.compile_count()
+    model = index.model()
+    assert model == fj.search.measured_model(n_words=index.n_words)
+    assert dense_module.compile_count() == before  # nothing of the index was compiled
+    given = fj.HybridIndex(dense=index.dense, transposed=index.transposed, cost_model=MODEL)
+    assert given.model() is MODEL
 
 
 def test_bad_input(data):

@@ -17,8 +17,8 @@ bucket: 15, 30, 45, 60, 90, 120, 180, 240, 480, 960, ...):
 The coefficients are not constants of the library. :func:`measure_rates`
 times three small fixed-shape XLA programs on synthetic data, each the
 inner loop of a kernel (compiled once per process and backend, concurrently;
-well under a second in all on a quiet 2-core CPU, compilation included:
-``experiments/results/calibration/``):
+about a second or less in all, compilation included, on the 2-core
+development CPU under load: ``experiments/results/calibration/``):
 
 * *stream*: one query against 65,536 references of 32 words, 16 references
   per vector (the dense kernel's per-query pass), at the top level of a
@@ -289,8 +289,8 @@ def _cached_rates(backend: str) -> Rates:
 def measured_model(*, n_words: int = 175) -> CostModel:
     """The :class:`CostModel` of the default backend for ``n_words`` words per frame.
 
-    The rates are measured on first use (:func:`measure_rates`, a fraction
-    of a second) and cached per backend for the process; the model for each
+    The rates are measured on first use (:func:`measure_rates`, about a
+    second or less) and cached per backend for the process; the model for each
     ``n_words`` is derived from them.
     """
     n_words = check_positive("n_words", n_words)

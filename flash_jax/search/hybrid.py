@@ -8,7 +8,7 @@ windows, online localisation) are much faster transposed; dense or large
 batches (offline evaluation) on the dense kernel, whose queries-in-lanes
 layout shares each database load among 16 queries. Both return identical
 indices and scores, so the choice (:mod:`flash_jax.search.choice`, a cost
-model measured on the machine at hand, a fraction of a second once per
+model measured on the machine at hand, about a second or less once per
 process and backend) is only about speed.
 
 Memory: both layouts, about twice the packed database, plus 10 bytes per
@@ -118,7 +118,7 @@ class HybridIndex:
 
         Without a given model: :func:`~flash_jax.search.measured_model` for
         ``n_words`` (the backend's rates are measured by small synthetic
-        programs on the first call in the process, a fraction of a second,
+        programs on the first call in the process, about a second or less,
         compilation included; nothing of this index is timed or compiled).
         """
         if self.cost_model is not None:
