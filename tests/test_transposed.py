@@ -1,5 +1,6 @@
 """flash_jax.transposed against flash_match and an independent numpy / Fraction reference."""
 
+import jax
 import numpy as np
 import pytest
 from reference import reference_match, reference_top1, unpack
@@ -275,6 +276,30 @@ def test_transposition_round_trip():
                 r = 512 * b + 32 * lane + 4 * (2 * y + h) + s
                 want_pop = bits[r].sum() if r < 700 else 0
                 assert block_pops[q, 0, lane] == want_pop
+
+
+@pytest.mark.parametrize(("n_ref", "ref_chunk"), [(1700, 2048), (1300, 1024)])
+def test_build_in_parts_fills_the_device_block_in_place(monkeypatch, n_ref, ref_chunk):
+    """Blocks built from several parts (the last one partial), written into the device
+    block in place, hold exactly the bit-rows, and no host copy of them is kept."""
+    monkeypatch.setattr(transposed, "_BUILD_BLOCK", 512)  # 512 references per part
+    rng = np.random.default_rng(9)
+    refs = random_frames(rng, n_ref, 0.05, shape=SMALL)
+    n_pixels = SMALL[0] * SMALL[1]
+    index = build_transposed_index(refs, frame_size=SMALL[::-1], ref_chunk=ref_chunk)
+    assert all(isinstance(b, jax.Array) for b in index.blocks)
+    host = [v for v in vars(index).values() if isinstance(v, np.ndarray)]
+    assert [a.nbytes for a in host] == [4 * len(index.blocks) * index.chunk]  # popcounts only
+    bits = unpack(refs)[:, :n_pixels].astype(bool)  # (n_ref, n_pixels)
+    padded = np.zeros((index.chunk * len(index.blocks), n_pixels), bool)
+    padded[:n_ref] = bits
+    weights = np.uint64(1) << np.arange(32, dtype=np.uint64)
+    want = (padded.T.reshape(n_pixels, -1, 32) * weights).sum(-1, dtype=np.uint64)
+    rows = np.asarray(index.rows)
+    np.testing.assert_array_equal(rows[:n_pixels], want.astype(np.uint32))
+    assert not rows[n_pixels].any()
+    queries = random_frames(rng, 4, 0.05, shape=SMALL)
+    check(queries, refs, index, rac=True, dense=False)
 
 
 def test_no_recompilation_in_the_same_bucket():

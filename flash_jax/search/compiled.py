@@ -18,12 +18,14 @@ class Compiled:
     """``fn`` jitted twice: with :data:`CPU_OPTIONS`, and plain for other backends.
 
     Call it with ``on_cpu=`` (see :func:`on_cpu`); the static argument names
-    are given once here.
+    and the donated ones (``donate``: their buffers are reused for the
+    outputs, the caller's arrays become invalid) are given once here.
     """
 
-    def __init__(self, fn, static=()):
-        self.cpu = jax.jit(fn, static_argnames=static, compiler_options=CPU_OPTIONS)
-        self.other = jax.jit(fn, static_argnames=static)
+    def __init__(self, fn, static=(), *, donate=()):
+        kw = {"static_argnames": static, "donate_argnames": donate}
+        self.cpu = jax.jit(fn, compiler_options=CPU_OPTIONS, **kw)
+        self.other = jax.jit(fn, **kw)
 
     def __call__(self, *args, on_cpu: bool, **kwargs):
         return (self.cpu if on_cpu else self.other)(*args, **kwargs)

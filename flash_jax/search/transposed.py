@@ -40,11 +40,24 @@ Cost: a query reads ``k`` rows of ``N / 32`` words (``k N / 8`` bytes) plus
 ~3 bytes per reference for the filter; the dense kernel reads ``4 n_words``
 bytes per reference. :mod:`flash_jax.search.choice` picks the faster layout.
 
-Memory: the rows take ``(n_pixels + 1) * N / 8`` bytes (the packed
-database's size), plus 6 bytes per reference on the device (int32 popcounts,
-fp16 inverse popcounts) and 4 on the host (the popcounts in reference order,
-for the host ranking). Building holds one block of rows on the host while it
-is copied to the device. Scratch per query and block: ~1 byte per reference.
+Memory, for ``N`` references of ``n_words`` words (``n_pixels <= 32 n_words``
+rows; ``N'``: ``N`` rounded up to the blocks, less than 512 more per block):
+
+* on the device: the rows, ``(n_pixels + 1) N' / 8`` bytes (about the packed
+  database's ``4 n_words N``), plus 6 bytes per reference (int32 popcounts,
+  fp16 inverse popcounts);
+* on the host: 4 bytes per reference (the popcounts in reference order, for
+  the host ranking), nothing else: on CPU the host ranking reads the device
+  rows through a zero-copy view;
+* building: each block is allocated once on the device and filled in place
+  (its buffer donated to the program that transposes the next 65,536
+  references), so no host copy of the rows exists; the transient is one part
+  in flight (the part's frames, its bit-rows and the program's scratch:
+  ~0.15 GB at 175 words), independent of ``N``. Measured at ``N = 10^6``
+  (``experiments/results/memory/layouts_1e6.md``): the build's peak is the
+  index plus the database plus ~0.3x the packed size of runtime and scratch
+  (it was ~1x more while the rows were built on the host and copied);
+* a search: ~1 byte per block reference and query of scratch.
 
 Design notes and measurements: ``experiments/results/transposed/design.md``
 and ``experiments/transposed_profile.py``.
@@ -59,6 +72,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from . import ranking
 from .checks import (
@@ -200,7 +214,20 @@ def _transpose_bits_impl(refs):
     return out.reshape(n_words * 32, n // 32)
 
 
-_transpose_bits = Compiled(_transpose_bits_impl)  # CPU options on CPU only
+def _fill_impl(rows, part, segment, *, n_pixels: int, n_segments: int):
+    """``rows`` with the bit-rows of ``part`` written from segment ``segment`` on.
+
+    ``rows``: the block, uint32 ``(n_pixels + 1, J, 16)``, donated (updated in
+    place, no second copy of the block); ``part``: ``32 M`` packed frames
+    (:func:`_transpose_bits_impl`), of which the first ``512 n_segments``
+    references are written.
+    """
+    planes = _transpose_bits_impl(part)[:n_pixels, : 16 * n_segments]
+    planes = planes.reshape(n_pixels, n_segments, 16)
+    return lax.dynamic_update_slice(rows, planes, (jnp.int32(0), segment, jnp.int32(0)))
+
+
+_fill = Compiled(_fill_impl, ("n_pixels", "n_segments"), donate=("rows",))  # CPU options on CPU
 
 
 def build_transposed_index(
@@ -243,8 +270,10 @@ def build_transposed_index(
     blocks, pops_out, inv_out = [], [], []
     ref_pops = np.zeros(n_blocks * chunk, np.int32)
     for b0 in range(0, n_refs, chunk):
-        rows = np.zeros((n_pixels + 1, chunk // 32), np.uint32)
-        pops = np.zeros(chunk, np.int32)
+        # the block is allocated once on the device and filled in place (donated), so
+        # no host copy of it exists: on CPU a host block + its device copy were 2x
+        rows = jnp.zeros((n_pixels + 1, segments, 16), jnp.uint32)
+        pops = ref_pops[b0 : b0 + chunk]
         stop = min(b0 + chunk, n_refs)
         for start in range(b0, stop, step):
             part = refs[start : min(start + step, stop)]
@@ -252,15 +281,15 @@ def build_transposed_index(
             pops[local : local + len(part)] = np.bitwise_count(part).sum(axis=1, dtype=np.int32)
             if len(part) < step:
                 part = np.concatenate([part, np.zeros((step - len(part), n_words), np.uint32)])
-            planes = np.asarray(_transpose_bits(part, on_cpu=cpu))  # (32 * n_words, step // 32)
-            width = min(step, chunk - local) // 32
-            rows[:n_pixels, local // 32 : local // 32 + width] = planes[:n_pixels, :width]
-        ref_pops[b0 : b0 + chunk] = pops
+            width = min(step, chunk - local) // SEGMENT  # segments written by this part
+            rows = _fill(
+                rows, part, np.int32(local // SEGMENT), n_pixels=n_pixels, n_segments=width,
+                on_cpu=cpu,
+            )  # fmt: skip
+            rows.block_until_ready()  # one part in flight: queued parts held their scratch
         pops_pos = pops[pos]
         inverse = (np.float32(INV_SCALE) / np.maximum(pops_pos, 1)).astype(np.float16)
-        # device_put copies the host block once (jnp.asarray held two copies at its peak)
-        blocks.append(jax.device_put(rows.reshape(n_pixels + 1, segments, 16)))
-        del rows
+        blocks.append(rows)
         pops_out.append(jax.device_put(pops_pos))
         inv_out.append(jax.device_put(inverse))
     return TransposedIndex(
