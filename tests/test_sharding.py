@@ -5,6 +5,7 @@ The multi-device cases run in one subprocess with 4 forced CPU host devices
 before JAX starts; the in-process tests use the single CPU device (D = 1).
 """
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -15,8 +16,16 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from reference import reference_match
 
-from flash_jax.search import ShardedRefs, dense, flash_match, shard_refs, sharded_match
+from flash_jax.search import (
+    ShardedIndex,
+    ShardedRefs,
+    dense,
+    flash_match,
+    shard_refs,
+    sharded_match,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -98,27 +107,6 @@ SCRIPT = textwrap.dedent(
         idx = np.asarray(got[0]).reshape(len(queries), -1)
         assert np.array_equal(idx, exact), (n_ref, rac, k, idx, exact)
 
-    # ShardedIndex wraps any layout: dense and transposed shards, one per device, merged
-    # exactly (ties across shard boundaries, top-k, shards smaller than k)
-    from flash_jax.search import ShardedIndex
-    refs, queries, expect = tie_database(np.random.default_rng(7))
-    for layout in ("dense", "transposed"):
-        index = ShardedIndex.build(refs, layout=layout)
-        assert len(index.shards) == 4 and index.offsets == (0, 251, 502, 753)
-        devices = {next(iter(sh.blocks[0].devices())) for sh in index.shards}
-        assert len(devices) == 4, (layout, devices)
-        for rac in (True, False):
-            same(index.search(queries, rac=rac), flash_match(queries, refs, rac=rac),
-                 (layout, rac))
-        same(index.search(queries, k=3), flash_match(queries, refs, top_k=3), (layout, 3))
-        idx = np.asarray(index.search(queries[:4], k=2)[0])
-        assert np.array_equal(idx, fraction_top_k(queries[:4], refs, rac=True, k=2)), idx
-    small = sparse_words(np.random.default_rng(3), (6, 3), ands=1)  # shards of 2 < k = 5
-    q = sparse_words(np.random.default_rng(4), (3, 3), ands=1)
-    for layout in ("dense", "transposed"):
-        got = ShardedIndex.build(small, layout=layout).search(q, k=5, rac=False)
-        same(got, flash_match(q, small, top_k=5, rac=False), ("small", layout))
-
     # no queries at all
     empty = sharded_match(np.zeros((0, 3), np.uint32), sharded, top_k=2)
     assert empty[0].shape == (0, 2) and empty[0].dtype == np.int32
@@ -126,6 +114,127 @@ SCRIPT = textwrap.dedent(
     print("SHARDING-OK")
     """
 )
+
+
+INDEX_SCRIPT = textwrap.dedent(
+    """
+    import threading
+    import numpy as np, jax
+    from flash_jax.search import HybridIndex, ShardedIndex, TransposedIndex
+    from tests.test_sharding import arrays_of, expected, sparse_words, tie_database
+
+    assert len(jax.devices()) == 4, jax.devices()
+
+    def same(got, refs, queries, *, rac=True, k=None, what=""):
+        want = expected(queries, refs, rac=rac, k=k)
+        for x, y, name in zip(got, want, ("indices", "scores")):
+            x = np.asarray(x)
+            assert x.dtype == y.dtype and x.shape == y.shape, (what, name, x.dtype, x.shape)
+            assert np.array_equal(x, y), (what, name, x, y)
+
+    # 1001 references on 4 devices (shards of 251, the last 248), ties across shard
+    # boundaries, an empty query; every layout, each shard's arrays on its own device
+    refs, queries, expect = tie_database(np.random.default_rng(7))
+    queries = queries[:6]
+    # one measured cost model for every hybrid shard (calibrating is a dozen searches)
+    model = {"cost_model": HybridIndex.build(refs[:251]).model()}
+    for layout in ("dense", "transposed", "hybrid"):
+        options = model if layout == "hybrid" else None
+        index = ShardedIndex.build(refs, layout=layout, index_options=options)
+        assert index.offsets == (0, 251, 502, 753) and index.layout == layout
+        assert [s.n_refs for s in index.shards] == [251, 251, 251, 248]
+        for shard, dev in zip(index.shards, index.devices):
+            assert {d for a in arrays_of(shard) for d in a.devices()} == {dev}, (layout, dev)
+        assert len(set(index.devices)) == 4
+        for rac, k in ((True, None), (False, None), (True, 3)):
+            same(index.search(queries, rac=rac, k=k), refs, queries, rac=rac, k=k,
+                 what=(layout, rac, k))
+        got = index.search(queries[:4])
+        assert np.asarray(got[0]).tolist() == expect.tolist(), got
+    serial = index.search(queries, k=3, concurrent=False)
+    same(serial, refs, queries, k=3, what=(layout, "serial"))
+
+    # uneven shards given explicitly (one of a single reference), ties across them, top-k
+    # across shards; the 3 references past index 251 repeat references 0..2
+    refs2 = refs.copy()
+    refs2[251:254] = refs2[0:3]
+    q2 = np.concatenate([refs2[:3], queries[4:6]])
+    for layout in ("transposed", "hybrid"):  # hybrid top-k runs dense
+        options = model if layout == "hybrid" else None
+        index = ShardedIndex.build(
+            refs2, layout=layout, shard_sizes=(1, 250, 3, 747), index_options=options
+        )
+        assert index.offsets == (0, 1, 251, 254)
+        for k in (None, 4):
+            same(index.search(q2, k=k), refs2, q2, k=k, what=("uneven", layout, k))
+
+    # shards smaller than k, and more devices than references (3 refs: 3 shards)
+    small = sparse_words(np.random.default_rng(3), (6, 3), ands=1)  # shards of 2 < k = 5
+    q = sparse_words(np.random.default_rng(4), (3, 3), ands=1)
+    tiny = small[:3]
+    for layout in ("transposed", "hybrid"):
+        options = model if layout == "hybrid" else None
+        got = ShardedIndex.build(small, layout=layout, index_options=options).search(
+            q, k=5, rac=False
+        )
+        same(got, small, q, rac=False, k=5, what=("small", layout))
+        index = ShardedIndex.build(tiny, layout=layout, index_options=options)
+        assert len(index.shards) == 3 and index.offsets == (0, 1, 2)
+        same(index.search(q, k=3), tiny, q, k=3, what=("tiny", layout))
+
+    # any index class with build and ranked; the 4 shards are searched at the same time
+    # (a barrier of 4 breaks unless all of them are in ranked together), and in turn
+    # from this thread with concurrent=False
+    from flash_jax.search import transposed
+
+    barrier, threads = threading.Barrier(4, timeout=30), set()
+
+    class Recording:
+        def __init__(self, inner):
+            self.inner, self.n_refs = inner, inner.n_refs
+
+        @classmethod
+        def build(cls, packed, *, frame_size=None):
+            return cls(TransposedIndex.build(packed, frame_size=frame_size))
+
+        def ranked(self, queries, *, k, rac):
+            threads.add(threading.get_ident())
+            if barrier is not None:
+                barrier.wait()
+            return transposed.ranked(queries, self.inner, k=k, rac=rac)
+
+    index = ShardedIndex.build(refs, layout=Recording)
+    assert index.layout == "Recording"
+    same(index.search(queries, k=2), refs, queries, k=2, what="class")
+    assert threading.get_ident() not in threads and len(threads) == 4, threads
+    barrier, threads = None, set()
+    same(index.search(queries, concurrent=False), refs, queries, what="class serial")
+    assert threads == {threading.get_ident()}, threads
+    print("SHARDED-INDEX-OK")
+    """
+)
+
+
+def arrays_of(obj):
+    """Every ``jax.Array`` inside an index (dataclasses, tuples), for device checks."""
+    if isinstance(obj, jax.Array):
+        return [obj]
+    if dataclasses.is_dataclass(obj):
+        return [a for f in dataclasses.fields(obj) for a in arrays_of(getattr(obj, f.name))]
+    if isinstance(obj, tuple | list):
+        return [a for x in obj for a in arrays_of(x)]
+    return []
+
+
+def expected(queries, refs, *, rac, k=None):
+    """``(indices int32, scores float32)`` of the rational reference, shaped as ``search``."""
+    idx, s, m, q_pop = reference_match(queries, refs, rac=rac, k=1 if k is None else k)
+    score = s.astype(np.float32)
+    if rac:
+        score = q_pop.astype(np.float32)[:, None] * score / m.astype(np.float32)
+    if k is None:
+        idx, score = idx[:, 0], score[:, 0]
+    return idx.astype(np.int32), score.astype(np.float32)
 
 
 def tie_database(rng):
@@ -171,17 +280,26 @@ def _pack(bits):
     )
 
 
-def test_four_devices_equal_one_device_exactly():
+def _run_on_four_devices(script: str):
     env = dict(os.environ)
     env["XLA_FLAGS"] = (
         env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
     ).strip()
     env["JAX_PLATFORMS"] = "cpu"
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
-    run = subprocess.run(
-        [sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "tests"), env.get("PYTHONPATH", "")])
+    return subprocess.run(
+        [sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True
     )
+
+
+def test_four_devices_equal_one_device_exactly():
+    run = _run_on_four_devices(SCRIPT)
     assert run.returncode == 0 and "SHARDING-OK" in run.stdout, run.stdout + run.stderr
+
+
+def test_sharded_index_of_every_layout_on_four_devices_equals_the_reference():
+    run = _run_on_four_devices(INDEX_SCRIPT)
+    assert run.returncode == 0 and "SHARDED-INDEX-OK" in run.stdout, run.stdout + run.stderr
 
 
 # ----------------------------------------------------------------------------- one device
@@ -262,3 +380,102 @@ def test_validation(call, error, match):
     sharded = shard_refs(np.ones((4, 3), np.uint32))
     with pytest.raises(error, match=match):
         call(sharded)
+
+
+# ----------------------------------------------------------------------------- ShardedIndex
+
+
+@pytest.mark.parametrize("layout", ["dense", "transposed", "hybrid"])
+def test_sharded_index_on_one_device_equals_the_reference(layout):
+    rng = np.random.default_rng(11)
+    refs = sparse_words(rng, (40, 3), ands=2)
+    refs[33] = refs[2]  # a tie: 2 wins
+    queries = sparse_words(rng, (6, 3), ands=2)
+    queries[0] = refs[2]
+    queries[5] = 0  # empty: index 0
+    index = ShardedIndex.build(refs, layout=layout, frame_size=(12, 8))
+    assert len(index.shards) == 1 and index.offsets == (0,)
+    assert index.devices == (jax.devices()[0],) and index.frame_size == (12, 8)
+    for rac in (True, False):
+        for k in (None, 4):
+            got = index.search(queries, k=k, rac=rac, frame_size=(12, 8))
+            for x, y in zip(got, expected(queries, refs, rac=rac, k=k), strict=True):
+                x = np.asarray(x)
+                assert x.dtype == y.dtype and x.shape == y.shape
+                np.testing.assert_array_equal(x, y)
+    assert np.asarray(index.search(queries)[0])[[0, 5]].tolist() == [2, 0]
+    empty = index.search(np.zeros((0, 3), np.uint32), k=2)
+    assert empty[0].shape == (0, 2) and empty[1].dtype == np.float32
+
+
+def test_ranked_winners_refuses_an_index_without_exact_winners():
+    from flash_jax.search.sharded import ranked_winners
+
+    with pytest.raises(TypeError, match="ranked"):
+        ranked_winners(object(), np.zeros((1, 3), np.uint32), k=1, rac=True)
+
+
+class _NoRanked:  # an index class whose shards cannot give exact (s, m, idx) winners
+    def __init__(self, n_refs):
+        self.n_refs = n_refs
+
+    @classmethod
+    def build(cls, packed, *, frame_size=None):
+        return cls(len(packed))
+
+
+_DB = np.ones((4, 3), np.uint32)
+
+
+@pytest.mark.parametrize(
+    ("call", "error", "match"),
+    [
+        (lambda: ShardedIndex.build(_DB, layout="sparse"), ValueError, "layout must be one of"),
+        (lambda: ShardedIndex.build(_DB, layout=3), TypeError, "layout"),
+        (lambda: ShardedIndex.build(_DB[:0]), ValueError, "empty"),
+        (lambda: ShardedIndex.build(_DB.astype(np.int32)), TypeError, "uint32"),
+        (lambda: ShardedIndex.build(_DB, devices=[]), ValueError, "devices"),
+        (lambda: ShardedIndex.build(_DB, devices=jax.devices() * 2), ValueError, "distinct"),
+        (lambda: ShardedIndex.build(_DB, shard_sizes=(2, 2)), ValueError, "2 sizes for 1"),
+        (lambda: ShardedIndex.build(_DB, shard_sizes=(3,)), ValueError, "sum to 3"),
+        (lambda: ShardedIndex.build(_DB, shard_sizes=(0,)), ValueError, "shard size"),
+        (lambda: ShardedIndex.build(_DB, shard_sizes=(4.0,)), TypeError, "shard"),
+        (lambda: ShardedIndex.build(_DB, frame_size=(5, 5)), ValueError, "words"),
+        (lambda: ShardedIndex.build(_DB).search(np.ones((1, 4), np.uint32)), ValueError, "4 words"),
+        (lambda: ShardedIndex.build(_DB).search(_DB, k=5), ValueError, "exceeds"),
+        (lambda: ShardedIndex.build(_DB).search(_DB, k=0), ValueError, "k"),
+        (lambda: ShardedIndex.build(_DB).search(_DB, rac="no"), TypeError, "rac"),
+        (lambda: ShardedIndex.build(_DB).search(_DB, concurrent=1), TypeError, "concurrent"),
+        (lambda: ShardedIndex.build(_DB).search(_DB.astype(np.int64)), TypeError, "uint32"),
+        (
+            lambda: ShardedIndex.build(_DB, frame_size=(12, 8)).search(_DB, frame_size=(8, 12)),
+            ValueError,
+            "8x12",
+        ),
+        (lambda: ShardedIndex.build(_DB, layout=_NoRanked).search(_DB), TypeError, "ranked"),
+    ],
+    ids=[
+        "unknown-layout",
+        "layout-not-a-class",
+        "empty-db",
+        "not-uint32",
+        "no-devices",
+        "repeated-devices",
+        "sizes-length",
+        "sizes-sum",
+        "size-zero",
+        "size-float",
+        "frame-size-words",
+        "query-words",
+        "k-too-large",
+        "k-zero",
+        "rac-not-bool",
+        "concurrent-not-bool",
+        "queries-not-uint32",
+        "frame-size-mismatch",
+        "no-ranked",
+    ],
+)
+def test_sharded_index_validation(call, error, match):
+    with pytest.raises(error, match=match):
+        call()

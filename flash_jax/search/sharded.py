@@ -1,5 +1,10 @@
 """The Flash search with the reference database sharded over several devices.
 
+Two forms: :class:`ShardedIndex` (any index type, one per device, the usual
+``build`` / ``search`` interface) and :func:`shard_refs` + :func:`sharded_match`
+(the dense layout under one ``jax.jit`` + ``shard_map``, which also spans
+several hosts).
+
 How it works. :func:`shard_refs` splits a packed database ``(n_ref, n_words)``
 into ``D`` contiguous shards of ``shard_len = ceil(n_ref / D)`` references, one
 per device of a 1-D :class:`jax.sharding.Mesh` (axis ``"refs"``) over the
@@ -22,10 +27,12 @@ results (indices and float32 scores, ``top_k`` included) are identical to
 across shard boundaries. The merged result is replicated; it is returned as an
 array on the first local device.
 
-:class:`ShardedIndex` wraps *any* layout the same way without ``shard_map``:
-one index per device (a slice of the dense frames or of the transposed
-bit-rows), each asked for its exact ranked triples, merged on the host with
-the same rule.
+:class:`ShardedIndex` wraps *any* index the same way without ``shard_map``:
+one index per device (a slice of the dense frames, of the transposed
+bit-rows, or a :class:`~flash_jax.search.HybridIndex` with its own layout
+choice), each asked, in its own host thread when the shards are on several
+devices, for its exact ranked triples (:func:`ranked_winners`), merged on the
+host with the one rule of :mod:`flash_jax.search.ranking`.
 
 Conventions are those of :mod:`flash_jax.search`: scores are higher is better,
 ``indices[query]`` index the full (unsharded) database, ties go to the lowest
@@ -65,6 +72,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import jax
@@ -87,12 +95,20 @@ from .checks import (
     next_pow2,
 )
 from .compiled import Compiled
-from .dense import LANES, LANES_FROM, prepare_refs, search_block
+from .dense import LANES, LANES_FROM, DenseIndex, prepare_refs, search_block
 from .dense import ranked as dense_ranked
-from .transposed import build_transposed_index
+from .hybrid import DECISION_BATCH, HybridIndex
+from .transposed import TransposedIndex
 from .transposed import ranked as transposed_ranked
 
-__all__ = ["ShardedIndex", "ShardedRefs", "shard_refs", "sharded_match"]
+__all__ = [
+    "SHARD_LAYOUTS",
+    "ShardedIndex",
+    "ShardedRefs",
+    "ranked_winners",
+    "shard_refs",
+    "sharded_match",
+]
 
 AXIS = "refs"  #: name of the mesh axis the references are sharded over
 
@@ -315,28 +331,103 @@ def sharded_match(
 
 # --------------------------------------------------------------------------- any index
 
+SHARD_LAYOUTS = ("dense", "transposed", "hybrid")  #: the ``layout`` names of ShardedIndex.build
+_BUILDERS = {"dense": DenseIndex, "transposed": TransposedIndex, "hybrid": HybridIndex}
+
+
+def ranked_winners(index, queries: np.ndarray, *, k: int, rac: bool):
+    """Exact winners ``(s, m, idx)`` of ``queries`` in ``index``: int64 numpy ``(n_query, k)``.
+
+    What a merge of several indexes' results needs (the float32 scores alone
+    do not rank exactly). ``index`` is a :class:`~flash_jax.search.DenseIndex`,
+    a :class:`~flash_jax.search.TransposedIndex`, a
+    :class:`~flash_jax.search.HybridIndex` (ranked in the layout its own cost
+    model picks per batch of ``DECISION_BATCH`` queries, top-k on the dense
+    layout, as its ``search(layout="auto")`` does), or any object with a
+    method ``ranked(queries, *, k, rac)`` returning the same triples.
+    ``queries`` are checked by the layout.
+
+    Raises:
+      TypeError: another kind of index.
+    """
+    if isinstance(index, DenseIndex):
+        return dense_ranked(queries, index, k=k, rac=rac)
+    if isinstance(index, TransposedIndex):
+        return transposed_ranked(queries, index, k=k, rac=rac)
+    if isinstance(index, HybridIndex):
+        if k > 1 or len(queries) == 0:
+            return dense_ranked(queries, index.dense, k=k, rac=rac)
+        model = index.model()
+        active = np.bitwise_count(queries).sum(axis=1)
+        parts = []
+        for start in range(0, len(queries), DECISION_BATCH):
+            block = queries[start : start + DECISION_BATCH]
+            if model.prefer_transposed(len(block), active[start : start + len(block)]):
+                parts.append(transposed_ranked(block, index.transposed, k=k, rac=rac))
+            else:
+                parts.append(dense_ranked(block, index.dense, k=k, rac=rac))
+        return tuple(np.concatenate(col) for col in zip(*parts, strict=True))
+    method = getattr(index, "ranked", None)
+    if not callable(method):
+        raise TypeError(
+            "a sharded index needs exact (s, m, idx) winners from each shard: a DenseIndex, "
+            f"TransposedIndex, HybridIndex or an index with a ranked() method, got "
+            f"{type(index).__name__}"
+        )
+    return method(queries, k=k, rac=rac)
+
+
+def _shard_sizes(n_refs: int, n_devices: int, shard_sizes) -> list[int]:
+    """References per shard: ``shard_sizes`` checked, or ``ceil(n / D)`` each (the last
+    shards smaller; never an empty shard, so at most ``n_refs`` shards)."""
+    if shard_sizes is None:
+        n_shards = min(n_devices, n_refs)
+        size = -(-n_refs // n_shards)
+        sizes = [min(size, n_refs - d * size) for d in range(n_shards)]
+        return [s for s in sizes if s > 0]
+    try:
+        sizes = [check_positive("each shard size", s) for s in shard_sizes]
+    except TypeError:
+        raise TypeError(f"shard_sizes must be a sequence of ints, got {shard_sizes!r}") from None
+    if len(sizes) != n_devices:
+        raise ValueError(f"shard_sizes has {len(sizes)} sizes for {n_devices} devices")
+    if sum(sizes) != n_refs:
+        raise ValueError(f"shard_sizes sum to {sum(sizes)}, the database has {n_refs} references")
+    return sizes
+
 
 @dataclass(frozen=True)
 class ShardedIndex:
     """Any index split over several devices: contiguous shards, one index per device.
 
-    Each device holds the index (dense or transposed layout) of one
-    contiguous slice of the references, e.g. a slice of the bit-rows'
-    columns for the transposed layout. :meth:`search` asks every shard for
-    its exact ranked winners ``(S, M, index)`` and merges them with the one
-    rule of :mod:`flash_jax.search.ranking` (lists in rank order, ties to the
-    lowest global index), so the results equal one index over the whole
-    database, bit for bit. The shards are searched one after the other from
-    this process (their devices run asynchronously where the layout allows);
-    for the dense layout under one ``shard_map`` see :func:`shard_refs`.
+    Shard ``d`` holds references ``offsets[d] .. offsets[d] + shards[d].n_refs
+    - 1`` as an index of its own (dense frames, transposed bit-rows, or both
+    with their own layout choice), every array of it on ``devices[d]``.
+    :meth:`search` asks every shard for its exact ranked winners ``(S, M,
+    local index)`` (:func:`ranked_winners`), offsets the indices to global
+    ones and merges the per-shard lists with the one rule of
+    :mod:`flash_jax.search.ranking` (:func:`~flash_jax.search.ranking.host_rank`:
+    exact ``S / M``, ties to the lowest global index), so the results,
+    top-k included, equal one index over the whole database bit for bit.
+
+    Concurrency: with shards on several devices each shard is searched in its
+    own host thread, so every device's work is dispatched before any result is
+    awaited, and a layout that ranks on the host (the transposed index on CPU)
+    overlaps its host work with the other shards' device work (JAX and the
+    numpy kernels release the GIL). With one device the shards are searched
+    in turn. Memory: the sum of the shards' layouts, each on its device (see
+    the layout's docstring); a search holds ``k`` triples per query and shard
+    on the host.
 
     Attributes:
-      shards: one index per device, in reference order.
+      shards: one index per shard, in reference order.
       offsets: global index of each shard's first reference.
       n_refs: references in the whole database.
       frame_words: words per packed frame.
       frame_size: ``(width, height)`` when built with one, else None.
-      layout: ``"dense"`` or ``"transposed"``.
+      layout: the shards' layout: ``"dense"``, ``"transposed"``, ``"hybrid"``,
+        or the name of the index class given to :meth:`build`.
+      devices: the device of each shard (None where not known).
     """
 
     shards: tuple
@@ -345,6 +436,7 @@ class ShardedIndex:
     frame_words: int
     frame_size: tuple[int, int] | None = None
     layout: str = "dense"
+    devices: tuple | None = None
 
     @classmethod
     def build(
@@ -352,45 +444,68 @@ class ShardedIndex:
         packed_refs,
         *,
         frame_size=None,
-        layout: str = "dense",
+        layout="dense",
         devices: Sequence[jax.Device] | None = None,
+        shard_sizes: Sequence[int] | None = None,
+        index_options: dict | None = None,
     ) -> ShardedIndex:
-        """Split ``packed_refs`` into ``len(devices)`` contiguous shards and build each.
+        """Split ``packed_refs`` into contiguous shards, one per device, and build each there.
 
         Args:
-          packed_refs: uint32 ``(n_ref, n_words)`` packed references.
+          packed_refs: uint32 ``(n_ref, n_words)`` packed references (numpy,
+            possibly memory-mapped: a shard's rows are read while it is built).
           frame_size: optional ``(width, height)`` (see :meth:`DenseIndex.build`).
-          layout: ``"dense"`` (:class:`~flash_jax.search.DenseIndex` per shard)
-            or ``"transposed"`` (:class:`~flash_jax.search.TransposedIndex`).
-          devices: the devices, in shard order (default: ``jax.devices()``);
-            a shard is never empty, so at most ``n_ref`` devices are used.
+          layout: ``"dense"`` (:class:`~flash_jax.search.DenseIndex` per shard),
+            ``"transposed"`` (:class:`~flash_jax.search.TransposedIndex`: each
+            device holds the bit-rows of its references), ``"hybrid"``
+            (:class:`~flash_jax.search.HybridIndex`: both, and each shard
+            calibrates its own layout choice), or an index class with
+            ``build(packed, *, frame_size)`` and a ``ranked`` method
+            (:func:`ranked_winners`).
+          devices: the devices, in shard order (default: ``jax.devices()``).
+            Without ``shard_sizes`` the shards have ``ceil(n_ref / D)``
+            references (the last ones fewer) and a database smaller than the
+            device count uses its first ``n_ref`` devices (no empty shard).
+          shard_sizes: optional references per shard (one positive int per
+            device, summing to ``n_ref``), e.g. for devices of unequal memory.
+          index_options: keyword arguments for every shard's ``build`` (e.g.
+            ``{"cost_model": model}`` for hybrid shards, which otherwise
+            calibrate their own choice at their first search).
+
+        Raises:
+          TypeError: non-uint32 input, an unknown index class, bad ``shard_sizes``.
+          ValueError: wrong shape, empty database, unknown ``layout`` name,
+            empty or repeated ``devices``, ``shard_sizes`` of the wrong length
+            or sum or with a size below 1, and what the layout's build raises.
         """
-        if layout not in ("dense", "transposed"):
-            raise ValueError(f"layout must be 'dense' or 'transposed', got {layout!r}")
-        refs = np.asarray(check_database("packed_refs", packed_refs))
+        if isinstance(layout, str):
+            if layout not in SHARD_LAYOUTS:
+                raise ValueError(f"layout must be one of {SHARD_LAYOUTS} or an index class, "
+                                 f"got {layout!r}")  # fmt: skip
+            builder, name = _BUILDERS[layout], layout
+        elif isinstance(layout, type) and callable(getattr(layout, "build", None)):
+            builder, name = layout, layout.__name__
+        else:
+            raise TypeError(f"layout must be a layout name or an index class, got {layout!r}")
+        refs = check_database("packed_refs", packed_refs)
         devices = check_devices(devices)
-        devices = devices[: refs.shape[0]]
-        shard_len = -(-refs.shape[0] // len(devices))
-        shards, offsets = [], []
-        for d, dev in enumerate(devices):
-            lo = d * shard_len
-            part = refs[lo : lo + shard_len]
-            if len(part) == 0:
-                break
+        sizes = _shard_sizes(int(refs.shape[0]), len(devices), shard_sizes)
+        options = dict(index_options or {})
+        shards, offsets, lo = [], [], 0
+        for size, dev in zip(sizes, devices, strict=False):
             with jax.default_device(dev):
-                if layout == "dense":
-                    shard = prepare_refs(part, frame_size=frame_size)
-                else:
-                    shard = build_transposed_index(part, frame_size=frame_size)
-            shards.append(shard)
+                part = refs[lo : lo + size]
+                shards.append(builder.build(part, frame_size=frame_size, **options))
             offsets.append(lo)
+            lo += size
         return cls(
             shards=tuple(shards),
             offsets=tuple(offsets),
             n_refs=int(refs.shape[0]),
             frame_words=int(refs.shape[1]),
             frame_size=None if frame_size is None else (int(frame_size[0]), int(frame_size[1])),
-            layout=layout,
+            layout=name,
+            devices=tuple(devices[: len(shards)]),
         )
 
     @property
@@ -398,28 +513,45 @@ class ShardedIndex:
         return int(self.frame_words)
 
     def search(
-        self, queries, *, k: int | None = None, rac: bool = True, frame_size=None
-    ) -> tuple[jax.Array, jax.Array]:
-        """Best reference(s) of every query over all shards (see :meth:`DenseIndex.search`)."""
+        self, queries, *, k: int | None = None, rac: bool = True, frame_size=None,
+        concurrent: bool | None = None,
+    ) -> tuple[jax.Array, jax.Array]:  # fmt: skip
+        """Best reference(s) of every query over all shards (see :meth:`DenseIndex.search`).
+
+        ``k``, ``rac``, ``frame_size`` and the results as for
+        :meth:`flash_jax.search.DenseIndex.search` (identical results, indices
+        into the whole database). ``concurrent``: search the shards in one
+        thread each (None: when they are on more than one device).
+        """
         rac = check_flag("rac", rac)
         queries = np.asarray(check_packed("queries", queries))
         check_same_words(queries.shape[1], self.n_words, "the index has")
         check_frame_size(frame_size, self.frame_size)
         kk = check_top_k(k, self.n_refs, name="k")
+        if concurrent is None:
+            concurrent = self.devices is not None and len(set(self.devices)) > 1
+        concurrent = check_flag("concurrent", concurrent) and len(self.shards) > 1
         n_query = queries.shape[0]
         out_shape = (n_query,) if k is None else (n_query, kk)
-        q_pop = np.bitwise_count(queries).sum(axis=1, dtype=np.int64)
-        lists = []
-        for shard, offset in zip(self.shards, self.offsets, strict=True):
-            local_k = min(kk, shard.n_refs)
-            fn = dense_ranked if self.layout == "dense" else transposed_ranked
-            s, m, i = fn(queries, shard, k=local_k, rac=rac)
-            lists.append((s, m, i + offset))
-        s, m, idx = (np.concatenate(col, axis=1) for col in zip(*lists, strict=True))
+        jobs = [(shard, min(kk, shard.n_refs)) for shard in self.shards]
+        if kk == 1:  # hybrid shards calibrate their choice here, not timed against each other
+            for shard in self.shards:
+                if isinstance(shard, HybridIndex) and n_query:
+                    shard.model()
+        run = lambda job: ranked_winners(job[0], queries, k=job[1], rac=rac)  # noqa: E731
+        if concurrent:
+            with ThreadPoolExecutor(max_workers=len(jobs)) as pool:
+                lists = list(pool.map(run, jobs))
+        else:
+            lists = [run(job) for job in jobs]
+        s = np.concatenate([lst[0] for lst in lists], axis=1)
+        m = np.concatenate([lst[1] for lst in lists], axis=1)
+        idx = np.concatenate([lst[2] + off for lst, off in zip(lists, self.offsets)], axis=1)
         best = [ranking.host_rank(s[q], m[q], idx[q], kk) for q in range(n_query)]
         s, m, idx = (
             np.array([b[f] for b in best], np.int64).reshape(n_query, kk) for f in range(3)
         )
+        q_pop = np.bitwise_count(queries).sum(axis=1, dtype=np.int64)
         score = ranking.host_scores(s, m, q_pop, rac=rac)
         return (
             jnp.asarray(idx.astype(np.int32).reshape(out_shape)),
