@@ -10,6 +10,12 @@ per frame) and query batch (B = 64), shards it with
 of ``--repeats`` runs after a warm-up / compile call). The ratio
 ``sharded / single`` is measured within the same process.
 
+Then, per layout of ``--index-layouts`` (dense, transposed, hybrid), a
+:class:`flash_jax.search.ShardedIndex` over the same devices: checked
+identical to ``flash_match``, then ``search`` timed for the batch and for one
+query, with the shards searched in one host thread each (``concurrent=True``,
+the default on several devices) and in turn (``concurrent=False``).
+
 **Forced host devices are not extra hardware.** They are XLA CPU devices that
 share the same cores (2 here), so this measures the overhead of sharding
 (per-device dispatch, the all-gather and the exact merge), not a speedup. Real
@@ -36,7 +42,43 @@ RESULTS = ROOT / "results" / "sharding"
 N_WORDS = 175  # 86 x 65 frames
 
 
-def _child(n_ref: int, batch: int, repeats: int, seed: int, real: bool) -> dict:
+def _index_rows(refs, queries, want, layouts, repeats, median_time) -> list[dict]:
+    """:class:`ShardedIndex` of each layout: exactness vs ``want``, then search times with
+    the shards in one thread each (``concurrent``) and in turn, for the batch and B = 1."""
+    import time
+
+    import jax
+    import numpy as np
+
+    from flash_jax.search import ShardedIndex
+
+    rows = []
+    for layout in layouts:
+        t0 = time.perf_counter()
+        index = ShardedIndex.build(refs, layout=layout)
+        index.search(queries[:1])  # hybrid shards calibrate their choice here
+        build_s = time.perf_counter() - t0
+        got = index.search(queries)
+        identical = all(
+            np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(got, want, strict=True)
+        )
+        if not identical:
+            raise AssertionError(f"ShardedIndex({layout}) differs from flash_match")
+        row = {"layout": layout, "shards": len(index.shards), "build_s": build_s}
+        for name, q in (("batch", queries), ("single", queries[:1])):
+            for concurrent in (True, False):
+                fn = lambda q=q, c=concurrent, ix=index: ix.search(q, concurrent=c)  # noqa: E731
+                med, _ = median_time(fn)
+                row[f"{name}_{'concurrent' if concurrent else 'serial'}_s"] = med
+        row["batch_concurrent_over_serial"] = row["batch_concurrent_s"] / row["batch_serial_s"]
+        row["single_concurrent_over_serial"] = row["single_concurrent_s"] / row["single_serial_s"]
+        rows.append(row)
+        del index
+        jax.clear_caches()
+    return rows
+
+
+def _child(n_ref: int, batch: int, repeats: int, seed: int, real: bool, layouts=()) -> dict:
     """One device count: build, check exactness, time. Returns the row as a dict."""
     import time
 
@@ -82,6 +124,7 @@ def _child(n_ref: int, batch: int, repeats: int, seed: int, real: bool) -> dict:
         raise AssertionError("sharded_match differs from flash_match")
     sharded_s, sharded_all = median_time(lambda: sharded_match(queries, sharded))
     single_s, single_all = median_time(lambda: flash_match(queries, prepared))
+    index_rows = _index_rows(refs, queries, want, layouts, repeats, median_time)
     return {
         "devices": sharded.n_devices,
         "device_kind": jax.devices()[0].device_kind,
@@ -99,6 +142,7 @@ def _child(n_ref: int, batch: int, repeats: int, seed: int, real: bool) -> dict:
         "comparisons_per_s": n_ref * batch / sharded_s,
         "sharded_runs_s": sharded_all,
         "single_runs_s": single_all,
+        "sharded_index": index_rows,
     }
 
 
@@ -119,6 +163,7 @@ def _common_args(args) -> list[str]:
     return [
         *("--n-ref", str(args.n_ref), "--batch", str(args.batch)),
         *("--repeats", str(args.repeats), "--seed", str(args.seed)),
+        *("--index-layouts", args.index_layouts),
     ]
 
 
@@ -137,6 +182,25 @@ def _table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _index_table(rows: list[dict]) -> str:
+    lines = [
+        "ShardedIndex.search, median s (shards in one thread each / in turn):",
+        "",
+        "| devices | layout | B concurrent | B in turn | ratio | B=1 concurrent | B=1 in turn "
+        "| ratio |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        for x in r["sharded_index"]:
+            lines.append(
+                f"| {r['devices']} | {x['layout']} | {x['batch_concurrent_s']:.4f} | "
+                f"{x['batch_serial_s']:.4f} | {x['batch_concurrent_over_serial']:.2f} | "
+                f"{x['single_concurrent_s'] * 1e3:.2f} ms | {x['single_serial_s'] * 1e3:.2f} ms | "
+                f"{x['single_concurrent_over_serial']:.2f} |"
+            )
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--devices", default="1,2,4", help="forced CPU device counts")
@@ -144,21 +208,28 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--index-layouts",
+        default="dense,transposed,hybrid",
+        help="ShardedIndex layouts to time (comma-separated; empty: none)",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--real", action="store_true", help="use the visible devices as they are")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    layouts = [x for x in args.index_layouts.split(",") if x]
     if args.child:
-        print(json.dumps(_child(args.n_ref, args.batch, args.repeats, args.seed, real=False)))
+        row = _child(args.n_ref, args.batch, args.repeats, args.seed, real=False, layouts=layouts)
+        print(json.dumps(row))
         return 0
     if args.real:
-        rows = [_child(args.n_ref, args.batch, args.repeats, args.seed, real=True)]
+        rows = [_child(args.n_ref, args.batch, args.repeats, args.seed, real=True, layouts=layouts)]
     else:
         rows = []
         for d in (int(x) for x in args.devices.split(",")):
             rows.append(_run_child(d, args))
             print(f"D={d}: {rows[-1]['sharded_median_s']:.4f} s", flush=True)
-    table = _table(rows)
+    table = _table(rows) + "\n\n" + _index_table(rows)
     note = (
         "Real devices (one process, all visible devices)."
         if args.real
