@@ -11,9 +11,10 @@ indices and scores, so the choice (:mod:`flash_jax.search.choice`, a cost
 model measured on the machine at hand, about a second or less once per
 process and backend) is only about speed.
 
-Memory: both layouts, about twice the packed database, plus 10 bytes per
-reference. With less memory, use one layout alone (``DenseIndex`` or
-``TransposedIndex``, same ``build``/``search`` interface).
+Memory: both layouts, about twice the packed database, plus 14 bytes per
+reference (4 dense and 6 transposed on the device, 4 on the host). With less
+memory, use one layout alone (``DenseIndex`` or ``TransposedIndex``, same
+``build``/``search`` interface).
 """
 
 from __future__ import annotations
@@ -174,11 +175,10 @@ class HybridIndex:
             return dense(queries)  # the kernels' own message / empty result
         check_top_k(k, self.n_refs)
         model = self.model()
-        active = np.bitwise_count(queries).sum(axis=1)
         indices, scores = [], []
-        for start in range(0, len(queries), query_batch):
-            block = queries[start : start + query_batch]
-            if model.prefer_transposed(len(block), active[start : start + len(block)]):
+        for start, stop, chosen in self.plan(queries, query_batch=query_batch):
+            block = queries[start:stop]
+            if chosen == "transposed":
                 idx, score = self.transposed.search(block, k=k, rac=rac, cost_model=model)
             else:
                 idx, score = dense(block)
@@ -187,6 +187,26 @@ class HybridIndex:
         if len(indices) == 1:
             return indices[0], scores[0]
         return jnp.concatenate(indices), jnp.concatenate(scores)
+
+    def plan(self, queries, *, k: int | None = None, query_batch: int = DECISION_BATCH):
+        """The layout ``search(layout="auto")`` uses for each batch of packed ``queries``.
+
+        Returns ``[(start, stop, "dense" | "transposed"), ...]`` covering the
+        queries in order (top-k and empty batches: the dense layout), decided
+        by :meth:`model` per batch of ``query_batch``. The one place of the
+        rule, shared by :meth:`search` and the sharded wrapper.
+        """
+        queries = np.asarray(queries)
+        if (k is not None and k > 1) or len(queries) == 0:
+            return [(0, len(queries), "dense")]
+        model = self.model()
+        active = np.bitwise_count(queries).sum(axis=1)
+        out = []
+        for start in range(0, len(queries), query_batch):
+            stop = min(start + query_batch, len(queries))
+            chosen = model.prefer_transposed(stop - start, active[start:stop])
+            out.append((start, stop, "transposed" if chosen else "dense"))
+        return out
 
     def match(
         self,

@@ -355,14 +355,10 @@ def ranked_winners(index, queries: np.ndarray, *, k: int, rac: bool):
     if isinstance(index, TransposedIndex):
         return transposed_ranked(queries, index, k=k, rac=rac)
     if isinstance(index, HybridIndex):
-        if k > 1 or len(queries) == 0:
-            return dense_ranked(queries, index.dense, k=k, rac=rac)
-        model = index.model()
-        active = np.bitwise_count(queries).sum(axis=1)
         parts = []
-        for start in range(0, len(queries), DECISION_BATCH):
-            block = queries[start : start + DECISION_BATCH]
-            if model.prefer_transposed(len(block), active[start : start + len(block)]):
+        for start, stop, chosen in index.plan(queries, k=k, query_batch=DECISION_BATCH):
+            block = queries[start:stop]
+            if chosen == "transposed":
                 parts.append(transposed_ranked(block, index.transposed, k=k, rac=rac))
             else:
                 parts.append(dense_ranked(block, index.dense, k=k, rac=rac))

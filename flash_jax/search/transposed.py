@@ -619,8 +619,9 @@ def transposed_match(
         if the index was built for another one).
       cost_model: optional :class:`flash_jax.search.CostModel`: decides, for
         a block whose candidates spread over many segments, whether the host
-        recount or the device passes rank it (both exact); None uses a work
-        count.
+        recount or the device passes rank it (both exact); None uses
+        :func:`flash_jax.search.measured_model` (measured once per process,
+        about a second, when first needed).
 
     Returns:
       ``(indices, scores)``: int32 and float32 ``(n_query,)`` (``(n_query,
