@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import flash_jax as fj
+from flash_jax.atomic import atomic_path
 
 RESULTS = Path(__file__).resolve().parent.parent / "results"
 
@@ -213,6 +215,17 @@ def write_table(rows: Sequence[dict], folder: Path, stem: str) -> list[Path]:
         fj.save_table(rows, folder / f"{stem}.csv"),
         fj.save_table(rows, folder / f"{stem}.json"),
     ]
+
+
+def write_results(folder: Path, stem: str, record: dict, text: str) -> tuple[Path, Path]:
+    """``<stem>.json`` (``record``) and ``<stem>.md`` (``text``) in ``folder``, atomically."""
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = folder / f"{stem}.json", folder / f"{stem}.md"
+    with atomic_path(paths[0]) as tmp:
+        tmp.write_text(json.dumps(record, indent=2) + "\n")
+    with atomic_path(paths[1]) as tmp:
+        tmp.write_text(text)
+    return paths
 
 
 def fmt(value) -> str:

@@ -29,6 +29,8 @@ import sys
 import time
 from pathlib import Path
 
+import _common as common  # experiments/ is on sys.path when run as a script
+
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "calibration"
 FRAME = (86, 65)
 
@@ -87,7 +89,6 @@ def main():
     import jax
 
     import flash_jax
-    from flash_jax.atomic import atomic_path
 
     cases = [("measured", 0)] + [("hybrid", n) for n in args.sizes]
     rows, loads = [], []
@@ -116,11 +117,9 @@ def main():
             f"{min(loads):.2f} .. {max(loads):.2f}, at end {os.getloadavg()}"
         ),
     )
-    args.out.mkdir(parents=True, exist_ok=True)
-    with atomic_path(args.out / "calibration_time.json") as tmp:
-        tmp.write_text(json.dumps(dict(meta=meta, rows=rows), indent=2))
-    with atomic_path(args.out / "calibration_time.md") as tmp:
-        tmp.write_text(markdown(meta, rows))
+    common.write_results(
+        args.out, "calibration_time", dict(meta=meta, rows=rows), markdown(meta, rows)
+    )
     print(markdown(meta, rows))
     print(f"wrote {args.out}/calibration_time.json, .md")
 

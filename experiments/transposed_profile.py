@@ -33,18 +33,17 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
 import platform
 import time
 from pathlib import Path
 
+import _common as common  # experiments/ is on sys.path when run as a script
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from flash_jax.atomic import atomic_path
 from flash_jax.search import transposed as T
 from flash_jax.search import transposed_programs as K
 from flash_jax.search.compiled import CPU_OPTIONS
@@ -314,11 +313,7 @@ def main():
             f"| {per} |"
         )
     md = "\n".join(lines) + "\n"
-    args.out.mkdir(parents=True, exist_ok=True)
-    with atomic_path(args.out / "transposed_profile.json") as tmp:
-        tmp.write_text(json.dumps(dict(meta=meta, rows=table), indent=2))
-    with atomic_path(args.out / "transposed_profile.md") as tmp:
-        tmp.write_text(md)
+    common.write_results(args.out, "transposed_profile", dict(meta=meta, rows=table), md)
     print(md)
     print(f"wrote {args.out}/transposed_profile.json, .md")
 

@@ -29,16 +29,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import inspect
-import json
 import os
 import platform
 import time
 from pathlib import Path
 
+import _common as common  # experiments/ is on sys.path when run as a script
 import jax
 import numpy as np
 
-from flash_jax.atomic import atomic_path
 from flash_jax.bench import generate_frames
 from flash_jax.search import (
     CostModel,
@@ -203,11 +202,9 @@ def main():
         frame=FRAME,
         cost_models=models,
     )
-    args.out.mkdir(parents=True, exist_ok=True)
-    with atomic_path(args.out / "transposed_vs_dense.json") as tmp:
-        tmp.write_text(json.dumps(dict(meta=meta, rows=rows), indent=2))
-    with atomic_path(args.out / "transposed_vs_dense.md") as tmp:
-        tmp.write_text(markdown(meta, rows))
+    common.write_results(
+        args.out, "transposed_vs_dense", dict(meta=meta, rows=rows), markdown(meta, rows)
+    )
     print(markdown(meta, rows))
     print(f"wrote {args.out}/transposed_vs_dense.json, .md")
 
