@@ -69,6 +69,12 @@ def test_auto_uses_the_rule_per_batch(data, monkeypatch):
     ]
     assert calls == want
     assert calls == ["t", "d", "d", "d", "d"]  # the data exercise both branches
+    layouts = ["transposed", "dense", "dense", "dense", "dense"]
+    assert index.plan(queries, query_batch=5) == [
+        (i, i + 5, chosen) for i, chosen in zip(range(0, 25, 5), layouts, strict=True)
+    ]
+    assert index.plan(queries[:7], query_batch=5) == [(0, 5, "transposed"), (5, 7, "dense")]
+    assert index.plan(sparse, k=2) == [(0, 5, "dense")]  # top-k: the dense kernel
     calls.clear()
     idx, _ = index.search(sparse, k=2)  # auto sends top-k to the dense kernel
     assert calls == ["d"]
@@ -200,6 +206,12 @@ def test_bad_input(data):
         index.match(sparse.astype(np.int32))
     idx, score = index.match(sparse[:0])
     assert idx.shape == (0,) and score.shape == (0,)
+    with pytest.raises(ValueError, match="query_batch"):
+        index.plan(sparse, query_batch=0)
+    with pytest.raises(TypeError, match="uint32"):
+        index.plan(sparse.astype(np.float64))
+    with pytest.raises(ValueError, match="words"):
+        index.plan(sparse[:, :100])
     other = fj.build_transposed_index(refs[:-1], frame_size=FRAME_SIZE)
     with pytest.raises(ValueError, match="different databases"):
         fj.HybridIndex(dense=index.dense, transposed=other)

@@ -453,6 +453,7 @@ _DB = np.ones((4, 3), np.uint32)
             "8x12",
         ),
         (lambda: ShardedIndex.build(_DB, layout=_NoRanked).search(_DB), TypeError, "ranked"),
+        (lambda: ShardedIndex.build(_DB, index_options=5), TypeError, "index_options"),
     ],
     ids=[
         "unknown-layout",
@@ -474,6 +475,7 @@ _DB = np.ones((4, 3), np.uint32)
         "queries-not-uint32",
         "frame-size-mismatch",
         "no-ranked",
+        "options-not-dict",
     ],
 )
 def test_sharded_index_validation(call, error, match):

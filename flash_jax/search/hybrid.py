@@ -25,7 +25,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .checks import check_flag, check_frame_size, check_packed, check_positive, check_top_k
+from .checks import (
+    check_flag,
+    check_frame_size,
+    check_packed,
+    check_positive,
+    check_same_words,
+    check_top_k,
+)
 from .choice import CostModel, measured_model
 from .dense import DenseIndex, prepare_refs
 from .transposed import TransposedIndex, build_transposed_index
@@ -195,8 +202,14 @@ class HybridIndex:
         queries in order (top-k and empty batches: the dense layout), decided
         by :meth:`model` per batch of ``query_batch``. The one place of the
         rule, shared by :meth:`search` and the sharded wrapper.
+
+        Raises:
+          TypeError / ValueError: queries that are not uint32 ``(n, n_words)``
+          frames of this index, a ``query_batch`` below 1.
         """
-        queries = np.asarray(queries)
+        queries = np.asarray(check_packed("queries", queries))
+        check_same_words(queries.shape[1], self.n_words, "the index has")
+        query_batch = check_positive("query_batch", query_batch)
         if (k is not None and k > 1) or len(queries) == 0:
             return [(0, len(queries), "dense")]
         model = self.model()

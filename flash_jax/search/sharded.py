@@ -71,7 +71,7 @@ processes (``jax.distributed``) are not tested here; the code paths they use
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -469,7 +469,8 @@ class ShardedIndex:
             calibrate their own choice at their first search).
 
         Raises:
-          TypeError: non-uint32 input, an unknown index class, bad ``shard_sizes``.
+          TypeError: non-uint32 input, an unknown index class, bad ``shard_sizes``,
+            ``index_options`` that is not a dict.
           ValueError: wrong shape, empty database, unknown ``layout`` name,
             empty or repeated ``devices``, ``shard_sizes`` of the wrong length
             or sum or with a size below 1, and what the layout's build raises.
@@ -486,6 +487,11 @@ class ShardedIndex:
         refs = check_database("packed_refs", packed_refs)
         devices = check_devices(devices)
         sizes = _shard_sizes(int(refs.shape[0]), len(devices), shard_sizes)
+        if index_options is not None and not isinstance(index_options, Mapping):
+            raise TypeError(
+                "index_options must be a dict of keyword arguments for each shard's build, "
+                f"got {type(index_options).__name__}"
+            )
         options = dict(index_options or {})
         shards, offsets, lo = [], [], 0
         for size, dev in zip(sizes, devices, strict=False):
