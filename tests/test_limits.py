@@ -8,6 +8,7 @@ with exact Python integers / Fractions, not with the code under test.
 from __future__ import annotations
 
 import math
+import os
 from fractions import Fraction
 
 import numpy as np
@@ -202,7 +203,10 @@ def test_index_of_equals_exact_floor_or_refuses(t_start, offsets, num, den):
 )
 def test_frame_builders_fail_only_with_clear_errors(t_start, window):
     # whatever the bound and the window: a result, or a ValueError/TypeError naming the problem
+    # (capped at 64 MiB: under the default limit, half the physical memory, a bound far
+    # before the events could allocate gigabytes of empty frames and exhaust the machine)
     ev = np.array([(0, 0, 0, 1), (50, 1, 1, 0)], dtype=EVENT_DTYPE)
+    os.environ["FLASH_JAX_MAX_BYTES"] = str(64 << 20)
     try:
         frames, starts = packed_frames(
             ev, window, sensor_size=(4, 4), frame_size=(4, 4), t_start=t_start
@@ -210,4 +214,6 @@ def test_frame_builders_fail_only_with_clear_errors(t_start, window):
     except (ValueError, TypeError) as err:
         assert "t_start" in str(err) or "window" in str(err) or "limit" in str(err), err
         return
+    finally:
+        del os.environ["FLASH_JAX_MAX_BYTES"]
     assert len(frames) == len(starts)
