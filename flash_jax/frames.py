@@ -36,7 +36,7 @@ import numpy as np
 from .bits import n_words, pack_frames
 from .events import DAVIS346, validate_events
 from .limits import check_allocation
-from .windows import WindowGrid, as_window_us, format_window, window_grid
+from .windows import STARTS_PEAK_BYTES, WindowGrid, as_window_us, format_window, window_grid
 
 __all__ = [
     "DEFAULT_FRAME_SIZE",
@@ -136,7 +136,7 @@ def _windowed(events, window_us, sensor_size, frame_size, t_start, t_end, window
     check_allocation(
         what,
         n_out,
-        bytes_of(config) + 8,  # + the float64 start
+        bytes_of(config) + STARTS_PEAK_BYTES,  # + the starts (peak of their computation)
         unit=f"windows of {format_window(config.window_us)}",
         advice="use a longer window, a shorter span (t_start/t_end) or a window subset (windows=)",
     )

@@ -37,6 +37,7 @@ _UNITS = {
 }
 _DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(ns|us|µs|ms|s)?\s*$")
 _INT64_SAFE = 2**62
+STARTS_PEAK_BYTES = 24  #: peak bytes per window of WindowGrid.starts_us (three 8-byte arrays)
 _INT64_LIMIT = 2**63
 
 
@@ -117,15 +118,18 @@ class WindowGrid:
           indices: optional int64 window indices (default: all windows);
             memory O(len(indices)).
 
+        Memory: at most ``STARTS_PEAK_BYTES`` (24) bytes per window at the
+        peak, the 8-byte result included.
+
         Raises:
-          MemoryLimitError: the ``8 * n`` bytes exceed the per-call limit
+          MemoryLimitError: those bytes exceed the per-call limit
             (:mod:`flash_jax.limits`).
         """
         if indices is None:
             check_allocation(
                 "window starts",
                 self.n_windows,
-                8,
+                STARTS_PEAK_BYTES,
                 unit="windows",
                 advice="use a longer window or a shorter time span",
             )
@@ -138,8 +142,20 @@ class WindowGrid:
             return np.array(
                 [float(self.t_start + Fraction(int(k) * num, den)) for k in i], dtype=np.float64
             )
-        whole, rest = np.divmod(i * num, den)
-        return (self.t_start + whole).astype(np.float64) + rest.astype(np.float64) / den
+        # the same float operations as (t_start + whole) + rest / den, with at most three
+        # 8-byte arrays alive at once (STARTS_PEAK_BYTES)
+        prod = i * num if indices is not None else np.multiply(i, num, out=i)
+        del i
+        whole, rest = np.divmod(prod, den)
+        del prod
+        whole += self.t_start
+        out = whole.astype(np.float64)
+        del whole
+        frac = rest.astype(np.float64)
+        del rest
+        frac /= den
+        out += frac
+        return out
 
     def index_of(self, t: np.ndarray) -> np.ndarray:
         """Window index ``floor((t - t_start) / window_us)`` of integer µs times (int64).

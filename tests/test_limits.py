@@ -45,8 +45,9 @@ def test_too_many_windows_are_refused_before_allocating(builder, window):
 
 @pytest.mark.parametrize("builder", BUILDERS, ids=lambda b: b.__name__)
 def test_the_limit_is_exact_and_configurable(builder, monkeypatch):
-    # 16x8 frames: 128 px; bytes per window = output + 8 (the float64 start)
-    per = {binary_frames: 128, count_frames: 2 * 128, packed_frames: 4 * 4}[builder] + 8
+    # 16x8 frames: 128 px; bytes per window = output + 24 (the float64 starts, computed
+    # with at most three 8-byte arrays alive)
+    per = {binary_frames: 128, count_frames: 2 * 128, packed_frames: 4 * 4}[builder] + 24
     ev = _two_events(0, 99, sensor=(16, 8))  # 100 windows of 1 us
     monkeypatch.setenv("FLASH_JAX_MAX_BYTES", str(100 * per))
     frames, starts = builder(ev, 1, sensor_size=(16, 8), frame_size=(16, 8))
