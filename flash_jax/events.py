@@ -21,6 +21,8 @@ import math
 
 import numpy as np
 
+from .parallel import run_ranges, split_ranges, worker_count
+
 __all__ = [
     "DAVIS346",
     "EVENT_DTYPE",
@@ -172,11 +174,43 @@ def _polarity(p) -> tuple[np.ndarray, bool]:
 _BLOCK = 1 << 14
 
 
+#: Events per numpy call when a pass runs in several threads: they contend
+#: for the GIL between numpy calls, and at 2**14 events per call two threads
+#: were no faster than one (``experiments/results/reader_speed/notes.md``).
+_THREAD_BLOCK = 4 * _BLOCK
+#: Shortest range of events worth its own thread (~0.1 ms to start one).
+_MIN_RANGE = 2 * _THREAD_BLOCK
+
+
+def _over_ranges(fn, n: int) -> list:
+    """``fn(lo, hi, block)`` over contiguous ranges of ``[0, n)`` on the available
+    cores (:mod:`flash_jax.parallel`), ``block`` the events per numpy call."""
+    ranges = split_ranges(n, block=_THREAD_BLOCK, min_range=_MIN_RANGE, workers=worker_count())
+    block = _BLOCK if len(ranges) == 1 else _THREAD_BLOCK
+    return run_ranges(lambda lo, hi: fn(lo, hi, block), ranges)
+
+
 def _first_decrease(t: np.ndarray) -> int | None:
     """Index ``i`` of the first ``t[i] < t[i-1]``, or None; exact for any int64 range.
 
     Compares neighbours instead of ``np.diff`` (which overflows int64 when
-    the values span more than 2**63), block by block into one reused mask.
+    the values span more than 2**63), block by block into one reused mask,
+    over contiguous ranges on the available cores (each range also compares
+    its first element with the previous range's last); the lowest index
+    found wins, so the answer is that of one serial pass.
+    """
+    n = len(t)
+
+    def part(lo, hi, block):
+        bad = _first_decrease_in(t[lo : min(n, hi + 1)], block)
+        return None if bad is None else lo + bad
+
+    return next((bad for bad in _over_ranges(part, n) if bad is not None), None)
+
+
+def _first_decrease_in(t: np.ndarray, block: int) -> int | None:
+    """:func:`_first_decrease` in the calling thread, ``block`` elements per step.
+
     A strided ``t`` (the field of 13-byte records) is first copied block by
     block into a contiguous buffer: a contiguous comparison plus that copy
     is faster than comparing two strided views.
@@ -185,7 +219,7 @@ def _first_decrease(t: np.ndarray) -> int | None:
     if n < 2:
         return None
     contiguous = t.strides[0] == t.itemsize
-    step = 4 * _BLOCK if contiguous else _BLOCK  # a contiguous block needs no copy
+    step = 4 * block if contiguous else block  # a contiguous block needs no copy
     mask = np.empty(min(n, step), bool)
     buf = None if contiguous else np.empty(min(n, step + 1), t.dtype)
     for start in range(0, n - 1, step):
@@ -221,7 +255,10 @@ def make_events(
     elements, and for ``sort=True`` on unsorted input one permutation. The
     columns are then interleaved into the 13-byte records block by block
     (four strided field writes per block, which stay in the cache; writing
-    each whole column in turn is ~1.8x slower).
+    each whole column in turn is ~1.8x slower). The order check and the
+    packing of long streams run over contiguous ranges on all the cores
+    this process may use (:mod:`flash_jax.parallel`; numpy releases the GIL
+    in these loops); the result is the same bit for bit as one serial pass.
 
     Args:
       t: timestamps in microseconds, shape ``(n,)``; any integer dtype, or
@@ -296,18 +333,7 @@ def make_events(
         )
     else:
         events = out
-    for start in range(0, len(t), _BLOCK):
-        stop = start + _BLOCK
-        block = events[start:stop]
-        block["t"] = t[start:stop]
-        if t_offset:
-            block["t"] += t_offset
-        block["x"] = x[start:stop]
-        block["y"] = y[start:stop]
-        if signed:
-            np.greater(p[start:stop], 0, out=block["p"], casting="unsafe")
-        else:
-            block["p"] = p[start:stop]
+    _over_ranges(functools.partial(_pack_records, events, t, x, y, p, signed, t_offset), len(t))
     if bad is not None:
         order = np.argsort(events["t"], kind="stable")
         if out is None:
@@ -315,6 +341,71 @@ def make_events(
         else:
             events[...] = events[order]
     return events
+
+
+def _pack_records(events, t, x, y, p, signed, t_offset, lo, hi, block) -> None:
+    """Write events ``lo:hi`` of the columns into the records, ``block`` at a time."""
+    for start in range(lo, hi, block):
+        stop = min(hi, start + block)
+        rec = events[start:stop]
+        rec["t"] = t[start:stop]
+        if t_offset:
+            rec["t"] += t_offset
+        rec["x"] = x[start:stop]
+        rec["y"] = y[start:stop]
+        if signed:
+            np.greater(p[start:stop], 0, out=rec["p"], casting="unsafe")
+        else:
+            rec["p"] = p[start:stop]
+
+
+#: uint32 words inside a 13-byte EVENT_DTYPE record whose top bits are one
+#: field: bytes 6-9 end with ``x``, 8-11 with ``y``, 9-12 with ``p``. The max
+#: of the word, shifted, is the field's max; numpy releases the GIL in these
+#: unaligned uint32 reductions (not in its unaligned uint16 ones), so they
+#: run concurrently on several cores.
+_TOP_WORDS = {
+    name: (np.dtype({"names": ["w"], "formats": ["<u4"], "offsets": [off], "itemsize": 13}), shift)
+    for name, off, shift in (("x", 6, 16), ("y", 8, 16), ("p", 9, 24))
+}
+
+
+def _scan_records(records, *, order=True, coordinates=True, polarity=True):
+    """The O(n) facts the checks of an EVENT_DTYPE-layout record array need.
+
+    Args:
+      records: 1-D structured array with :data:`EVENT_DTYPE`'s byte layout
+        (13-byte records: 8-byte ``t`` at 0, uint16 ``x``/``y`` at 8/10,
+        a polarity byte at 12; any field names and integer ``t`` dtype, any
+        stride).
+      order, coordinates, polarity: which facts to compute (each is one
+        strided pass over its field).
+
+    Returns:
+      ``(first_decrease, x_max, y_max, p_max)``: the index of the first
+      ``t[i] < t[i-1]`` or None (also None when not ``order``), the maxima
+      of ``x`` and ``y`` (None when not ``coordinates`` or empty), the
+      maximum of the polarity bytes read as uint8 (None when not
+      ``polarity`` or empty). Contiguous ranges of the records are scanned on
+      the available cores (:mod:`flash_jax.parallel`); the answers are those
+      of one serial pass.
+    """
+    n = len(records)
+    if n == 0 or not (order or coordinates or polarity):
+        return None, None, None, None
+    t = records["t"]
+    wanted = [k for k, on in (("x", coordinates), ("y", coordinates), ("p", polarity)) if on]
+    words = {k: (records.view(_TOP_WORDS[k][0])["w"], _TOP_WORDS[k][1]) for k in wanted}
+
+    def part(lo, hi, block):
+        bad = _first_decrease_in(t[lo : min(n, hi + 1)], block) if order else None
+        maxima = {k: int(w[lo:hi].max()) >> shift for k, (w, shift) in words.items()}
+        return (None if bad is None else lo + bad), maxima
+
+    parts = _over_ranges(part, n)
+    bad = next((b for b, _ in parts if b is not None), None)
+    top = {k: max(m[k] for _, m in parts) for k in wanted}
+    return bad, top.get("x"), top.get("y"), top.get("p")
 
 
 _VIEW_LAYOUT = {"t": 0, "x": 8, "y": 10}
@@ -386,7 +477,12 @@ def make_events_from_records(
             sort=sort,
         )
     t = records["t"]
-    bad = None if "sorted" in guaranteed else _first_decrease(t)
+    bad, x_max, y_max, p_max = _scan_records(
+        records,
+        order="sorted" not in guaranteed,
+        coordinates="in_sensor" not in guaranteed,
+        polarity="polarity" not in guaranteed,
+    )
     if bad is not None and not sort:
         raise ValueError(
             f"timestamps are not sorted: t[{bad}] = {t[bad]} < t[{bad - 1}] = {t[bad - 1]} "
@@ -396,13 +492,14 @@ def make_events_from_records(
         top = t[-1] if bad is None else t.max()
         if top > _INT64_MAX:
             raise ValueError(f"t overflows int64: max {top}")
-    if "in_sensor" not in guaranteed:
+    if x_max is not None and x_max >= width:
         _check_coordinates("x", records["x"], width, width, height)
+    if y_max is not None and y_max >= height:
         _check_coordinates("y", records["y"], height, width, height)
     pol = records[p]
-    # One pass over the polarity bytes: 0/1 as uint8 (an int8 -1 reads as 255;
-    # a bool byte other than 0/1 is refused here too and normalised below).
-    if "polarity" not in guaranteed and pol.size and pol.view(np.uint8).max() > 1:
+    # The polarity bytes as uint8 must be 0/1 (an int8 -1 reads as 255; a bool
+    # byte other than 0/1 is refused here too and normalised by make_events).
+    if p_max is not None and p_max > 1:
         return make_events(
             records["t"], records["x"], records["y"], pol, sensor_size=(width, height), sort=sort
         )
@@ -442,15 +539,17 @@ def validate_events(events, *, sensor_size=DAVIS346) -> np.ndarray:
     width, height = check_sensor_size(sensor_size)
     if events.dtype == EVENT_DTYPE:
         if events.size:
-            _check_coordinates("x", events["x"], width, width, height)
-            _check_coordinates("y", events["y"], height, width, height)
-            t = events["t"]
-            bad = _first_decrease(t)
+            bad, x_max, y_max, p_max = _scan_records(events)
+            if x_max >= width:
+                _check_coordinates("x", events["x"], width, width, height)
+            if y_max >= height:
+                _check_coordinates("y", events["y"], height, width, height)
             if bad is not None:
+                t = events["t"]
                 raise ValueError(
                     f"timestamps are not sorted: t[{bad}] = {t[bad]} < t[{bad - 1}] = {t[bad - 1]}"
                 )
-            if events["p"].view(np.uint8).max() > 1:  # one pass: int8 -1 reads as 255
+            if p_max > 1:  # the bytes as uint8: an int8 -1 reads as 255
                 raise ValueError("p must be 0 (OFF) or 1 (ON) in an EVENT_DTYPE stream")
         return events
     return make_events(

@@ -646,3 +646,86 @@ def test_record_polarity_bytes_other_than_0_1_are_normalised_or_refused():
     assert make_events_from_records(signed)["p"].tolist() == [0, 1, 0, 1]
     with pytest.raises(ValueError, match="p must be 0 \\(OFF\\) or 1 \\(ON\\)"):
         validate_events(signed.view(EVENT_DTYPE))
+
+
+@pytest.fixture
+def four_threads(monkeypatch):
+    """The O(n) passes split over 4 threads whatever this machine has."""
+    import flash_jax.events as events_module
+
+    monkeypatch.setattr(events_module, "worker_count", lambda: 4)
+
+
+def _stream(n, seed):
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.integers(-(2**40), 2**40, n))
+    return t, rng.integers(0, 346, n), rng.integers(0, 260, n), rng.integers(0, 2, n)
+
+
+N_THREADED = 600_000  # four ranges of >= 2**17 events (the shortest range worth a thread)
+
+
+def test_threaded_packing_and_checks_equal_one_serial_pass(four_threads):
+    from flash_jax.events import make_events_from_records
+
+    t, x, y, p = _stream(N_THREADED, 1)
+    ref = np.zeros(N_THREADED, EVENT_DTYPE)
+    ref["t"], ref["x"], ref["y"], ref["p"] = t + 11, x, y, p
+    ev = make_events(t, x, y, np.where(p == 1, 1, -1), t_offset=11)
+    np.testing.assert_array_equal(ev, ref)
+    assert validate_events(ref) is ref
+    assert np.shares_memory(make_events_from_records(ref), ref)
+    odd = ref[::2]  # strided records: the checks read any stride
+    np.testing.assert_array_equal(make_events_from_records(odd), ref[::2])
+
+
+@pytest.mark.parametrize("where", [1, 2**17 + 1, -1] + [k * 2**16 for k in range(1, 10)])
+def test_threaded_order_checks_name_the_first_decrease(four_threads, where):
+    """Decreases on and next to every candidate range bound (multiples of 2**16), and
+    a second later one: the first is named, as a serial Python scan finds it."""
+    from flash_jax.events import make_events_from_records
+
+    t, x, y, p = _stream(N_THREADED, 2)
+    bad = where % N_THREADED
+    t[bad] = t[bad - 1] - 5
+    t[-3] = t[-4] - 1  # a later decrease too
+    expected = int(np.flatnonzero(t[1:] < t[:-1])[0]) + 1
+    assert expected == min(bad, N_THREADED - 3)
+    pattern = rf"t\[{expected}\] = {t[expected]} < t\[{expected - 1}\] = {t[expected - 1]}"
+    rec = np.zeros(N_THREADED, EVENT_DTYPE)
+    rec["t"], rec["x"], rec["y"], rec["p"] = t, x, y, p
+    for call in (
+        lambda: make_events(t, x, y, p),
+        lambda: make_events_from_records(rec),
+        lambda: validate_events(rec),
+    ):
+        with pytest.raises(ValueError, match=pattern):
+            call()
+    order = np.argsort(t, kind="stable")
+    np.testing.assert_array_equal(make_events(t, x, y, p, sort=True), rec[order])
+
+
+@pytest.mark.parametrize("field", ["x", "y", "p"])
+def test_threaded_record_checks_find_values_in_any_range(four_threads, field):
+    from flash_jax.events import make_events_from_records
+
+    t, x, y, p = _stream(N_THREADED, 3)
+    rec = np.zeros(N_THREADED, [("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "u1")])
+    rec["t"], rec["x"], rec["y"], rec["p"] = t, x, y, p
+    first = N_THREADED - 2**16 - 7  # in the last range
+    rec[field][[first, N_THREADED - 1]] = {"x": 346, "y": 260, "p": 2}[field]
+    if field == "p":
+        with pytest.raises(
+            ValueError, match=r"p must be bool, 0/1 or -1/\+1, got values \[0, 1, 2\]"
+        ):
+            make_events_from_records(rec)
+        with pytest.raises(ValueError, match="p must be 0 \\(OFF\\) or 1 \\(ON\\)"):
+            validate_events(rec.view(EVENT_DTYPE))
+        return
+    limit = {"x": 346, "y": 260}[field]
+    pattern = rf"{field}\[{first}\] = {limit} is outside the sensor 346x260"
+    with pytest.raises(ValueError, match=pattern):
+        make_events_from_records(rec)
+    with pytest.raises(ValueError, match=pattern):
+        validate_events(rec.view(EVENT_DTYPE))
+    assert len(make_events_from_records(rec, sensor_size=(347, 261))) == N_THREADED
