@@ -302,8 +302,10 @@ def test_faery_contract_timestamps_come_back_non_decreasing(tmp_path):
     t = alone["t"].astype(np.int64)
     assert np.all(t[1:] >= t[:-1])  # clamped by faery: 1850 comes back as 1900
     assert t[10] == t[9] == 1900
-    out = load_events(bad)
-    np.testing.assert_array_equal(out.events, as_reference(alone))
+    # The DAT reader checks the file's own timestamps, so the clamp is not returned.
+    for sort in (False, True):
+        with pytest.raises(ValueError, match=r"DAT timestamps are not sorted \(event 10 is"):
+            load_events(bad, sort=sort)
     # The same for EVT 2.0/3.0 streams written without faery's monotonic check.
     ev = camera_like(2000, t_start=0)
     ev["t"][100] = ev["t"][99] - 500 if ev["t"][99] >= 500 else 0
@@ -394,3 +396,65 @@ def test_evt3_wrap_count_matches_a_word_by_word_reference(tmp_path_factory, word
         b"% evt 3.0\n% format EVT3;width=640;height=480\n% end\n" + raw + b"\x01" * odd_tail
     )
     assert prophesee.evt3_wraps_before_last_event(path, block_words=block) == want
+
+
+def _dat_with_raw_times(path, times):
+    """A DAT v2 file (346x260, cd) whose uint32 timestamps are ``times`` as written."""
+    times = np.asarray(times, np.uint64)
+    ev = np.zeros(len(times), [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("payload", "u1")])
+    ev["t"] = np.arange(len(times))
+    ev["x"] = np.arange(len(times)) % 346
+    ev["payload"] = np.arange(len(times)) % 2
+    with faery.dat.Encoder(str(path), "dat2", "cd", False, (346, 260)) as enc:
+        enc.write(ev)
+    data = path.read_bytes()
+    start = data.index(b"% Height 260\n") + len(b"% Height 260\n") + 2
+    words = np.frombuffer(data[start:], "<u4").reshape(-1, 2).copy()
+    assert words[:, 0].tolist() == list(range(len(times)))
+    words[:, 0] = times
+    path.write_bytes(data[:start] + words.tobytes())
+    return ev
+
+
+def test_dat_counter_rollover_is_decoded_and_small_drops_are_refused(tmp_path):
+    """faery adds 2**32 after a drop of more than 2**31 µs (the 32-bit counter's
+    rollover, after 71.6 min) and clamps smaller drops: the reader reads the first
+    exactly and refuses the second."""
+    top = 2**32 - 1000
+    raw = [top - 10, top, 500, 900]  # rollover: 900 + 2**32 etc.
+    ev = _dat_with_raw_times(tmp_path / "roll.dat", raw)
+    out = load_events(tmp_path / "roll.dat").events
+    assert out["t"].tolist() == [top - 10, top, 2**32 + 500, 2**32 + 900]
+    assert out["x"].tolist() == ev["x"].tolist() and out["p"].tolist() == ev["payload"].tolist()
+    for drop, refused in ((2**31 + 1, False), (2**31, True), (1, True)):
+        path = tmp_path / f"drop_{drop}.dat"
+        _dat_with_raw_times(path, [3_000_000_000, 3_000_000_000, (3_000_000_000 - drop) % 2**32])
+        with faery.dat.Decoder(str(path), None, None) as dec:
+            alone = np.concatenate(list(dec))["t"].tolist()
+        if refused:
+            assert alone == [3_000_000_000] * 3  # what faery alone returns: clamped
+            with pytest.raises(ValueError, match=r"not sorted \(event 2 is earlier than event 1\)"):
+                load_events(path)
+        else:
+            assert alone[2] == 3_000_000_000 - drop + 2**32
+            assert load_events(path).events["t"].tolist() == alone
+
+
+@pytest.mark.parametrize("block", [1, 2, 3, 7, 1 << 20])
+def test_dat_first_decrease_matches_a_python_scan_across_blocks(tmp_path, block):
+    from flash_jax.readers.prophesee import dat_first_decrease
+
+    rng = np.random.default_rng(block)
+    for trial in range(4):
+        raw = np.sort(rng.integers(0, 2**31, 40)).astype(np.int64)
+        if trial:
+            i = int(rng.integers(1, 40))
+            raw[i] = raw[i - 1] - int(rng.integers(1, 5))  # may be negative: wrap it
+            raw[i:] = raw[i:] % 2**32
+        path = tmp_path / f"d{trial}.dat"
+        _dat_with_raw_times(path, raw % 2**32)
+        u = (raw % 2**32).tolist()
+        expected = next(
+            (k for k in range(1, 40) if u[k] < u[k - 1] and u[k - 1] - u[k] <= 2**31), None
+        )
+        assert dat_first_decrease(path, block_events=block) == expected

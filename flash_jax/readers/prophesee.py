@@ -42,23 +42,34 @@ files, so a faery release that changes it fails CI): its EVT2/EVT3/DAT/ES
 decoders raise on any ``x >= width`` or ``y >= height`` of the dimensions
 they decode with (the header's, else ``sensor_size=``), and they return
 non-decreasing timestamps (a timestamp below its predecessor comes back
-clamped to it, so an unsorted ``.dat`` cannot be recovered with
-``sort=True``). Polarity is a Rust bool (EVT, ES); the DAT payload is checked
-here. What remains per chunk is O(1): the record layout, ``t`` within
-int64, the order across chunk boundaries. The chunks are then joined by one
+clamped to it). For DAT, whose records hold plain uint32 timestamps, the
+reader checks the file's own timestamps first (:func:`dat_first_decrease`,
+one pass over a memory map) and refuses an unsorted file with a
+``ValueError``: faery's clamped result would be silently wrong, and
+``sort=True`` cannot recover it. A drop of more than 2**31 µs is the 32-bit
+counter rolling over (after 71.6 min), which faery decodes. EVT 2.0/3.0
+timestamps are split over time-high and per-event words, so checking them
+would mean decoding them: there faery's order is taken as it is. Polarity is
+a Rust bool (EVT, ES); the DAT payload is checked here. What remains per
+chunk is O(1): the record layout, ``t`` within int64, the order across
+chunk boundaries. The chunks are then joined by one
 byte copy. ``experiments/reader_speed.py`` measures faery alone against
 :func:`read_prophesee`.
 """
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ..events import check_int
+from ..parallel import map_ranges
 from ._common import ChunkAssembler, EventFile, check_path, resolve_sensor_size
 
 __all__ = [
     "PROPHESEE_FORMATS",
+    "dat_first_decrease",
     "evt3_wraps_before_last_event",
     "iter_prophesee",
     "read_prophesee",
@@ -190,6 +201,8 @@ def iter_prophesee(
     guaranteed = FAERY_GUARANTEES if tuple(decoder.dimensions) == size else frozenset()
     top = -1
     with decoder:
+        if fmt == "dat":
+            _check_dat_order(path)
         while True:
             try:
                 packet = next(decoder)
@@ -217,29 +230,21 @@ def iter_prophesee(
 _WRAP = 1 << 24  # EVT3 timestamps are 24-bit µs counters
 
 
-def evt3_wraps_before_last_event(path, *, block_words: int = 1 << 23) -> int:
+def evt3_wraps_before_last_event(path, *, block_words: int = 1 << 18) -> int:
     """How often the EVT3 time-high words wrap before the file's last CD event word.
 
     An independent count from the raw 16-bit words (type ``0x8`` = TIME_HIGH,
     12 bits; ``0x2``/``0x4``/``0x5`` = event words), read through a memory map
     (no copy of the file) in blocks of ``block_words`` words (temporaries:
-    ~3 bytes per word of one block): the last event word is found from the
-    end, then the time-high values before it are taken out block by block
-    and their decreases counted. The ``%`` header lines are skipped.
+    ~3 bytes per word of one block, per thread): the last event word is found
+    from the end, then the time-high values before it are taken out block by
+    block, over contiguous ranges of the file on the available cores
+    (:mod:`flash_jax.parallel`), and their decreases counted. The ``%`` header
+    lines are skipped.
     """
     block_words = check_int("block_words", block_words, minimum=1)
-    with open(path, "rb") as fh:
-        while True:
-            pos = fh.tell()
-            line = fh.readline()
-            if not line.startswith(b"%"):
-                fh.seek(pos)
-                break
-            if line.strip() == b"% end":
-                break
-        header = fh.tell()
-        fh.seek(0, 2)
-        n_words = (fh.tell() - header) // 2
+    header, size = _header_end(path)
+    n_words = (size - header) // 2
     if n_words == 0:
         return 0
     words = np.memmap(path, dtype="<u2", mode="r", offset=header, shape=(n_words,))
@@ -247,19 +252,26 @@ def evt3_wraps_before_last_event(path, *, block_words: int = 1 << 23) -> int:
         last_event = _last_event_word(words)
         if last_event is None:
             return 0
-        wraps = 0
-        last_th = None
-        for start in range(0, last_event, block_words):
-            seg = words[start : min(last_event, start + block_words)]
-            th = seg[(seg >> 12) == 0x8] & 0xFFF
-            if th.size:
-                if last_th is not None and th[0] < last_th:
-                    wraps += 1
-                wraps += int(np.count_nonzero(th[1:] < th[:-1]))
-                last_th = th[-1]
-        return wraps
+        th = np.concatenate(
+            map_ranges(
+                functools.partial(_time_high_values, words, block_words),
+                last_event,
+                block=block_words,
+                min_range=4 * block_words,
+            )
+        )
+        return int(np.count_nonzero(th[1:] < th[:-1]))
     finally:
         del words
+
+
+def _time_high_values(words, block_words, lo, hi):
+    """The 12-bit values of the TIME_HIGH words among ``words[lo:hi]``, in order."""
+    parts = [np.empty(0, np.uint16)]
+    for start in range(lo, hi, block_words):
+        seg = words[start : min(hi, start + block_words)]
+        parts.append(seg[(seg >> 12) == 0x8] & 0xFFF)
+    return np.concatenate(parts)
 
 
 def _last_event_word(words):
@@ -276,6 +288,70 @@ def _last_event_word(words):
         if lo == 0:
             return None
         width *= 8
+
+
+def _header_end(path) -> tuple[int, int]:
+    """(offset of the first byte after the ``%`` header lines, file size)."""
+    with open(path, "rb") as fh:
+        while True:
+            pos = fh.tell()
+            line = fh.readline()
+            if not line.startswith(b"%"):
+                fh.seek(pos)
+                break
+            if line.strip() == b"% end":
+                break
+        header = fh.tell()
+        fh.seek(0, 2)
+        return header, fh.tell()
+
+
+#: A DAT timestamp below its predecessor by more than this is the 32-bit µs
+#: counter rolling over (faery 0.7 then adds 2**32); by this or less, faery
+#: returns it clamped to its predecessor (measured on hand-made files).
+_DAT_ROLLOVER = 1 << 31
+
+
+def dat_first_decrease(path, *, block_events: int = 1 << 20) -> int | None:
+    """Index of the first event whose raw DAT timestamp is below its predecessor's,
+    or None; a drop of more than 2**31 µs is the 32-bit counter's rollover, not
+    a decrease.
+
+    Reads the file's own uint32 timestamps (the first word of each 8-byte
+    record, after the ``%`` header lines and the event type and size bytes)
+    through a memory map, ``block_events`` at a time (temporaries: ~17 bytes
+    per event of one block). Independent of faery: it is the check that faery's
+    clamping of decreasing timestamps would otherwise hide.
+    """
+    block_events = check_int("block_events", block_events, minimum=1)
+    header, size = _header_end(path)
+    start = header + 2  # event type byte, event size byte
+    n = max(0, (size - start) // 8)
+    if n < 2:
+        return None
+    records = np.memmap(path, dtype="<u4", mode="r", offset=start, shape=(n, 2))
+    try:
+        t = records[:, 0]
+        for lo in range(0, n - 1, block_events):
+            seg = t[lo : min(n, lo + block_events + 1)]
+            prev, cur = seg[:-1], seg[1:]
+            bad = (cur < prev) & (prev - cur <= _DAT_ROLLOVER)  # uint32: no wrap where cur < prev
+            if bad.any():
+                return lo + 1 + int(np.argmax(bad))
+        return None
+    finally:
+        del records
+
+
+def _check_dat_order(path) -> None:
+    """Refuse a DAT file whose timestamps decrease: faery would clamp them silently."""
+    bad = dat_first_decrease(path)
+    if bad is not None:
+        raise ValueError(
+            f"{path}: the DAT timestamps are not sorted (event {bad} is earlier than event "
+            f"{bad - 1}); faery returns such timestamps raised to their predecessor's, so "
+            "this file cannot be read exactly, with or without sort=True"
+        )
 
 
 def _check_evt3_wraps(path, last_t: int) -> None:
