@@ -185,6 +185,8 @@ _MIN_RANGE = 2 * _THREAD_BLOCK
 def _over_ranges(fn, n: int) -> list:
     """``fn(lo, hi, block)`` over contiguous ranges of ``[0, n)`` on the available
     cores (:mod:`flash_jax.parallel`), ``block`` the events per numpy call."""
+    if n < 2 * _MIN_RANGE:  # one range: no thread, no bookkeeping (readers call this per packet)
+        return [fn(0, n, _BLOCK)]
     ranges = split_ranges(n, block=_THREAD_BLOCK, min_range=_MIN_RANGE, workers=worker_count())
     block = _BLOCK if len(ranges) == 1 else _THREAD_BLOCK
     return run_ranges(lambda lo, hi: fn(lo, hi, block), ranges)
@@ -370,14 +372,14 @@ _TOP_WORDS = {
 }
 
 
-def _scan_records(records, *, order=True, coordinates=True, polarity=True):
+def _scan_records(records, *, p="p", order=True, coordinates=True, polarity=True):
     """The O(n) facts the checks of an EVENT_DTYPE-layout record array need.
 
     Args:
       records: 1-D structured array with :data:`EVENT_DTYPE`'s byte layout
         (13-byte records: 8-byte ``t`` at 0, uint16 ``x``/``y`` at 8/10,
-        a polarity byte at 12; any field names and integer ``t`` dtype, any
-        stride).
+        a polarity byte at 12; integer ``t`` of either sign, any stride).
+      p: the name of the polarity field.
       order, coordinates, polarity: which facts to compute (each is one
         strided pass over its field).
 
@@ -393,13 +395,21 @@ def _scan_records(records, *, order=True, coordinates=True, polarity=True):
     n = len(records)
     if n == 0 or not (order or coordinates or polarity):
         return None, None, None, None
+    if n < 2 * _MIN_RANGE:  # one range, in this thread (readers call this per packet)
+        t = records["t"]
+        bad = _first_decrease_in(t, _BLOCK) if order else None
+        x_max = int(records["x"].max()) if coordinates else None
+        y_max = int(records["y"].max()) if coordinates else None
+        p_max = int(records[p].view(np.uint8).max()) if polarity else None
+        return bad, x_max, y_max, p_max
     t = records["t"]
     wanted = [k for k, on in (("x", coordinates), ("y", coordinates), ("p", polarity)) if on]
-    words = {k: (records.view(_TOP_WORDS[k][0])["w"], _TOP_WORDS[k][1]) for k in wanted}
 
     def part(lo, hi, block):
         bad = _first_decrease_in(t[lo : min(n, hi + 1)], block) if order else None
-        maxima = {k: int(w[lo:hi].max()) >> shift for k, (w, shift) in words.items()}
+        seg = records[lo:hi]
+        # numpy keeps the GIL in unaligned uint16 reductions, not in these uint32 ones.
+        maxima = {k: int(seg.view(_TOP_WORDS[k][0])["w"].max()) >> _TOP_WORDS[k][1] for k in wanted}
         return (None if bad is None else lo + bad), maxima
 
     parts = _over_ranges(part, n)
@@ -479,6 +489,7 @@ def make_events_from_records(
     t = records["t"]
     bad, x_max, y_max, p_max = _scan_records(
         records,
+        p=p,
         order="sorted" not in guaranteed,
         coordinates="in_sensor" not in guaranteed,
         polarity="polarity" not in guaranteed,

@@ -44,7 +44,7 @@ they decode with (the header's, else ``sensor_size=``), and they return
 non-decreasing timestamps (a timestamp below its predecessor comes back
 clamped to it). For DAT, whose records hold plain uint32 timestamps, the
 reader checks the file's own timestamps first (:func:`dat_first_decrease`,
-one pass over a memory map) and refuses an unsorted file with a
+one blocked pass over a memory map) and refuses an unsorted file with a
 ``ValueError``: faery's clamped result would be silently wrong, and
 ``sort=True`` cannot recover it. A drop of more than 2**31 µs is the 32-bit
 counter rolling over (after 71.6 min), which faery decodes. EVT 2.0/3.0
@@ -312,16 +312,18 @@ def _header_end(path) -> tuple[int, int]:
 _DAT_ROLLOVER = 1 << 31
 
 
-def dat_first_decrease(path, *, block_events: int = 1 << 20) -> int | None:
+def dat_first_decrease(path, *, block_events: int = 1 << 16) -> int | None:
     """Index of the first event whose raw DAT timestamp is below its predecessor's,
     or None; a drop of more than 2**31 µs is the 32-bit counter's rollover, not
     a decrease.
 
     Reads the file's own uint32 timestamps (the first word of each 8-byte
     record, after the ``%`` header lines and the event type and size bytes)
-    through a memory map, ``block_events`` at a time (temporaries: ~17 bytes
-    per event of one block). Independent of faery: it is the check that faery's
-    clamping of decreasing timestamps would otherwise hide.
+    through a memory map, ``block_events`` at a time: each block of the
+    strided column is copied into one reused contiguous buffer and compared
+    with its neighbours there; only the drops found are then told apart from
+    rollovers (rare: one per 71.6 min). Independent of faery: it is the check
+    that faery's clamping of decreasing timestamps would otherwise hide.
     """
     block_events = check_int("block_events", block_events, minimum=1)
     header, size = _header_end(path)
@@ -331,16 +333,30 @@ def dat_first_decrease(path, *, block_events: int = 1 << 20) -> int | None:
         return None
     records = np.memmap(path, dtype="<u4", mode="r", offset=start, shape=(n, 2))
     try:
-        t = records[:, 0]
-        for lo in range(0, n - 1, block_events):
-            seg = t[lo : min(n, lo + block_events + 1)]
-            prev, cur = seg[:-1], seg[1:]
-            bad = (cur < prev) & (prev - cur <= _DAT_ROLLOVER)  # uint32: no wrap where cur < prev
-            if bad.any():
-                return lo + 1 + int(np.argmax(bad))
-        return None
+        scan = functools.partial(_first_dat_drop, records[:, 0], block_events)
+        found = map_ranges(scan, n, block=block_events, min_range=4 * block_events)
+        return next((i for i in found if i is not None), None)
     finally:
         del records
+
+
+def _first_dat_drop(t, block_events, lo, hi):
+    """:func:`dat_first_decrease` over events ``lo:hi`` (compared with ``lo - 1`` too)."""
+    lo = max(1, lo)
+    buf = np.empty(min(hi - lo, block_events) + 1, np.uint32)
+    drops = np.empty(len(buf) - 1, bool)
+    for first in range(lo, hi, block_events):
+        stop = min(hi, first + block_events)
+        seg = buf[: stop - first + 1]
+        np.copyto(seg, t[first - 1 : stop])
+        dec = drops[: len(seg) - 1]
+        np.less(seg[1:], seg[:-1], out=dec)
+        if dec.any():
+            i = np.flatnonzero(dec)
+            real = seg[i] - seg[i + 1] <= _DAT_ROLLOVER  # uint32: no wrap, seg[i] is larger
+            if real.any():
+                return first + int(i[np.argmax(real)])
+    return None
 
 
 def _check_dat_order(path) -> None:
