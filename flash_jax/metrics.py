@@ -489,6 +489,24 @@ def subsampling_study(
 # --------------------------------------------------------------------------- event statistics
 
 
+def _distinct_pairs(window, pixel, n_pix: int, n_windows: int) -> int:
+    """Number of distinct ``(window, pixel)`` pairs, ``0 <= pixel < n_pix``.
+
+    One int64 key ``window * n_pix + pixel`` sorted (nearly sorted already:
+    fast) when every key fits int64; beyond that (more than ~1.6e15 windows
+    of 86x65 pixels) a two-key lexicographic sort, so the count never
+    overflows.
+    """
+    if window.size == 0:
+        return 0
+    if n_windows <= (np.iinfo(np.int64).max - n_pix) // n_pix:
+        keys = np.sort(window * n_pix + pixel)
+        return int(np.count_nonzero(np.diff(keys))) + 1
+    order = np.lexsort((pixel, window))
+    w, p = window[order], pixel[order]
+    return int(np.count_nonzero((w[1:] != w[:-1]) | (p[1:] != p[:-1]))) + 1
+
+
 def event_statistics(
     events,
     window_sizes_us: Iterable,
@@ -554,8 +572,7 @@ def event_statistics(
         idx = grid.index_of(t)
         keep = (idx >= 0) & (idx < n_windows)
         n_events = int(np.count_nonzero(keep))
-        keys = np.sort(idx[keep] * n_pix + pix[keep])  # nearly sorted already: fast
-        n_active = int(np.count_nonzero(np.diff(keys))) + 1 if keys.size else 0
+        n_active = _distinct_pairs(idx[keep], pix[keep], n_pix, n_windows)
         mean_ev = n_events / n_windows if n_windows else float("nan")
         mean_act = n_active / n_windows if n_windows else float("nan")
         rows.append(

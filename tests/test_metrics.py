@@ -367,6 +367,26 @@ def test_event_statistics_fractional_window_is_exact_over_many_windows():
     assert row["n_events"] == 3
 
 
+def test_event_statistics_counts_active_pixels_beyond_int64_keys():
+    """With more windows than int64 keys of (window, pixel) hold (~1.65e15 for 86x65),
+    the active-pixel count is still exact. Window D = ceil(2**64 / 5590) gives
+    D * 5590 = 2**64 + 2324: the pairs (0, pixel 2324) and (D, pixel 0) would share
+    one wrapped key. A Python set of pairs is the reference."""
+    d = -(-(2**64) // 5590)
+    t = np.array([0, 0, 5, d, d, d + 7])
+    x = np.array([9, 5, 4, 1, 1, 100])  # (x, y) = (9, 108) -> pixel 27 * 86 + 2 = 2324
+    y = np.array([108, 0, 4, 0, 0, 50])  # (1, 0) -> pixel 0
+    ev = make_events(t, x, y, [1] * 6, sensor_size=(346, 260))
+    t_end = d + 8  # 1 us windows: 3.3e15 of them
+    (row,) = event_statistics(ev, [1], sensor_size=(346, 260), t_start=0, t_end=t_end)
+    pairs = {
+        (int(ti), int(yi) * 65 // 260 * 86 + int(xi) * 86 // 346) for ti, xi, yi in zip(t, x, y)
+    }
+    assert (0, 2324) in pairs and (d, 0) in pairs and len(pairs) == 5
+    assert row["n_windows"] == t_end and row["n_events"] == 6
+    assert row["mean_active_pixels"] == len(pairs) / t_end
+
+
 def test_event_statistics_validation():
     ev = _random_events(0, n=10)
     empty = make_events([], [], [], [], sensor_size=(346, 260))
