@@ -121,10 +121,22 @@ def frame_pixel_index(x, y, *, sensor_size=DAVIS346, frame_size=DEFAULT_FRAME_SI
     return ys * fw + xs
 
 
-def _windowed(events, window_us, sensor_size, frame_size, t_start, t_end, windows, what, bytes_of):
+def _windowed(
+    events,
+    window_us,
+    sensor_size,
+    frame_size,
+    t_start,
+    t_end,
+    windows,
+    what,
+    bytes_of,
+    scratch_of=None,
+):
     """Validated config, window count, starts, and (output window, flat pixel) per event.
 
-    ``bytes_of(config)`` is the output's bytes per window: the output is refused
+    ``bytes_of(config)`` is the output's bytes per window, ``scratch_of(config,
+    n_out)`` the builder's scratch bytes besides it: the total is refused
     (:func:`flash_jax.limits.check_allocation`) before anything is allocated.
     """
     config = FrameConfig(sensor_size=sensor_size, frame_size=frame_size, window_us=window_us)
@@ -139,6 +151,7 @@ def _windowed(events, window_us, sensor_size, frame_size, t_start, t_end, window
         bytes_of(config) + STARTS_PEAK_BYTES,  # + the starts (peak of their computation)
         unit=f"windows of {format_window(config.window_us)}",
         advice="use a longer window, a shorter span (t_start/t_end) or a window subset (windows=)",
+        fixed_bytes=0 if scratch_of is None else scratch_of(config, n_out),
     )
     lo, hi = _event_range(t, grid)
     inside = events[lo:hi]
@@ -279,6 +292,17 @@ def count_frames(
     return out.reshape(n, fh, fw), starts
 
 
+def _windows_per_block(config) -> int:
+    return max(1, _BLOCK_PIXELS // config.n_pixels)
+
+
+def _packing_scratch(config, n_windows: int) -> int:
+    """Peak scratch of :func:`packed_frames`: one block's dense bools, and
+    :func:`flash_jax.bits.pack_frames`' padded bool copy and packed words."""
+    per_window = config.n_pixels + 32 * config.n_words + 4 * config.n_words
+    return min(n_windows, _windows_per_block(config)) * per_window
+
+
 def packed_frames(
     events,
     window_us,
@@ -293,7 +317,10 @@ def packed_frames(
 
     Equal to ``pack_frames(binary_frames(...)[0])`` (bit order of
     :mod:`flash_jax.bits`), but the memory is O(events + n_windows * words):
-    5.8 M windows of 86x65 take 4 GB packed instead of 32 GB as bools.
+    5.8 M windows of 86x65 take 4 GB packed instead of 32 GB as bools. The
+    windows are packed in blocks of at most 2**26 pixels; the block's scratch
+    (its bools, a padded copy, the words: ~2.1x the block's pixels in bytes,
+    at most ~140 MB) is counted in the memory check with the output.
 
     Returns:
       ``(packed, starts_us)``: uint32 ``(n_windows, words)`` and float64 starts.
@@ -308,11 +335,12 @@ def packed_frames(
         windows,
         "packed frames",
         lambda c: 4 * c.n_words,
+        _packing_scratch,
     )
     words = config.n_words
     out = np.zeros(n * words, dtype=np.uint32)
     hw = config.n_pixels
-    windows_per_block = max(1, _BLOCK_PIXELS // hw)
+    windows_per_block = _windows_per_block(config)
     for w0 in range(0, n, windows_per_block):
         w1 = min(n, w0 + windows_per_block)
         a, b = np.searchsorted(win, [w0, w1], side="left")

@@ -92,8 +92,10 @@ def format_bytes(n: int | float) -> str:
     return f"{int(n)} B"
 
 
-def check_allocation(what: str, count: int, bytes_each: int, *, unit: str, advice: str) -> int:
-    """Refuse ``count * bytes_each`` bytes above :func:`memory_limit_bytes`.
+def check_allocation(
+    what: str, count: int, bytes_each: int, *, unit: str, advice: str, fixed_bytes: int = 0
+) -> int:
+    """Refuse ``count * bytes_each + fixed_bytes`` bytes above :func:`memory_limit_bytes`.
 
     Args:
       what: what is being built, e.g. ``"packed frames"``.
@@ -101,6 +103,7 @@ def check_allocation(what: str, count: int, bytes_each: int, *, unit: str, advic
       bytes_each: bytes per item.
       unit: the items' name, e.g. ``"windows"``.
       advice: what the caller can change, e.g. ``"use a longer window_us"``.
+      fixed_bytes: bytes needed besides the items (a scratch block).
 
     Returns:
       The total bytes (a Python int: no overflow).
@@ -109,11 +112,13 @@ def check_allocation(what: str, count: int, bytes_each: int, *, unit: str, advic
       MemoryLimitError: the total exceeds the limit; the message names the
         count, the bytes, the limit and ``advice``.
     """
-    total = int(count) * int(bytes_each)
+    total = int(count) * int(bytes_each) + int(fixed_bytes)
     limit = memory_limit_bytes()
     if total > limit:
+        scratch = f" + {format_bytes(int(fixed_bytes))} scratch" if fixed_bytes else ""
         raise MemoryLimitError(
-            f"{what}: {int(count):,} {unit} x {int(bytes_each):,} B = {format_bytes(total)} "
+            f"{what}: {int(count):,} {unit} x {int(bytes_each):,} B{scratch} = "
+            f"{format_bytes(total)} "
             f"exceeds the per-call memory limit of {format_bytes(limit)} "
             f"(set {MAX_BYTES_ENV} to change it); {advice}"
         )

@@ -48,11 +48,14 @@ def test_the_limit_is_exact_and_configurable(builder, monkeypatch):
     # 16x8 frames: 128 px; bytes per window = output + 24 (the float64 starts, computed
     # with at most three 8-byte arrays alive)
     per = {binary_frames: 128, count_frames: 2 * 128, packed_frames: 4 * 4}[builder] + 24
+    # packed_frames also holds one block of scratch (here all 100 windows): the block's
+    # bools (128 B/window), pack_frames' padded bool copy (4 words * 32) and its words (16)
+    scratch = 100 * (128 + 4 * 32 + 16) if builder is packed_frames else 0
     ev = _two_events(0, 99, sensor=(16, 8))  # 100 windows of 1 us
-    monkeypatch.setenv("FLASH_JAX_MAX_BYTES", str(100 * per))
+    monkeypatch.setenv("FLASH_JAX_MAX_BYTES", str(100 * per + scratch))
     frames, starts = builder(ev, 1, sensor_size=(16, 8), frame_size=(16, 8))
     assert len(frames) == len(starts) == 100
-    monkeypatch.setenv("FLASH_JAX_MAX_BYTES", str(100 * per - 1))
+    monkeypatch.setenv("FLASH_JAX_MAX_BYTES", str(100 * per + scratch - 1))
     with pytest.raises(ValueError, match=f"100 windows of 1 us x {per} B"):
         builder(ev, 1, sensor_size=(16, 8), frame_size=(16, 8))
     # a window subset is what is allocated: 10 windows fit
