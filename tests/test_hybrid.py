@@ -183,6 +183,35 @@ def test_measured_model_is_cached_per_backend(monkeypatch):
     assert fj.search.measured_model(n_words=121) == a and len(calls) == 1
 
 
+def test_threads_that_need_the_model_at_once_share_one_measurement(monkeypatch):
+    import threading
+    import time
+
+    fixed = Rates(3e-10, 7e-10, 8e-10, 4e-4, 8e-8, "cpu")
+    calls = []
+
+    def slow():
+        calls.append(1)
+        time.sleep(0.2)  # long enough for every thread to ask while it runs
+        return fixed
+
+    monkeypatch.setattr(choice, "measure_rates", slow)
+    monkeypatch.setattr(jax, "default_backend", lambda: "backend-of-the-thread-test")
+    start = threading.Barrier(4)
+    models = []
+
+    def ask():
+        start.wait()
+        models.append(fj.search.measured_model(n_words=175))
+
+    threads = [threading.Thread(target=ask) for _ in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert len(calls) == 1 and models == [fixed.model(n_words=175)] * 4
+
+
 def test_model_of_an_index_is_the_measured_one_and_compiles_none_of_it(data):
     refs, sparse, _, _ = data
     index = fj.HybridIndex.build(refs, frame_size=FRAME_SIZE)  # no cost_model given

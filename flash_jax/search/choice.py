@@ -50,6 +50,7 @@ measured winner (``experiments/results/transposed/``).
 from __future__ import annotations
 
 import functools
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
@@ -286,15 +287,23 @@ def _cached_rates(backend: str) -> Rates:
     return measure_rates()
 
 
+#: One measurement at a time: shard threads that need the model at once wait for
+#: the first one (two measurements side by side would also time each other).
+_RATES_LOCK = threading.Lock()
+
+
 def measured_model(*, n_words: int = 175) -> CostModel:
     """The :class:`CostModel` of the default backend for ``n_words`` words per frame.
 
     The rates are measured on first use (:func:`measure_rates`, about a
     second or less) and cached per backend for the process; the model for each
-    ``n_words`` is derived from them.
+    ``n_words`` is derived from them. Threads that ask at once (the shards of a
+    :class:`~flash_jax.search.ShardedIndex`) share one measurement.
     """
     n_words = check_positive("n_words", n_words)
-    return _cached_rates(jax.default_backend()).model(n_words=n_words)
+    with _RATES_LOCK:
+        rates = _cached_rates(jax.default_backend())
+    return rates.model(n_words=n_words)
 
 
 def prefer_transposed(
