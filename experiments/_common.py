@@ -21,7 +21,8 @@ from flash_jax.atomic import atomic_path
 
 RESULTS = Path(__file__).resolve().parent.parent / "results"
 
-#: Ground-truth tolerance per position kind (method specification, section 5; synthetic: m).
+#: Ground-truth tolerance per position kind: metres (metres, latlon), percentage points
+#: (percent), frames (frame); the synthetic traverses use metres.
 DEFAULT_TOLERANCE = {"metres": 0.5, "latlon": 70.0, "percent": 2.0, "frame": 2.0}
 
 #: Synthetic traverse length of the experiments (s): a 5 m route keeps the 0.125 ms and

@@ -2,7 +2,7 @@
 
 Simulates the standard ``indoor-ref`` and ``outdoor-ref`` traverses (route
 seed 0), prints mean events / active 86x65 pixels per window next to the
-paper's QCR / Brisbane numbers (the method specification, section 6), the generation time of
+paper's QCR / Brisbane numbers (its event statistics table), the generation time of
 each traverse, and writes everything as JSON.
 
 Usage::

@@ -1,7 +1,7 @@
 """TCM CDF at 0.125 ms windows for every method (the paper's Fig. "Time between Correct Match").
 
-The time between correct matches (TCM, the method specification, section 5) needs queries
-that are consecutive windows, so the queries are runs of consecutive windows
+The time between correct matches (TCM: the time from one correct top-1 match to
+the next) needs queries that are consecutive windows, so the queries are runs of consecutive windows
 (:class:`flash_jax.QuerySubset` with ``blocks``), evenly spread over the
 traverse, each preceded by unscored lead-in windows covering the largest
 horizon (5 ms = 40 windows at 0.125 ms), so the first queries of a run are

@@ -11,7 +11,7 @@ Conventions:
   ``(x * W' // W, y * H' // H)`` of a ``W' x H'`` frame, so every sensor pixel
   lands in exactly one frame pixel; the default 86x65 is the 0.25 resize of
   the DAVIS346 (346x260) that the paper's percentages imply (its text says
-  86x45; see the method specification, section 2). ``frame_size == sensor_size`` means no
+  86x45, but a 0.25 resize of 260 rows gives 65). ``frame_size == sensor_size`` means no
   downsampling;
 * frame stacks are ``(n_windows, H, W)`` row-major; polarity is ignored
   (binary frames mark "any event", counts add ON and OFF);
@@ -221,8 +221,8 @@ def binary_frames(
     Raises:
       ValueError / TypeError: bad events, sizes, window, or ``t_start`` /
         ``t_end`` (non-finite, fractional, outside int64: named).
-      MemoryLimitError: the output (``n_windows * (H*W + 8)`` bytes here)
-        exceeds the per-call limit (module docstring).
+      MemoryLimitError: the output and the window starts (``n_windows *
+        (H*W + 24)`` bytes here) exceed the per-call limit (module docstring).
     """
     config, n, starts, win, pix = _windowed(
         events,

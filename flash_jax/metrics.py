@@ -1,6 +1,6 @@
 """Metrics: Recall@N, Time-between-Correct-Matches (TCM), database subsampling, event statistics.
 
-Conventions (the method specification, section 5):
+Conventions (the paper's):
 
 * A **correctness array** is bool, ``correct[q]`` (top-1) or ``correct[q, j]``
   (the ``j``-th ranked answer of query ``q``, best first), as returned by
@@ -516,7 +516,7 @@ def event_statistics(
     t_start=None,
     t_end=None,
 ) -> list[dict]:
-    """Mean events and active downsampled pixels per window (the method specification, section 6).
+    """Mean events and active downsampled pixels per window (the paper's event statistics table).
 
     The windows are exactly those of the frame builders
     (:func:`flash_jax.windows.window_grid`): half-open,

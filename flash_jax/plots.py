@@ -164,7 +164,7 @@ def plot_tcm_cdf(
 ) -> Figure:
     """The CDF of the time between correct matches, one step curve per method.
 
-    ``F(tau)`` is normalised by all queries (the method specification, section 5), so each
+    ``F(tau)`` is normalised by all queries, as Recall@1 is, so each
     curve ends at that method's Recall@1. A dashed vertical line marks the
     horizon (the headline "CDF at 1 ms").
 

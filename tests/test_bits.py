@@ -69,7 +69,7 @@ def test_n_words_is_ceil_of_pixels_over_32(width, height):
 
 
 def test_paper_frame_takes_175_words():
-    # the method specification, section 3: 5,590 bits -> 175 words.
+    # 86 x 65 = 5,590 bits -> ceil(5590 / 32) = 175 words.
     assert n_words((86, 65)) == 175
 
 

@@ -1,8 +1,9 @@
 """Tests for flash_jax.frames: binary, count and packed frames.
 
 Every builder is compared with a plain Python loop over the events
-(:func:`reference_counts`), which applies the definitions of the method specification
-sections 1-2 with ``Fraction`` window arithmetic and integer downsampling.
+(:func:`reference_counts`), which applies the definitions of windows (half-open
+``[t0 + i w, t0 + (i+1) w)``) and frames with ``Fraction`` window arithmetic and
+integer downsampling.
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ at frame times are then linear interpolation (:meth:`Positions.at`).
 With ``trim=True`` (default) only events between the first and last GPS
 sample are kept, as prior code does, since positions outside are clamped.
 
-Two start-time tables exist (the method specification, section 7); ``sync_table="parquet"``
+Two start-time tables exist in the released code; ``sync_table="parquet"``
 (default) is the one of the code released with the parquet files,
 ``"original"`` the ``video_beginning`` table of the earlier code (the only
 one with ``night``). Or pass ``sync_start_s=`` directly.

@@ -13,7 +13,7 @@ step, values ``(k, 1)`` = route position of the view centre in metres.
 Measured event statistics (``experiments/simulator_rates.py``, simulator
 version 1, route seed 0, the ``indoor-ref`` (5 s) and ``outdoor-ref`` (4 s)
 traverses; mean events / mean active 86x65 pixels per window) against the
-paper's table (the method specification, section 6). Generation took 3.7 s (indoor, 5 s) and
+paper's event statistics table. Generation took 3.7 s (indoor, 5 s) and
 5.1 s (outdoor, 4 s) on 2 CPU cores. The ``query`` traverses have fewer
 events (the stop, half the light): ~110 events/ms indoor.
 
@@ -422,8 +422,8 @@ def measure_rates(
     Returns:
       One dict per window: ``window_ms``, ``mean_events``,
       ``mean_active_pixels`` (per window), ``events_per_ms``, and
-      ``paper_qcr``/``paper_brisbane`` = ``(events, active)`` of the method specification
-      section 6 where the window is one of :data:`PAPER_WINDOWS_MS`.
+      ``paper_qcr``/``paper_brisbane`` = ``(events, active)`` of the paper's event statistics
+      table where the window is one of :data:`PAPER_WINDOWS_MS`.
     """
     from ..metrics import event_statistics
 
