@@ -254,13 +254,14 @@ def make_events(
     Validation is O(n): min/max and one comparison per element per check (no
     ``np.unique``, no ``np.diff``), on the input columns; the only allocation
     of event size is the result itself, plus block temporaries of 2**14
-    elements, and for ``sort=True`` on unsorted input one permutation. The
-    columns are then interleaved into the 13-byte records block by block
-    (four strided field writes per block, which stay in the cache; writing
-    each whole column in turn is ~1.8x slower). The order check and the
-    packing of long streams run over contiguous ranges on all the cores
-    this process may use (:mod:`flash_jax.parallel`; numpy releases the GIL
-    in these loops); the result is the same bit for bit as one serial pass.
+    elements (2**16 per thread when the passes run in threads), and for
+    ``sort=True`` on unsorted input one permutation. The columns are then
+    interleaved into the 13-byte records block by block (four strided field
+    writes per block, which stay in the cache; writing each whole column in
+    turn is ~1.8x slower). The order check and the packing of long streams run
+    over contiguous ranges on all the cores this process may use
+    (:mod:`flash_jax.parallel`; numpy releases the GIL in these loops); the
+    result is the same bit for bit as one serial pass.
 
     Args:
       t: timestamps in microseconds, shape ``(n,)``; any integer dtype, or
