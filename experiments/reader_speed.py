@@ -336,7 +336,11 @@ def main(argv=None) -> None:
     load_start = os.getloadavg()
     try:
         for name, path, kwargs, expected, alone, decoder, kind, t_offset in cases(tmp, args.events):
-            # Decoder and load_events alternate, so a burst of load hits both alike.
+            # One untimed call of each first (a library's first call in the process pays its
+            # set-up: pyarrow's took ~15x its steady time), then decoder and load_events
+            # alternate, so a burst of load hits both alike.
+            alone()
+            fj.load_events(path, **kwargs)
             t_alone = t_ours = c_alone = c_ours = float("inf")
             for _ in range(args.repeats):
                 t_alone = min(t_alone, best(alone, 1)[0])
