@@ -458,3 +458,59 @@ def test_dat_first_decrease_matches_a_python_scan_across_blocks(tmp_path, block)
             (k for k in range(1, 40) if u[k] < u[k - 1] and u[k - 1] - u[k] <= 2**31), None
         )
         assert dat_first_decrease(path, block_events=block) == expected
+
+
+@pytest.mark.parametrize(
+    "lines",
+    [
+        ["% evt 2.1", "% format EVT21;height=720;width=1280"],  # what Metavision writes
+        ["% format EVT2.1;height=720;width=1280"],  # the spelling faery accepts, then panics
+        ["% evt 2.1", "% geometry 1280x720"],
+    ],
+)
+def test_evt21_files_are_refused_by_name_before_faery_panics(tmp_path, capfd, lines):
+    path = tmp_path / "imx636.raw"
+    words = np.array([0x8000000000000010, 0x1000000100020003] * 4, "<u8")
+    path.write_bytes(("\n".join(lines) + "\n% end\n").encode() + words.tobytes())
+    with pytest.raises(ValueError, match="EVT 2.1 .raw file .* faery 0.7.1 .* does not decode"):
+        load_events(path, sensor_size=(1280, 720))
+    assert "panicked" not in capfd.readouterr().err  # refused before faery ran
+
+
+class PanicException(BaseException):
+    """Stands in for pyo3's PanicException (a BaseException, named so)."""
+
+
+def test_a_rust_panic_in_faery_is_a_value_error_and_interrupts_pass(monkeypatch, tmp_path):
+    from flash_jax.readers import prophesee
+
+    path = write_evt(tmp_path / "a.raw", camera_like(50), "evt3")
+
+    class Panics:
+        def __init__(self, *args):
+            raise PanicException("index out of bounds")
+
+    monkeypatch.setattr(faery.evt, "Decoder", Panics)
+    with pytest.raises(ValueError, match=r"faery failed .* \(a Rust panic: index out of bounds\)"):
+        load_events(path)
+
+    class PanicsLater:
+        def __init__(self, *args):
+            self.dimensions, self.version = SIZE, "evt3"
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def __next__(self):
+            raise self.error
+
+    PanicsLater.error = PanicException("attempt to subtract with overflow")
+    monkeypatch.setattr(faery.evt, "Decoder", PanicsLater)
+    with pytest.raises(ValueError, match=r"failed while decoding \(a Rust panic: attempt"):
+        prophesee.read_prophesee(path, format="evt")
+    PanicsLater.error = KeyboardInterrupt()
+    with pytest.raises(KeyboardInterrupt):
+        prophesee.read_prophesee(path, format="evt")

@@ -27,6 +27,10 @@ Formats and where the sensor size comes from:
   required (never a default: faery's own fallback is 1280x720). The EVT
   version comes from the ``% evt`` / ``% format`` line, else
   ``evt_version=`` (``"evt2"`` or ``"evt3"``). Trigger words are skipped.
+  EVT 2.1 (64-bit words, which IMX636 and GenX320 cameras can record) is
+  refused by its header line with a ``ValueError``: faery 0.7.1 does not
+  decode it (it panics), and no other maintained decoder reads it. A panic
+  inside faery on any file also becomes a ``ValueError``.
   Timestamps are the camera's µs since its start.
 * **DAT** (``% Data file containing CD events``, versions 1 and 2, event
   types ``cd`` and ``2d``): the ``% Width`` / ``% Height`` header lines,
@@ -97,9 +101,49 @@ def _import_faery():
     return faery
 
 
+#: What a ``%`` header line of an EVT 2.1 file starts with (lower case).
+_EVT21_LINES = ("% evt 2.1", "% format evt21", "% format evt2.1")
+
+
+def _refuse_evt21(path) -> None:
+    """EVT 2.1 (64-bit vectorized words; IMX636/GenX320 can record it) is not
+    decoded by faery 0.7.1, which panics on it: refuse it by its header first."""
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    for raw in head.split(b"\n"):
+        if not raw.startswith(b"%"):
+            break
+        line = raw.decode("latin-1").strip().lower()
+        if line.startswith(_EVT21_LINES):
+            raise ValueError(
+                f"{path}: this is an EVT 2.1 .raw file ({line!r}), which faery 0.7.1 (the "
+                "Prophesee decoder flash_jax uses) does not decode; convert it to DAT with the "
+                "Metavision SDK, or record in EVT 3.0"
+            )
+
+
+def _is_panic(err: BaseException) -> bool:
+    """A Rust panic inside faery: pyo3's PanicException derives from BaseException."""
+    return type(err).__name__ == "PanicException"
+
+
 def _open(fmt, path, sensor_size, evt_version):
     """(faery decoder, declared size or None)."""
     faery = _import_faery()
+    if fmt == "evt":
+        _refuse_evt21(path)
+    try:
+        return _open_decoder(faery, fmt, path, sensor_size, evt_version)
+    except BaseException as err:
+        if not _is_panic(err):
+            raise
+        raise ValueError(
+            f"{path}: faery failed on this {PROPHESEE_FORMATS[fmt]} file (a Rust panic: "
+            f"{str(err)[:200]}); it cannot be read with faery 0.7.1"
+        ) from None
+
+
+def _open_decoder(faery, fmt, path, sensor_size, evt_version):
     if fmt == "es":
         try:
             decoder = faery.es.Decoder(str(path), 0)
@@ -212,6 +256,13 @@ def iter_prophesee(
                 raise ValueError(
                     f"{path}: faery cannot decode the events ({err}): truncated or corrupt "
                     "file, or a sensor_size smaller than the recording"
+                ) from None
+            except BaseException as err:
+                if not _is_panic(err):
+                    raise
+                raise ValueError(
+                    f"{path}: faery failed while decoding (a Rust panic: {str(err)[:200]}); "
+                    "this file cannot be read with faery 0.7.1"
                 ) from None
             recs = _records(fmt, packet, path)
             if recs is None:
