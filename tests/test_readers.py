@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flash_jax.events import EVENT_DTYPE, make_events
-from flash_jax.readers import EventFile, load_events, save_events
+from flash_jax.readers import EventFile, iter_events, load_events, save_events
 from flash_jax.readers.hdf5 import FORMAT_NAME
 
 SENSOR = (346, 260)
@@ -566,3 +566,57 @@ def test_parse_decimal_us_matches_fraction_reference(whole, frac):
     exact = Fraction(text) * 1_000_000
     expected = int(exact + Fraction(1, 2)) if exact >= 0 else None  # round half up
     assert parse_decimal_us([text])[0] == expected
+
+
+def _events_for_corruption(n=20):
+    return make_events(np.arange(n) * 10, np.arange(n) % 346, np.arange(n) % 260, np.arange(n) % 2)
+
+
+def test_npy_and_npz_with_a_damaged_header_are_clear_errors(tmp_path):
+    """numpy parses the header dict with its tokenizer: an unterminated dict raised
+    tokenize.TokenError, which escaped the reader as a traceback."""
+    ev = _events_for_corruption()
+    good = tmp_path / "good.npy"
+    np.save(good, ev)
+    data = good.read_bytes()
+    end = data.index(b"}")
+    bad = tmp_path / "bad.npy"
+    bad.write_bytes(data[:end] + b"(" + data[end + 1 :])  # '{... (' : EOF in the statement
+    for call in (
+        lambda: load_events(bad, sensor_size=(346, 260)),
+        lambda: list(iter_events(bad, sensor_size=(346, 260))),
+    ):
+        with pytest.raises(ValueError, match=r"bad\.npy: not a readable \.npy"):
+            call()
+    import zipfile
+
+    npz = tmp_path / "bad.npz"
+    with zipfile.ZipFile(npz, "w") as zf:
+        for name in "txyp":
+            member = tmp_path / f"{name}.npy"
+            np.save(member, ev[name])
+            raw = member.read_bytes()
+            end = raw.index(b"}")
+            zf.writestr(f"{name}.npy", raw[:end] + b"(" + raw[end + 1 :])
+    with pytest.raises(ValueError, match=r"bad\.npz: \.npz is truncated or corrupt"):
+        load_events(npz, sensor_size=(346, 260))
+
+
+def test_hdf5_listing_of_a_damaged_file_is_part_of_the_error(tmp_path, monkeypatch):
+    """The 'missing dataset' message lists the file's objects; a damaged B-tree made
+    h5py's visit raise RuntimeError ('Object visitation failed'), replacing the message."""
+    path = tmp_path / "no_p.h5"
+    with h5py.File(path, "w") as f:
+        f.attrs["format"] = FORMAT_NAME
+        f.attrs["format_version"] = 1
+        f.attrs["sensor_width"], f.attrs["sensor_height"] = 346, 260
+        for name in "txy":
+            f[f"events/{name}"] = np.zeros(3, np.int64)
+
+    def damaged(self, func):
+        func("events")
+        raise RuntimeError("Object visitation failed (addr overflow)")
+
+    monkeypatch.setattr(h5py.Group, "visit", damaged)
+    with pytest.raises(ValueError, match=r"missing dataset /events/p; found \['events', '\.\.\. "):
+        load_events(path)

@@ -181,8 +181,13 @@ def _read_dataset(f, name, path, sl=slice(None), datasets=None):
 
 
 def _listing(f) -> list[str]:
+    """The object names of ``f`` for error messages (those found before a damaged
+    structure stops the walk, then ``"..."``)."""
     names: list[str] = []
-    f.visit(names.append)
+    try:
+        f.visit(names.append)
+    except Exception:  # h5py raises RuntimeError on a corrupt B-tree or heap
+        names.append("... (the rest of the file is unreadable)")
     return names
 
 

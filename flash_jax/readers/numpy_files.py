@@ -11,6 +11,7 @@ Files are loaded with ``allow_pickle=False``: object arrays are rejected.
 
 from __future__ import annotations
 
+import tokenize
 import zipfile
 
 import numpy as np
@@ -27,6 +28,9 @@ from ._common import (
 __all__ = ["iter_npy", "read_numpy"]
 
 _FIELDS = ("t", "x", "y", "p")
+#: What numpy raises on a corrupt ``.npy``/``.npz``: besides the usual, a damaged
+#: header dict fails in numpy's tokenizer or literal parser.
+_CORRUPT = (ValueError, OSError, EOFError, zipfile.BadZipFile, SyntaxError, tokenize.TokenError)
 
 
 def _fields_of(arr, path, what):
@@ -73,7 +77,7 @@ def read_numpy(path, *, sensor_size=None, sort=False, t_range_us=None) -> EventF
     declared = None
     try:
         loaded = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+    except _CORRUPT as err:
         raise ValueError(
             f"{path}: not a readable .npy/.npz file, truncated or corrupt ({err})"
         ) from None
@@ -93,7 +97,11 @@ def read_numpy(path, *, sensor_size=None, sort=False, t_range_us=None) -> EventF
                             f"has {keys}"
                         )
                     arrays = [loaded[f] for f in _FIELDS]
-            except (zipfile.BadZipFile, OSError, EOFError) as err:
+            except ValueError as err:
+                if str(err).startswith(str(path)):  # our own check, already naming the file
+                    raise
+                raise ValueError(f"{path}: .npz is truncated or corrupt ({err})") from None
+            except _CORRUPT as err:
                 raise ValueError(f"{path}: .npz is truncated or corrupt ({err})") from None
         fmt = "npz"
     else:
@@ -118,7 +126,7 @@ def iter_npy(path, *, sensor_size=None, sort=False, t_range_us=None, chunk_event
     path = check_path(path)
     try:
         arr = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (ValueError, OSError, EOFError) as err:
+    except _CORRUPT as err:
         raise ValueError(
             f"{path}: not a readable .npy file, truncated or corrupt ({err})"
         ) from None
