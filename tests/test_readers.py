@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -620,3 +621,109 @@ def test_hdf5_listing_of_a_damaged_file_is_part_of_the_error(tmp_path, monkeypat
     monkeypatch.setattr(h5py.Group, "visit", damaged)
     with pytest.raises(ValueError, match=r"missing dataset /events/p; found \['events', '\.\.\. "):
         load_events(path)
+
+
+def test_a_damaged_npz_is_refused_and_its_file_closed(tmp_path):
+    """np.load(path) leaks its file handle when a damaged zip fails inside NpzFile;
+    the reader opens the file itself, so no descriptor stays open."""
+    import gc
+
+    fd_dir = Path("/proc/self/fd")
+    if not fd_dir.is_dir():
+        pytest.skip("counting open descriptors needs /proc/self/fd (Linux)")
+    ev = _events_for_corruption(200)
+    good = tmp_path / "good.npz"
+    np.savez(good, **{k: ev[k] for k in "txyp"})
+    data = good.read_bytes()
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(data[:4] + bytes(len(data) // 2))  # zip magic, then nothing readable
+    gc.collect()
+    before = len(list(fd_dir.iterdir()))
+    for _ in range(5):
+        with pytest.raises(ValueError, match=r"bad\.npz: not a readable \.npy/\.npz file"):
+            load_events(bad, sensor_size=(346, 260))
+    gc.collect()
+    assert len(list(fd_dir.iterdir())) == before
+
+
+@pytest.mark.parametrize(
+    "error",
+    [
+        KeyError("Unable to synchronously open object (invalid dataset size, likely corruption)"),
+        RuntimeError("Unable to synchronously check link existence (bad heap free list)"),
+    ],
+)
+def test_hdf5_errors_of_a_damaged_file_are_value_errors(tmp_path, monkeypatch, error):
+    """What h5py raised inside damaged DSEC / flash files in the byte-flip fuzz
+    (experiments/reader_fuzz.py) escaped as KeyError/RuntimeError tracebacks."""
+    from flash_jax.readers import iter_events
+
+    ev = random_events(100, sensor=(640, 480), t0=0)
+    dsec = write_dsec(tmp_path / "d.h5", ev["t"], ev, 0)
+    flash = tmp_path / "f.h5"
+    save_events(flash, ev, sensor_size=(640, 480))
+
+    def damaged(self, name, default=None):
+        raise error
+
+    monkeypatch.setattr(h5py.Group, "get", damaged)
+    for path in (dsec, flash):
+        for call in (
+            lambda: load_events(path, sensor_size=(640, 480)),
+            lambda: list(iter_events(path, sensor_size=(640, 480))),
+        ):
+            with pytest.raises(ValueError, match=r"\.h5: HDF5 file is damaged or truncated \("):
+                call()
+
+
+class PanicException(BaseException):
+    """Stands in for pyo3's PanicException (a BaseException, named so)."""
+
+
+def test_a_rust_panic_in_aedat_is_a_value_error(tmp_path, monkeypatch):
+    aedat = pytest.importorskip("aedat", reason="aedat (flash-jax[aedat]) is not installed")
+    path = tmp_path / "a.aedat4"
+    path.write_bytes(b"#!AER-DAT4.0\r\n" + bytes(64))
+
+    class Panics:
+        def __init__(self, *args):
+            raise PanicException("start byte index 620 is not a char boundary")
+
+    monkeypatch.setattr(aedat, "Decoder", Panics)
+    with pytest.raises(ValueError, match=r"cannot open AEDAT4 file, truncated or corrupt \(start"):
+        load_events(path)
+
+    class PanicsLater:
+        def __init__(self, *args):
+            pass
+
+        def id_to_stream(self):
+            return {0: {"type": "events", "width": 346, "height": 260}}
+
+        def __iter__(self):
+            return self
+
+        def __next__(self):
+            raise self.error
+
+    PanicsLater.error = PanicException("index out of bounds")
+    monkeypatch.setattr(aedat, "Decoder", PanicsLater)
+    with pytest.raises(ValueError, match=r"AEDAT4 file is truncated or corrupt \(index out"):
+        load_events(path)
+    PanicsLater.error = KeyboardInterrupt()
+    with pytest.raises(KeyboardInterrupt):
+        load_events(path)
+
+
+@pytest.mark.parametrize("name", ["events/x", "t_offset", "ms_to_idx"])
+def test_hdf5_groups_where_datasets_belong_are_named(tmp_path, name):
+    """A damaged DSEC file had a group at /events/x: 'Group' object has no attribute 'ndim'."""
+    ev = random_events(100, sensor=(640, 480), t0=0)
+    ev["t"] = np.arange(100) * 100
+    path = write_dsec(tmp_path / "d.h5", ev["t"], ev, 0)
+    with h5py.File(path, "a") as f:
+        if name in f:
+            del f[name]
+        f.create_group(name)
+    with pytest.raises(ValueError, match=rf"d\.h5: /{name} must be a dataset, is a Group"):
+        load_events(path, sensor_size=(640, 480), t_range_us=(1000, 5000))

@@ -41,6 +41,13 @@ class EventFile:
         return len(self.events)
 
 
+def is_rust_panic(err: BaseException) -> bool:
+    """Whether ``err`` is a Rust panic inside a decoder extension (faery, aedat):
+    pyo3's ``PanicException`` derives from BaseException, so ``except Exception``
+    does not catch it; readers turn it into their ValueError."""
+    return type(err).__name__ == "PanicException"
+
+
 def check_path(path) -> Path:
     path = Path(os.fspath(path))
     if not path.exists():

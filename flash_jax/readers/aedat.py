@@ -8,7 +8,7 @@ size. Timestamps are the file's (Unix) microseconds.
 from __future__ import annotations
 
 from ..events import check_int
-from ._common import ChunkAssembler, EventFile, check_path, resolve_sensor_size
+from ._common import ChunkAssembler, EventFile, check_path, is_rust_panic, resolve_sensor_size
 
 __all__ = ["iter_aedat4", "read_aedat4"]
 
@@ -30,7 +30,9 @@ def _open_aedat4(path, sensor_size, stream_id):
     try:
         decoder = aedat.Decoder(str(path))
         streams = decoder.id_to_stream()
-    except Exception as err:  # the extension raises plain RuntimeError/OSError
+    except BaseException as err:  # the extension raises RuntimeError/OSError, or panics
+        if not isinstance(err, Exception) and not is_rust_panic(err):
+            raise
         raise ValueError(f"{path}: cannot open AEDAT4 file, truncated or corrupt ({err})") from None
     event_streams = {k: v for k, v in streams.items() if v.get("type") == "events"}
     if stream_id is None:
@@ -61,7 +63,9 @@ def iter_aedat4(path, *, sensor_size=None, sort=False, t_range_us=None, stream_i
             packet = next(it)
         except StopIteration:
             break
-        except Exception as err:
+        except BaseException as err:  # RuntimeError/OSError, or a Rust panic
+            if not isinstance(err, Exception) and not is_rust_panic(err):
+                raise
             raise ValueError(f"{path}: AEDAT4 file is truncated or corrupt ({err})") from None
         if packet["stream_id"] != stream_id or "events" not in packet:
             continue

@@ -25,6 +25,7 @@ Returned timestamps are ``t + t_offset`` (absolute µs) unless ``apply_t_offset=
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -163,6 +164,18 @@ def _open(path):
         raise ValueError(f"{path}: HDF5 file is truncated or corrupt ({err})") from None
 
 
+@contextlib.contextmanager
+def _reading(path):
+    """The open file; what h5py raises on a damaged file while it is read (KeyError
+    'Unable to synchronously open object', RuntimeError 'bad heap free list', OSError)
+    becomes the readers' ValueError naming the file."""
+    with _open(path) as f:
+        try:
+            yield f
+        except (KeyError, RuntimeError, OSError) as err:
+            raise ValueError(f"{path}: HDF5 file is damaged or truncated ({err})") from None
+
+
 def _read_dataset(f, name, path, sl=slice(None), datasets=None):
     """``f[name][sl]`` (the dataset object from ``datasets`` when given: h5py's name
     lookups cost ~0.1 ms each), with errors that name the missing filter or dataset."""
@@ -191,6 +204,15 @@ def _listing(f) -> list[str]:
     return names
 
 
+def _require_dataset(obj, name, path):
+    """``obj`` when it is an HDF5 dataset, else a ValueError naming what it is."""
+    import h5py
+
+    if not isinstance(obj, h5py.Dataset):
+        raise ValueError(f"{path}: /{name} must be a dataset, is a {type(obj).__name__}")
+    return obj
+
+
 def _check_lengths(f, names, path, datasets=None) -> int:
     """The common length of the 1-D datasets ``names`` (their objects go into ``datasets``)."""
     lengths = {}
@@ -198,6 +220,7 @@ def _check_lengths(f, names, path, datasets=None) -> int:
         dset = f.get(name)
         if dset is None:
             raise ValueError(f"{path}: missing dataset /{name}; found {_listing(f)}")
+        _require_dataset(dset, name, path)
         if datasets is not None:
             datasets[name] = dset
         if dset.ndim != 1:
@@ -227,7 +250,7 @@ def read_hdf5(path, *, sensor_size=None, sort=False, t_range_us=None, **options)
       newer format version, invalid events).
     """
     path = check_path(path)
-    with _open(path) as f:
+    with _reading(path) as f:
         fmt = f.attrs.get("format")
         if isinstance(fmt, bytes):
             fmt = fmt.decode()
@@ -307,7 +330,7 @@ def read_dsec_hdf5(
     check_bool("apply_t_offset", apply_t_offset)
     size = resolve_sensor_size(sensor_size, None, fmt="DSEC HDF5", path=path)
     t0, t1 = check_t_range(t_range_us)
-    with _open(path) as f:
+    with _reading(path) as f:
         names = [f"events/{c}" for c in "xytp"]
         dsets: dict = {}
         n = _check_lengths(f, names, path, dsets)
@@ -316,7 +339,9 @@ def read_dsec_hdf5(
         lo, hi = 0, n
         pushed = False
         if "ms_to_idx" in f and not sort and (t0 is not None or t1 is not None) and n:
-            ms_to_idx = np.asarray(f["ms_to_idx"][()], dtype=np.int64)
+            ms_to_idx = np.asarray(
+                _require_dataset(f["ms_to_idx"], "ms_to_idx", path)[()], dtype=np.int64
+            )
             tds = f["events/t"]
             if t0 is not None:
                 k = int(np.clip((t0 - shift) // 1000, 0, len(ms_to_idx) - 1))
@@ -360,7 +385,7 @@ def _t_offset(f, path) -> int:
     """/t_offset as int µs (0 when absent); any non-integer value is an error naming it."""
     if "t_offset" not in f:
         return 0
-    value = np.asarray(f["t_offset"][()])
+    value = np.asarray(_require_dataset(f["t_offset"], "t_offset", path)[()])
     if value.size != 1 or value.dtype.kind not in "iu":
         raise ValueError(
             f"{path}: /t_offset must be one integer (µs), got {value!r} of dtype {value.dtype}"
@@ -421,7 +446,7 @@ def iter_hdf5(
     """
     path = check_path(path)
     t0, t1 = check_t_range(t_range_us)
-    with _open(path) as f:
+    with _reading(path) as f:
         fmt = f.attrs.get("format")
         if isinstance(fmt, bytes):
             fmt = fmt.decode()

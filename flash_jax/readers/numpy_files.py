@@ -57,6 +57,29 @@ def _declared_size(value, path):
     return tuple(int(v) for v in value)
 
 
+def _npz_arrays(loaded, path):
+    """(declared sensor size or None, [t, x, y, p]) of an open ``.npz``."""
+    declared = None
+    keys = list(loaded.files)
+    try:
+        if "sensor_size" in keys:
+            declared = _declared_size(loaded["sensor_size"], path)
+        if "events" in keys:
+            return declared, _fields_of(loaded["events"], path, "'events'")
+        missing = [f for f in _FIELDS if f not in keys]
+        if missing:
+            raise ValueError(
+                f"{path}: .npz needs 'events' or arrays {_FIELDS}; missing {missing}, has {keys}"
+            )
+        return declared, [loaded[f] for f in _FIELDS]
+    except ValueError as err:
+        if str(err).startswith(str(path)):  # our own check, already naming the file
+            raise
+        raise ValueError(f"{path}: .npz is truncated or corrupt ({err})") from None
+    except _CORRUPT as err:
+        raise ValueError(f"{path}: .npz is truncated or corrupt ({err})") from None
+
+
 def read_numpy(path, *, sensor_size=None, sort=False, t_range_us=None) -> EventFile:
     """Read a ``.npy`` or ``.npz`` event file (layouts in the module docstring).
 
@@ -75,34 +98,19 @@ def read_numpy(path, *, sensor_size=None, sort=False, t_range_us=None) -> EventF
     """
     path = check_path(path)
     declared = None
-    try:
-        loaded = np.load(path, allow_pickle=False)
-    except _CORRUPT as err:
-        raise ValueError(
-            f"{path}: not a readable .npy/.npz file, truncated or corrupt ({err})"
-        ) from None
+    # numpy's np.load(path) leaks its file handle when a damaged zip fails in
+    # NpzFile: the file is opened (and closed) here instead.
+    with open(path, "rb") as fh:
+        try:
+            loaded = np.load(fh, allow_pickle=False)
+        except _CORRUPT as err:
+            raise ValueError(
+                f"{path}: not a readable .npy/.npz file, truncated or corrupt ({err})"
+            ) from None
+        if isinstance(loaded, np.lib.npyio.NpzFile):
+            with loaded:
+                declared, arrays = _npz_arrays(loaded, path)
     if isinstance(loaded, np.lib.npyio.NpzFile):
-        with loaded:
-            keys = list(loaded.files)
-            try:
-                if "sensor_size" in keys:
-                    declared = _declared_size(loaded["sensor_size"], path)
-                if "events" in keys:
-                    arrays = _fields_of(loaded["events"], path, "'events'")
-                else:
-                    missing = [f for f in _FIELDS if f not in keys]
-                    if missing:
-                        raise ValueError(
-                            f"{path}: .npz needs 'events' or arrays {_FIELDS}; missing {missing}, "
-                            f"has {keys}"
-                        )
-                    arrays = [loaded[f] for f in _FIELDS]
-            except ValueError as err:
-                if str(err).startswith(str(path)):  # our own check, already naming the file
-                    raise
-                raise ValueError(f"{path}: .npz is truncated or corrupt ({err})") from None
-            except _CORRUPT as err:
-                raise ValueError(f"{path}: .npz is truncated or corrupt ({err})") from None
         fmt = "npz"
     else:
         _fields_of(loaded, path, "the array")

@@ -69,7 +69,13 @@ import numpy as np
 
 from ..events import check_int
 from ..parallel import map_ranges
-from ._common import ChunkAssembler, EventFile, check_path, resolve_sensor_size
+from ._common import (
+    ChunkAssembler,
+    EventFile,
+    check_path,
+    is_rust_panic,
+    resolve_sensor_size,
+)
 
 __all__ = [
     "PROPHESEE_FORMATS",
@@ -122,11 +128,6 @@ def _refuse_evt21(path) -> None:
             )
 
 
-def _is_panic(err: BaseException) -> bool:
-    """A Rust panic inside faery: pyo3's PanicException derives from BaseException."""
-    return type(err).__name__ == "PanicException"
-
-
 def _open(fmt, path, sensor_size, evt_version):
     """(faery decoder, declared size or None)."""
     faery = _import_faery()
@@ -135,7 +136,7 @@ def _open(fmt, path, sensor_size, evt_version):
     try:
         return _open_decoder(faery, fmt, path, sensor_size, evt_version)
     except BaseException as err:
-        if not _is_panic(err):
+        if not is_rust_panic(err):
             raise
         raise ValueError(
             f"{path}: faery failed on this {PROPHESEE_FORMATS[fmt]} file (a Rust panic: "
@@ -258,7 +259,7 @@ def iter_prophesee(
                     "file, or a sensor_size smaller than the recording"
                 ) from None
             except BaseException as err:
-                if not _is_panic(err):
+                if not is_rust_panic(err):
                     raise
                 raise ValueError(
                     f"{path}: faery failed while decoding (a Rust panic: {str(err)[:200]}); "
