@@ -175,8 +175,8 @@ _BLOCK = 1 << 14
 
 
 #: Events per numpy call when a pass runs in several threads: they contend
-#: for the GIL between numpy calls, and at 2**14 events per call two threads
-#: were no faster than one (``experiments/results/reader_speed/notes.md``).
+#: for the GIL between numpy calls, so they gain most with long calls
+#: (``experiments/reader_threads.py``, ``experiments/results/reader_speed/notes.md``).
 _THREAD_BLOCK = 4 * _BLOCK
 #: Shortest range of events worth its own thread (~0.1 ms to start one).
 _MIN_RANGE = 2 * _THREAD_BLOCK
@@ -362,17 +362,6 @@ def _pack_records(events, t, x, y, p, signed, t_offset, lo, hi, block) -> None:
             rec["p"] = p[start:stop]
 
 
-#: uint32 words inside a 13-byte EVENT_DTYPE record whose top bits are one
-#: field: bytes 6-9 end with ``x``, 8-11 with ``y``, 9-12 with ``p``. The max
-#: of the word, shifted, is the field's max; numpy releases the GIL in these
-#: unaligned uint32 reductions (not in its unaligned uint16 ones), so they
-#: run concurrently on several cores.
-_TOP_WORDS = {
-    name: (np.dtype({"names": ["w"], "formats": ["<u4"], "offsets": [off], "itemsize": 13}), shift)
-    for name, off, shift in (("x", 6, 16), ("y", 8, 16), ("p", 9, 24))
-}
-
-
 def _scan_records(records, *, p="p", order=True, coordinates=True, polarity=True):
     """The O(n) facts the checks of an EVENT_DTYPE-layout record array need.
 
@@ -396,27 +385,26 @@ def _scan_records(records, *, p="p", order=True, coordinates=True, polarity=True
     n = len(records)
     if n == 0 or not (order or coordinates or polarity):
         return None, None, None, None
-    if n < 2 * _MIN_RANGE:  # one range, in this thread (readers call this per packet)
-        t = records["t"]
-        bad = _first_decrease_in(t, _BLOCK) if order else None
-        x_max = int(records["x"].max()) if coordinates else None
-        y_max = int(records["y"].max()) if coordinates else None
-        p_max = int(records[p].view(np.uint8).max()) if polarity else None
-        return bad, x_max, y_max, p_max
     t = records["t"]
-    wanted = [k for k, on in (("x", coordinates), ("y", coordinates), ("p", polarity)) if on]
 
     def part(lo, hi, block):
-        bad = _first_decrease_in(t[lo : min(n, hi + 1)], block) if order else None
         seg = records[lo:hi]
-        # numpy keeps the GIL in unaligned uint16 reductions, not in these uint32 ones.
-        maxima = {k: int(seg.view(_TOP_WORDS[k][0])["w"].max()) >> _TOP_WORDS[k][1] for k in wanted}
-        return (None if bad is None else lo + bad), maxima
+        bad = _first_decrease_in(t[lo : min(n, hi + 1)], block) if order else None
+        return (
+            None if bad is None else lo + bad,
+            int(seg["x"].max()) if coordinates else None,
+            int(seg["y"].max()) if coordinates else None,
+            int(seg[p].view(np.uint8).max()) if polarity else None,
+        )
 
+    if n < 2 * _MIN_RANGE:  # one range, no thread (readers call this once per packet)
+        return part(0, n, _BLOCK)
     parts = _over_ranges(part, n)
-    bad = next((b for b, _ in parts if b is not None), None)
-    top = {k: max(m[k] for _, m in parts) for k in wanted}
-    return bad, top.get("x"), top.get("y"), top.get("p")
+    bad = next((r[0] for r in parts if r[0] is not None), None)
+    x_max, y_max, p_max = (
+        None if parts[0][i] is None else max(r[i] for r in parts) for i in (1, 2, 3)
+    )
+    return bad, x_max, y_max, p_max
 
 
 _VIEW_LAYOUT = {"t": 0, "x": 8, "y": 10}
