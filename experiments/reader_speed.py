@@ -93,15 +93,23 @@ def pack_whole(cols, t_offset=0):
     return out
 
 
-def pack_blocked(cols, t_offset=0):
-    t, x, y, p = (np.asarray(c) for c in cols)
-    out = np.empty(len(t), fj.EVENT_DTYPE)
-    for s in range(0, len(t), 1 << 14):
-        o = out[s : s + (1 << 14)]
-        o["t"] = t[s : s + (1 << 14)]
+def pack_into(out, cols, lo, hi, block, t_offset=0):
+    """Plain numpy: events ``lo:hi`` of the four columns into the records ``out``,
+    ``block`` events per field write (also used by ``reader_threads.py``)."""
+    t, x, y, p = cols
+    for s in range(lo, hi, block):
+        e = min(hi, s + block)
+        o = out[s:e]
+        o["t"] = t[s:e]
         if t_offset:
             o["t"] += t_offset
-        o["x"], o["y"], o["p"] = (c[s : s + (1 << 14)] for c in (x, y, p))
+        o["x"], o["y"], o["p"] = x[s:e], y[s:e], p[s:e]
+
+
+def pack_blocked(cols, t_offset=0):
+    cols = tuple(np.asarray(c) for c in cols)
+    out = np.empty(len(cols[0]), fj.EVENT_DTYPE)
+    pack_into(out, cols, 0, len(out), 1 << 14, t_offset)
     return out
 
 

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import _common as common  # experiments/ is on sys.path when run as a script
 import numpy as np
+from reader_speed import pack_into as pack  # the plain blocked packing, one definition
 
 import flash_jax as fj
 from flash_jax.events import EVENT_DTYPE
@@ -43,19 +44,6 @@ def best_ms(fn, repeats: int) -> float:
         fn()
         out = min(out, time.perf_counter() - t0)
     return round(out * 1e3, 3)
-
-
-def pack(events, cols, lo, hi, block):
-    t, x, y, p = cols
-    for start in range(lo, hi, block):
-        stop = min(hi, start + block)
-        rec = events[start:stop]
-        rec["t"], rec["x"], rec["y"], rec["p"] = (
-            t[start:stop],
-            x[start:stop],
-            y[start:stop],
-            p[start:stop],
-        )
 
 
 def packing_rows(cols, n, repeats, pool):

@@ -112,6 +112,8 @@ def check_allocation(
       MemoryLimitError: the total exceeds the limit; the message names the
         count, the bytes, the limit and ``advice``.
     """
+    if int(fixed_bytes) < 0:
+        raise ValueError(f"fixed_bytes must be >= 0, got {fixed_bytes}")
     total = int(count) * int(bytes_each) + int(fixed_bytes)
     limit = memory_limit_bytes()
     if total > limit:

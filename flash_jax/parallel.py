@@ -20,6 +20,8 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
+
 __all__ = ["map_ranges", "run_ranges", "split_ranges", "worker_count"]
 
 
@@ -37,8 +39,22 @@ def split_ranges(n: int, *, block: int, min_range: int, workers: int) -> list[tu
     Inner bounds are multiples of ``block``; no range is shorter than
     ``min_range`` except when ``n`` itself is (then one range). ``n = 0``
     gives ``[(0, 0)]``.
+
+    Raises:
+      TypeError: an argument that is not an integer (bools refused).
+      ValueError: ``n < 0``, or ``block``, ``min_range`` or ``workers`` below 1.
     """
-    parts = max(1, min(workers, n // max(1, min_range)))
+    for name, value, minimum in (
+        ("n", n, 0),
+        ("block", block, 1),
+        ("min_range", min_range, 1),
+        ("workers", workers, 1),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+            raise TypeError(f"{name} must be an integer, got {value!r}")
+        if value < minimum:
+            raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    parts = max(1, min(workers, n // min_range))
     if parts == 1:
         return [(0, n)]
     blocks = -(-n // block)

@@ -221,3 +221,14 @@ def test_frame_builders_fail_only_with_clear_errors(t_start, window):
     finally:
         del os.environ["FLASH_JAX_MAX_BYTES"]
     assert len(frames) == len(starts)
+
+
+def test_check_allocation_counts_and_checks_fixed_bytes(monkeypatch):
+    from flash_jax.limits import MemoryLimitError, check_allocation
+
+    monkeypatch.setenv("FLASH_JAX_MAX_BYTES", "1000")
+    assert check_allocation("x", 10, 50, unit="things", advice="less", fixed_bytes=500) == 1000
+    with pytest.raises(MemoryLimitError, match=r"10 things x 50 B \+ 501 B scratch"):
+        check_allocation("x", 10, 50, unit="things", advice="less", fixed_bytes=501)
+    with pytest.raises(ValueError, match="fixed_bytes must be >= 0"):
+        check_allocation("x", 10, 50, unit="things", advice="less", fixed_bytes=-1)

@@ -62,3 +62,23 @@ def test_worker_count_is_the_cores_this_process_may_use():
 
     expected = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     assert worker_count() == max(1, expected)
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        ({"n": -1}, ValueError, "n must be >= 0"),
+        ({"block": 0}, ValueError, "block must be >= 1"),
+        ({"min_range": 0}, ValueError, "min_range must be >= 1"),
+        ({"workers": 0}, ValueError, "workers must be >= 1"),
+        ({"block": 2.0}, TypeError, "block must be an integer"),
+        ({"workers": True}, TypeError, "workers must be an integer"),
+    ],
+)
+def test_bad_split_arguments_are_named(kwargs, error, match):
+    args = {"n": 10, "block": 2, "min_range": 2, "workers": 2} | kwargs
+    n = args.pop("n")
+    with pytest.raises(error, match=match):
+        split_ranges(n, **args)
+    with pytest.raises(error, match=match):
+        map_ranges(lambda lo, hi: None, n, **args)

@@ -9,6 +9,7 @@ from pathlib import Path
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
 
+import reader_speed  # noqa: E402
 import reader_threads  # noqa: E402
 
 
@@ -38,6 +39,6 @@ def test_pack_writes_the_columns_into_records_exactly():
         rng.integers(0, 2, n).astype(np.int8),
     )
     ev = np.zeros(n, EVENT_DTYPE)
-    reader_threads.pack(ev, cols, 0, n, 64)
+    reader_speed.pack_into(ev, cols, 0, n, 64)
     for name, col in zip("txyp", cols, strict=True):
         assert ev[name].tolist() == col.tolist()

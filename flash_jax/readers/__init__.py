@@ -52,7 +52,7 @@ import os
 from pathlib import Path
 
 from ..events import check_bool, check_int
-from ._common import ChunkAssembler, EventFile, check_path
+from ._common import ChunkAssembler, EventFile, check_path, percent_header_lines
 from .hdf5 import FORMAT_NAME, FORMAT_VERSION, save_events
 
 __all__ = [
@@ -122,15 +122,6 @@ _UNSUPPORTED_ADVICE = (
 )
 
 
-def _percent_header(head: bytes) -> list[str]:
-    lines = []
-    for raw in head.split(b"\n"):
-        if not raw.startswith(b"%"):
-            break
-        lines.append(raw.decode("latin-1").strip().lower())
-    return lines
-
-
 def sniff_format(path) -> str:
     """The format of ``path`` from its first bytes, else from its extension.
 
@@ -162,7 +153,7 @@ def sniff_format(path) -> str:
     if head.startswith(b"PK\x03\x04") or head.startswith(b"PK\x05\x06"):
         return "npz" if ext == ".npz" or _zip_holds_npy(path) else "text"
     if head.startswith(b"%"):
-        lines = _percent_header(head)
+        lines = percent_header_lines(head)
         if any(ln.startswith("% evt ") or ln.startswith("% format evt") for ln in lines):
             return "evt"
         if any(ln.startswith("% data file containing") for ln in lines):

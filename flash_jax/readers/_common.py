@@ -41,6 +41,17 @@ class EventFile:
         return len(self.events)
 
 
+def percent_header_lines(head: bytes) -> list[str]:
+    """The leading ``%`` lines of a Prophesee header (EVT ``.raw``, DAT), stripped and
+    lower-cased; ``head`` is the file's first bytes."""
+    lines = []
+    for raw in head.split(b"\n"):
+        if not raw.startswith(b"%"):
+            break
+        lines.append(raw.decode("latin-1").strip().lower())
+    return lines
+
+
 def is_rust_panic(err: BaseException) -> bool:
     """Whether ``err`` is a Rust panic inside a decoder extension (faery, aedat):
     pyo3's ``PanicException`` derives from BaseException, so ``except Exception``

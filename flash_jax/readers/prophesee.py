@@ -74,6 +74,7 @@ from ._common import (
     EventFile,
     check_path,
     is_rust_panic,
+    percent_header_lines,
     resolve_sensor_size,
 )
 
@@ -116,10 +117,7 @@ def _refuse_evt21(path) -> None:
     decoded by faery 0.7.1, which panics on it: refuse it by its header first."""
     with open(path, "rb") as fh:
         head = fh.read(1 << 16)
-    for raw in head.split(b"\n"):
-        if not raw.startswith(b"%"):
-            break
-        line = raw.decode("latin-1").strip().lower()
+    for line in percent_header_lines(head):
         if line.startswith(_EVT21_LINES):
             raise ValueError(
                 f"{path}: this is an EVT 2.1 .raw file ({line!r}), which faery 0.7.1 (the "
