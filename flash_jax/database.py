@@ -12,8 +12,8 @@ A :class:`ReferenceDatabase` holds, for ``n`` reference windows:
   size, window) every query must share.
 
 It saves to / loads from HDF5 (``format = "flash_jax.reference_database"``,
-``format_version = 1``; layout in :meth:`ReferenceDatabase.save`), written
-atomically.
+``format_version = 1``), written atomically; the file format is
+:mod:`flash_jax.database_file`.
 
 Searching goes through an index built from it once
 (:meth:`ReferenceDatabase.index`: ``"dense"``, ``"transposed"`` or
@@ -24,22 +24,24 @@ layouts it has built, so repeated queries reuse them.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_path
 from .bits import popcount
+from .database_file import (
+    DATABASE_FORMAT,
+    DATABASE_FORMAT_VERSION,
+    check_metadata,
+    read_database,
+    write_database,
+)
 from .frames import DEFAULT_FRAME_SIZE, FrameConfig, packed_frames
-from .limits import MAX_REFERENCES, check_allocation
+from .limits import MAX_REFERENCES
 from .search import LAYOUTS, DenseIndex, HybridIndex, TransposedIndex
 from .traverse import POSITION_KINDS, Positions, Traverse
 
 __all__ = ["DATABASE_FORMAT", "DATABASE_FORMAT_VERSION", "ReferenceDatabase", "check_metadata"]
-
-DATABASE_FORMAT = "flash_jax.reference_database"
-DATABASE_FORMAT_VERSION = 1
 
 
 class _Layouts:
@@ -432,317 +434,23 @@ class ReferenceDatabase:
     # ------------------------------------------------------------------ files
 
     def save(self, path) -> Path:
-        """Write the database to HDF5, atomically (temp file + rename).
+        """Write the database to HDF5 at ``path``, atomically (temp file + rename).
 
-        Layout::
-
-            /packed     uint32  (n, n_words)
-            /popcounts  int32   (n,)
-            /times_us   float64 (n,)
-            /positions  float64 (n, d)   optional, attr kind
-            attrs: format, format_version, sensor_width, sensor_height,
-                   frame_width, frame_height, window_us_numerator,
-                   window_us_denominator, n_frames, integrity, meta_<key>...
-
-        Integrity: every dataset carries HDF5's Fletcher-32 checksum filter
-        (verified on every read of a chunk), the attributes a SHA-256 digest
-        (``attributes_sha256``, over every other attribute, string values
-        included), and the file uses the HDF5 1.8 object-header format, whose
-        headers carry their own checksums; ``integrity = "fletcher32"``
-        records it. A byte flipped in the data or the attributes makes
-        :meth:`load` fail.
-        Cost, measured by ``experiments/integrity_cost.py`` (500,000 86x65
-        references, 357 MB, 2-core machine at load ~6): a full :meth:`load`
-        takes 1.28x as long as for the same file without checksums (506 vs
-        395 ms p50); the checksummed read of ``packed`` alone is 1.84x the
-        plain read. The file grows by 0.014 %.
-
-        Raises:
-          ValueError: a metadata value that would not read back exactly (see
-            :func:`check_metadata`), an empty path or a folder.
-          FileNotFoundError: the destination folder does not exist.
+        The file format, its integrity checks and the errors:
+        :func:`flash_jax.database_file.write_database`.
         """
-        import h5py
-
-        check_metadata(self.metadata)
-        with atomic_path(path) as tmp:  # the raw path: Path("") would read as "."
-            with h5py.File(tmp, "w", libver=("v108", "latest")) as f:
-                f.attrs["format"] = DATABASE_FORMAT
-                f.attrs["format_version"] = DATABASE_FORMAT_VERSION
-                c = self.config
-                f.attrs["sensor_width"], f.attrs["sensor_height"] = c.sensor_size
-                f.attrs["frame_width"], f.attrs["frame_height"] = c.frame_size
-                f.attrs["window_us_numerator"] = c.window_us.numerator
-                f.attrs["window_us_denominator"] = c.window_us.denominator
-                f.attrs["n_frames"] = len(self)
-                f.attrs["integrity"] = _INTEGRITY
-                for key, value in self.metadata.items():
-                    f.attrs[f"meta_{key}"] = _attr_value(value)
-                rows = self._h5_chunks()[0]
-                arrays = [("packed", self.packed), ("popcounts", self.popcounts)]
-                arrays += [("times_us", self.times_us)]
-                if self.positions is not None:
-                    arrays.append(("positions", self.positions))
-                for name, data in arrays:
-                    f.create_dataset(
-                        name,
-                        data=data,
-                        chunks=(rows, *data.shape[1:]),
-                        maxshape=(None, *data.shape[1:]),
-                        fletcher32=True,
-                    )
-                if self.positions is not None:
-                    f["positions"].attrs["kind"] = self.position_kind
-                f.attrs[_ATTRS_DIGEST] = _attrs_digest(f)
-        return Path(path)
-
-    def _h5_chunks(self):
-        # ~1 MB chunks of packed rows (at least one row; a chunk may exceed an empty dataset)
-        return (max(1, min(len(self), (1 << 20) // (4 * self.config.n_words))), self.config.n_words)
+        return write_database(self, path)
 
     @classmethod
     def load(cls, path) -> ReferenceDatabase:
-        """Read a database written by :meth:`save`.
+        """Read a database written by :meth:`save`, every field checked before use.
 
-        Everything is checked before it is used: attribute types and ranges,
-        dataset kinds, dtypes and shapes against ``n_frames``, the memory the
-        arrays need (refused above the per-call limit of
-        :mod:`flash_jax.limits`, before reading), the checksums (files written
-        with ``integrity = "fletcher32"``), and the stored popcounts against
-        the frames. Files written before checksums existed (no ``integrity``
-        attribute) still load; for them only the popcount check detects
-        damage to ``packed``, and damage to ``times_us``/``positions`` goes
-        unnoticed: save them again to add checksums.
-
-        Raises:
-          FileNotFoundError: no such file.
-          ValueError: not a flash_jax database, another format version,
-            truncated or corrupt (a checksum fails, an attribute or dataset
-            is missing or malformed, shapes disagree with the attributes, or
-            the stored popcounts do not match the frames); the message names
-            the file and the field.
-          MemoryLimitError: the declared frames need more memory than the limit.
+        The checks and the errors: :func:`flash_jax.database_file.read_database`;
+        fields that read but do not form a valid database raise ValueError
+        naming the file.
         """
-        import h5py
-
-        path = Path(path)
-        if not path.exists():
-            raise FileNotFoundError(f"no reference database at {path}")
-        if path.is_dir():
-            raise ValueError(f"{path} is a folder, not a reference database file")
+        fields = read_database(path)
         try:
-            f = h5py.File(path, "r")
-        except OSError as err:
-            raise ValueError(f"{path} is not a readable HDF5 file (truncated or corrupt?): {err}")
-        try:
-            with f:
-                a = f.attrs
-                fmt = a.get("format")
-                if not (isinstance(fmt, str) and fmt == DATABASE_FORMAT):
-                    raise ValueError(
-                        f"{path} is not a flash_jax reference database (format={fmt!r})"
-                    )
-                version = _int_attr(path, a, "format_version")
-                if version != DATABASE_FORMAT_VERSION:
-                    raise ValueError(
-                        f"{path} has database format version {version}; this flash_jax reads "
-                        f"version {DATABASE_FORMAT_VERSION}"
-                    )
-                ints = {
-                    k: _int_attr(path, a, k, minimum=1)
-                    for k in (
-                        "sensor_width",
-                        "sensor_height",
-                        "frame_width",
-                        "frame_height",
-                        "window_us_numerator",
-                        "window_us_denominator",
-                    )
-                }
-                try:
-                    config = FrameConfig(
-                        sensor_size=(ints["sensor_width"], ints["sensor_height"]),
-                        frame_size=(ints["frame_width"], ints["frame_height"]),
-                        window_us=Fraction(
-                            ints["window_us_numerator"], ints["window_us_denominator"]
-                        ),
-                    )
-                except (TypeError, ValueError) as err:
-                    raise ValueError(f"{path}: bad frame configuration: {err}") from None
-                n = _int_attr(path, a, "n_frames", minimum=0)
-                integrity = a.get("integrity")
-                if integrity is not None and not (
-                    isinstance(integrity, str) and integrity == _INTEGRITY
-                ):
-                    raise ValueError(f"{path}: unknown integrity scheme {integrity!r}")
-                dsets = {
-                    "packed": _dataset(path, f, "packed", (n, config.n_words), np.uint32),
-                    "popcounts": _dataset(path, f, "popcounts", (n,), np.integer),
-                    "times_us": _dataset(path, f, "times_us", (n,), np.floating),
-                }
-                if "positions" in f:
-                    ds = _dataset(path, f, "positions", (n, None), np.floating)
-                    dsets["positions"] = ds
-                    kind = ds.attrs.get("kind")
-                    if not isinstance(kind, str):
-                        raise ValueError(f"{path}: positions attribute 'kind' = {kind!r}")
-                else:
-                    kind = None
-                metadata = {}
-                for k, v in a.items():
-                    if k.startswith("meta_"):
-                        metadata[k[5:]] = _read_meta(path, k, v)
-                if integrity is not None:
-                    unchecked = [k for k, ds in dsets.items() if not ds.fletcher32]
-                    if unchecked:
-                        raise ValueError(f"{path}: datasets {unchecked} lack their checksums")
-                    if a.get(_ATTRS_DIGEST) != _attrs_digest(f):
-                        raise ValueError(
-                            f"{path}: the attributes fail their checksum ({_ATTRS_DIGEST}; "
-                            "corrupt or edited file)"
-                        )
-                per_frame = sum(
-                    ds.dtype.itemsize * int(np.prod(ds.shape[1:])) for ds in dsets.values()
-                )
-                check_allocation(
-                    f"{path}",
-                    n,
-                    per_frame,
-                    unit="frames",
-                    advice="the file declares too many "
-                    "frames for this machine (a crafted or corrupt file?)",
-                )
-                arrays = {}
-                for name, ds in dsets.items():
-                    try:
-                        arrays[name] = ds[...]
-                    except OSError as err:
-                        raise ValueError(
-                            f"{path}: dataset {name!r} fails its checksum or cannot be read "
-                            f"(corrupt file): {err}"
-                        ) from None
-        except (OSError, KeyError) as err:
-            raise ValueError(
-                f"{path} is truncated or corrupt (checksum or read failure): {err}"
-            ) from None
-        try:
-            return cls(
-                packed=arrays["packed"],
-                popcounts=arrays["popcounts"],
-                times_us=arrays["times_us"],
-                config=config,
-                positions=arrays.get("positions"),
-                position_kind=kind,
-                metadata=metadata,
-            )
+            return cls(**fields)
         except (TypeError, ValueError) as err:
             raise ValueError(f"{path} is corrupt: {err}") from None
-
-
-_INTEGRITY = "fletcher32"
-_ATTRS_DIGEST = "attributes_sha256"
-
-
-def _attrs_digest(f) -> str:
-    """SHA-256 over the file's attributes (but this digest) and those of its datasets."""
-    import hashlib
-
-    h = hashlib.sha256()
-    for owner in (f, *(f[k] for k in sorted(f.keys()))):
-        for name in sorted(owner.attrs.keys()):
-            if owner is f and name == _ATTRS_DIGEST:
-                continue
-            value = owner.attrs[name]
-            value = value.tolist() if hasattr(value, "tolist") else value
-            h.update(f"{owner.name}\0{name}\0{type(value).__name__}\0{value!r}\0".encode())
-    return h.hexdigest()
-
-
-_INT64 = np.iinfo(np.int64)
-
-
-def check_metadata(metadata: dict) -> None:
-    """Raise unless every ``metadata`` item round-trips exactly through a saved file.
-
-    Keys are non-empty strings without NUL characters; values are ``str``
-    (no NUL, encodable as UTF-8), ``bool``, ``int`` within int64 or ``float``
-    (numpy scalars of those kinds too; they load as the Python type).
-    Lists, dicts, None, arrays and bytes are refused: store them as a string
-    (e.g. JSON) instead.
-
-    Raises:
-      TypeError: a key or value of another type (the key is named).
-      ValueError: an int outside int64, a string that HDF5 cannot keep.
-    """
-    for key, value in metadata.items():
-        if not isinstance(key, str) or not key or "\0" in key:
-            raise TypeError(f"metadata keys must be non-empty strings, got {key!r}")
-        _attr_value(value, key=key)
-
-
-def _attr_value(value, *, key=None):
-    """``value`` as the HDF5 attribute that reads back equal to it, or raise naming ``key``."""
-    if isinstance(value, bool | np.bool_):
-        return np.bool_(value)
-    if isinstance(value, int | np.integer):
-        if not _INT64.min <= int(value) <= _INT64.max:
-            raise ValueError(f"metadata[{key!r}] = {value} does not fit int64")
-        return np.int64(value)
-    if isinstance(value, float | np.floating):
-        return np.float64(value)
-    if isinstance(value, str):
-        if "\0" in value:
-            raise ValueError(f"metadata[{key!r}] holds a NUL character, which HDF5 drops")
-        try:
-            value.encode("utf-8")
-        except UnicodeEncodeError:
-            raise ValueError(f"metadata[{key!r}] = {value!r} is not valid UTF-8") from None
-        return value
-    raise TypeError(
-        f"metadata[{key!r}] = {value!r} ({type(value).__name__}) cannot be saved exactly; "
-        "use str, bool, int or float (e.g. json.dumps a list or dict)"
-    )
-
-
-def _read_meta(path, name, value):
-    if isinstance(value, str):
-        return value
-    if isinstance(value, np.bool_ | np.integer | np.floating):
-        return value.item()
-    raise ValueError(
-        f"{path}: metadata attribute {name!r} is {type(value).__name__} "
-        f"{getattr(value, 'shape', '')}, expected a str or number scalar"
-    )
-
-
-def _int_attr(path, attrs, name, *, minimum=None) -> int:
-    if name not in attrs:
-        raise ValueError(f"{path} lacks the attribute {name!r} (truncated or corrupt)")
-    value = attrs[name]
-    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
-        raise ValueError(f"{path}: attribute {name!r} = {value!r} is not an integer")
-    value = int(value)
-    if minimum is not None and value < minimum:
-        raise ValueError(f"{path}: attribute {name!r} = {value} must be >= {minimum}")
-    return value
-
-
-def _dataset(path, f, name, shape, kind):
-    import h5py
-
-    if name not in f:
-        raise ValueError(f"{path} lacks the dataset {name!r} (truncated?)")
-    ds = f.get(name, getlink=False)
-    if not isinstance(ds, h5py.Dataset):
-        raise ValueError(f"{path}: {name!r} is a {type(ds).__name__}, expected a dataset")
-    if not np.issubdtype(ds.dtype, kind):
-        raise ValueError(f"{path}: dataset {name!r} has dtype {ds.dtype}, expected {kind.__name__}")
-    if len(ds.shape) != len(shape) or any(
-        want is not None and got != want for got, want in zip(ds.shape, shape, strict=True)
-    ):
-        want = ", ".join("d" if w is None else str(w) for w in shape)
-        want = f"({want},)" if len(shape) == 1 else f"({want})"
-        raise ValueError(
-            f"{path}: dataset {name!r} is {ds.shape}, expected {want} (truncated or corrupt)"
-        )
-    return ds
