@@ -17,7 +17,8 @@ slices a time range in O(log n).
 from __future__ import annotations
 
 import functools
-import math
+from decimal import Decimal
+from numbers import Rational
 
 import numpy as np
 
@@ -590,29 +591,57 @@ def events_between(events: np.ndarray, t0, t1) -> np.ndarray:
 def time_bound_us(name: str, bound) -> int | None:
     """A time bound in µs as the exact integer bound for integer timestamps.
 
-    For integer ``t``, ``t >= b`` and ``t < b`` equal ``t >= ceil(b)`` and
-    ``t < ceil(b)``, so a fractional bound (``t0 + 0.7``) is rounded up
-    exactly (``math.ceil`` of the float), never truncated.
+    The rule of every time range in flash_jax (``events_between``, every
+    reader's and :func:`flash_jax.iter_events`' ``t_range_us``): keep
+    ``t0 <= t < t1`` compared with the **exact** value of each bound. For
+    integer ``t`` that is ``t >= ceil(t0)`` and ``t < ceil(t1)``, so a
+    fractional bound is rounded up, never truncated (an event at 950 µs is
+    dropped by ``t0 = 950.7`` and kept by ``t1 = 950.7``). The ceiling is
+    computed from the bound's exact binary or decimal value
+    (``as_integer_ratio``), not through a float: a ``numpy.longdouble`` or
+    ``Decimal`` keeps its digits beyond 2**53, and a float is taken as the
+    number it is (``1e15 + 0.7`` is already ``1000000000000000.75`` before
+    flash_jax sees it). Bounds beyond any int64 timestamp (``1e30``,
+    ``Decimal("1e999999")``) keep everything or nothing, as they should.
 
     Args:
       name: the argument's name, for error messages.
-      bound: an int, numpy integer, finite float, or None.
+      bound: an int, numpy integer, finite float / numpy floating,
+        :class:`fractions.Fraction` (any ``numbers.Rational``), finite
+        :class:`decimal.Decimal`, or None.
 
     Returns:
-      ``None`` or a Python int.
+      ``None`` or a Python int (``ceil(bound)``; magnitudes beyond 2**64 are
+      clamped to ``±2**64``, which every int64 timestamp compares the same
+      way against).
 
     Raises:
-      TypeError: a bool, string or other non-number.
+      TypeError: a bool, string, complex or other non-number.
       ValueError: NaN or infinite.
     """
     if bound is None:
         return None
-    if isinstance(bound, bool | np.bool_) or not isinstance(
-        bound, int | np.integer | float | np.floating
-    ):
+    if isinstance(bound, bool | np.bool_):
         raise TypeError(f"{name} must be a number of microseconds or None, got {bound!r}")
     if isinstance(bound, int | np.integer):
         return int(bound)
-    if not math.isfinite(bound):
-        raise ValueError(f"{name} must be a finite number of microseconds, got {bound!r}")
-    return math.ceil(bound)
+    if isinstance(bound, float | np.floating | Decimal):
+        finite = bound.is_finite() if isinstance(bound, Decimal) else bool(np.isfinite(bound))
+        if not finite:
+            raise ValueError(f"{name} must be a finite number of microseconds, got {bound!r}")
+        if isinstance(bound, Decimal) and bound.adjusted() > _BOUND_DIGITS:
+            return _BOUND_CLAMP if bound > 0 else -_BOUND_CLAMP  # no 10**huge integer
+        if isinstance(bound, Decimal) and bound.adjusted() < -_BOUND_DIGITS:
+            return 1 if bound > 0 else 0  # 0 < |bound| < 1
+        num, den = bound.as_integer_ratio()
+    elif isinstance(bound, Rational):
+        num, den = bound.numerator, bound.denominator
+    else:
+        raise TypeError(f"{name} must be a number of microseconds or None, got {bound!r}")
+    return max(-_BOUND_CLAMP, min(_BOUND_CLAMP, -(-int(num) // int(den))))
+
+
+#: Decimal exponents beyond which a time bound is clamped (2**64 < 10**20).
+_BOUND_DIGITS = 20
+#: |bound| clamp: beyond every int64 timestamp on both sides.
+_BOUND_CLAMP = 2**64

@@ -52,7 +52,13 @@ import os
 from pathlib import Path
 
 from ..events import check_bool, check_int
-from ._common import ChunkAssembler, EventFile, check_path, percent_header_lines
+from ._common import (
+    ChunkAssembler,
+    EventFile,
+    check_path,
+    check_t_range,
+    percent_header_lines,
+)
 from .hdf5 import FORMAT_NAME, FORMAT_VERSION, save_events
 
 __all__ = [
@@ -276,8 +282,13 @@ def load_events(
         declared size.
       sort: sort unsorted timestamps (stable) instead of raising (a bool).
       t_range_us: optional ``(t0, t1)`` in µs (either may be None): keep
-        ``t0 <= t < t1``; fractional bounds are exact (rounded up, as integer
-        timestamps need), NaN/strings/bools raise. Pushed down to the read
+        ``t0 <= t < t1`` on the exact value of each bound, i.e. ``t >=
+        ceil(t0)`` and ``t < ceil(t1)`` for the integer timestamps (so an
+        event at 950 is dropped by ``t0 = 950.7``); ints, floats, numpy
+        scalars, Fraction and Decimal are taken exactly (no float round
+        trip), bounds beyond int64 keep all or nothing; NaN/infinity raise
+        ValueError, strings/bools/complex raise TypeError. The same rule in
+        every format and in :func:`iter_events`. Pushed down to the read
         where the format allows (parquet row groups, DSEC ``ms_to_idx``,
         AEDAT4/faery decoding stops past ``t1``).
       **reader_options: format-specific keyword options (``time_unit=`` and
@@ -382,11 +393,13 @@ def iter_events(
 
     Raises:
       As :func:`load_events`; argument errors (bad ``chunk_events``, format,
-      missing file) are raised at the call, not at the first ``next``.
+      ``t_range_us``, missing file) are raised at the call, not at the first
+      ``next``.
     """
     chunk_events = check_int("chunk_events", chunk_events, minimum=1)
     path, fmt = _path_and_format(path, format)
     check_bool("sort", sort)
+    check_t_range(t_range_us)
     stream = None if sort else _streaming(fmt)
     kwargs = dict(sensor_size=sensor_size, sort=sort, t_range_us=t_range_us, **reader_options)
     if stream is None:

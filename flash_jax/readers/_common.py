@@ -91,8 +91,15 @@ def resolve_sensor_size(requested, declared, *, fmt: str, path) -> tuple[int, in
 def check_t_range(t_range_us):
     """Normalise ``t_range_us`` to ``(t0 | None, t1 | None)`` exact integers.
 
-    Fractional bounds are rounded up (exact for integer timestamps, see
-    :func:`flash_jax.events.time_bound_us`); bools, strings and NaN raise.
+    The one time-range rule of every reader and :func:`flash_jax.iter_events`:
+    keep ``t0 <= t < t1`` on the exact value of each bound, i.e.
+    ``t >= ceil(t0)`` and ``t < ceil(t1)`` for integer µs timestamps
+    (:func:`flash_jax.events.time_bound_us`: ints, floats, numpy scalars,
+    Fraction and Decimal, ceiling computed without a float round trip).
+
+    Raises:
+      TypeError: not a pair, or a bound that is a bool, string or non-number.
+      ValueError: a NaN or infinite bound, or ``t1 < t0``.
     """
     if t_range_us is None:
         return None, None
