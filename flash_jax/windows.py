@@ -17,6 +17,7 @@ float, Fraction, Decimal) or as strings with a unit: ``"15.625us"``,
 from __future__ import annotations
 
 import re
+import sys
 from dataclasses import dataclass
 from decimal import Decimal
 from fractions import Fraction
@@ -26,7 +27,15 @@ import numpy as np
 
 from .limits import check_allocation
 
-__all__ = ["WindowGrid", "as_window_us", "format_window", "whole_us", "window_grid"]
+__all__ = [
+    "MAX_WINDOW_DENOMINATOR",
+    "MAX_WINDOW_US",
+    "WindowGrid",
+    "as_window_us",
+    "format_window",
+    "whole_us",
+    "window_grid",
+]
 
 _UNITS = {
     "ns": Fraction(1, 1000),
@@ -35,7 +44,7 @@ _UNITS = {
     "ms": Fraction(1000),
     "s": Fraction(1_000_000),
 }
-_DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(ns|us|µs|ms|s)?\s*$")
+_DURATION = re.compile(r"^\s*([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(ns|us|µs|ms|s)?\s*$")
 _INT64_SAFE = 2**62
 STARTS_PEAK_BYTES = 24  #: peak bytes per window of WindowGrid.starts_us (three 8-byte arrays)
 _INT64_LIMIT = 2**63
@@ -44,6 +53,9 @@ _INT64_LIMIT = 2**63
 def as_window_us(value) -> Fraction:
     """A window duration as an exact number of microseconds.
 
+    The one parser of window durations: frames, the database, evaluation,
+    metrics, the online localizer and every CLI option go through it.
+
     Args:
       value: microseconds as int, float, Fraction or Decimal (a float is
         read by its shortest decimal representation, so ``15.625`` and
@@ -51,35 +63,104 @@ def as_window_us(value) -> Fraction:
         ``"15.625us"``, ``"0.125ms"``, ``"1s"``, ``"500ns"`` (no unit = µs).
 
     Returns:
-      The duration as a positive :class:`fractions.Fraction` of microseconds.
+      The duration as a positive :class:`fractions.Fraction` of microseconds,
+      at most :data:`MAX_WINDOW_US` (float64's largest value: results report
+      windows as float64) and with a denominator of at most
+      :data:`MAX_WINDOW_DENOMINATOR` = 2**62 (windows are cut with the int64
+      arithmetic ``(t - t_start) * den // num``, which a larger denominator
+      overflows for every span of 1 µs or more). Any duration in that range is
+      accepted; a window longer than the stream simply has no complete window.
 
     Raises:
-      ValueError: non-positive, non-finite or unparsable durations.
-      TypeError: an unsupported type.
+      ValueError: zero, negative, NaN, infinite, unparsable, too long or too
+        fine durations (``"1e400us"``, ``"1e-400us"``), the message naming
+        the window as given.
+      TypeError: an unsupported type (bool, complex, None, ...).
     """
-    if isinstance(value, bool):
-        raise TypeError("a window duration cannot be a bool")
+    label = _label(value)
+    if isinstance(value, bool | np.bool_):
+        raise TypeError(f"a window duration cannot be a bool, got {label}")
     if isinstance(value, str):
         match = _DURATION.match(value)
         if match is None:
             raise ValueError(
-                f"cannot parse window duration {value!r}; use e.g. '15.625us', '0.125ms', '1s'"
+                f"cannot parse window duration {label}; use a positive number with a unit, "
+                "e.g. '15.625us', '0.125ms', '1s'"
             )
         number, unit = match.groups()
-        result = Fraction(number) * _UNITS[unit or "us"]
+        result = _exact_decimal(Decimal(number), label) * _UNITS[unit or "us"]
     elif isinstance(value, Rational):
         result = Fraction(value)
-    elif isinstance(value, Decimal | float | np.floating):
-        if not np.isfinite(float(value)):
-            raise ValueError(f"window duration must be finite, got {value}")
-        result = Fraction(repr(float(value))) if not isinstance(value, Decimal) else Fraction(value)
+    elif isinstance(value, Decimal):
+        if not value.is_finite():
+            raise ValueError(f"window duration must be finite, got {label}")
+        result = _exact_decimal(value, label)
+    elif isinstance(value, float | np.floating):
+        if not np.isfinite(value):
+            raise ValueError(f"window duration must be finite, got {label}")
+        as_float = float(value)  # a longdouble beyond float64's range becomes inf or 0
+        if value != 0 and (as_float == 0 or not np.isfinite(as_float)):
+            raise _out_of_range(label, too_long=as_float != 0)
+        result = Fraction(repr(as_float))
     elif isinstance(value, np.integer):
         result = Fraction(int(value))
     else:
-        raise TypeError(f"window duration must be a number or a string, got {type(value).__name__}")
+        raise TypeError(
+            f"window duration must be a number or a string, got {type(value).__name__} {label}"
+        )
     if result <= 0:
-        raise ValueError(f"window duration must be positive, got {value!r}")
+        raise ValueError(f"window duration must be positive, got {label}")
+    if result > MAX_WINDOW_US:
+        raise _out_of_range(label, too_long=True)
+    if result.denominator > MAX_WINDOW_DENOMINATOR:
+        raise _out_of_range(label, too_long=False)
     return result
+
+
+#: Longest window duration (µs): float64's largest finite value.
+MAX_WINDOW_US = Fraction(sys.float_info.max)
+#: Largest denominator of a window duration in µs (exact int64 window arithmetic).
+MAX_WINDOW_DENOMINATOR = 2**62
+# Decimal exponents beyond these are out of range whatever the digits (float64 ~1.8e308;
+# a value below 10**-19 has a denominator above 2**62): refused before any 10**huge.
+_MAX_EXPONENT = 320
+_MIN_EXPONENT = -30
+
+
+def _exact_decimal(value: Decimal, label: str) -> Fraction:
+    """``value`` as a Fraction, refusing exponents out of range before building it."""
+    if value.is_zero() or value < 0:
+        raise ValueError(f"window duration must be positive, got {label}")
+    exponent = value.adjusted()  # value = d.ddd * 10**exponent
+    if exponent > _MAX_EXPONENT or exponent < _MIN_EXPONENT:
+        raise _out_of_range(label, too_long=exponent > 0)
+    try:
+        return Fraction(value)
+    except (ValueError, ArithmeticError):  # e.g. more digits than int() converts
+        raise ValueError(f"window duration {label} has too many digits") from None
+
+
+def _out_of_range(label: str, *, too_long: bool) -> ValueError:
+    if too_long:
+        return ValueError(
+            f"window duration {label} is too long: at most {float(MAX_WINDOW_US):.4g} us "
+            "(float64's range; a window longer than the stream is allowed and simply "
+            "holds no complete window)"
+        )
+    return ValueError(
+        f"window duration {label} is too fine: as a fraction num/den of a microsecond "
+        f"its denominator must be at most 2**62, which exact int64 window arithmetic "
+        f"needs (e.g. '1e-18us' is the finest power of ten)"
+    )
+
+
+def _label(value) -> str:
+    """``repr(value)`` for messages, shortened (a Fraction may have thousands of digits)."""
+    try:
+        text = repr(value)
+    except ValueError:  # int too large to print
+        text = f"<{type(value).__name__} too large to print>"
+    return text if len(text) <= 60 else text[:45] + "..." + text[-10:]
 
 
 def format_window(window_us) -> str:

@@ -101,6 +101,82 @@ def test_unsupported_types_rejected(value):
         as_window_us(value)
 
 
+# Absurd windows (issue 21): every entry point refuses them with a ValueError naming the
+# window as the user wrote it, never an OverflowError or a hang on 10**huge.
+ABSURD_WINDOWS = [
+    ("1e-400us", "too fine"),
+    ("1e400us", "too long"),
+    ("1e999999999us", "too long"),  # must not build 10**999999999
+    ("1e-999999999ms", "too fine"),
+    ("1e-19us", "too fine"),  # denominator 10**19 > 2**62
+    ("1e-17ns", "too fine"),  # the unit is applied exactly: 1e-20 us (1e-10 ns is fine below)
+    ("nan ms", "cannot parse"),
+    ("inf", "cannot parse"),
+    ("-1us", "positive"),
+    ("-0.5ms", "positive"),
+    ("0us", "positive"),
+    ("0e999999999us", "positive"),
+    (1e-320, "too fine"),
+    (5e-324, "too fine"),
+    (-1.0, "positive"),
+    (Decimal("1e-999999"), "too fine"),
+    (Decimal("1e999999"), "too long"),
+    (Decimal("sNaN"), "finite"),
+    (Decimal("-1"), "positive"),
+    (Fraction(1, 2**63), "too fine"),
+    (Fraction(10**400), "too long"),
+    (10**400, "too long"),
+    (np.longdouble("1e-4000") if np.finfo(np.longdouble).tiny < 1e-4000 else 1e-320, "too fine"),
+    (np.longdouble("1e4000") if np.finfo(np.longdouble).max > 1e308 else 10**400, "too long"),
+    ("1" + "0" * 5000 + "us", "too long"),
+]
+
+
+@pytest.mark.parametrize("value, match", ABSURD_WINDOWS, ids=lambda v: repr(v)[:30])
+def test_absurd_windows_are_value_errors_naming_the_window(value, match):
+    from flash_jax.events import make_events
+    from flash_jax.frames import binary_frames
+    from flash_jax.metrics import event_statistics
+
+    ev = make_events([0, 5, 10], [0, 1, 2], [0, 0, 0], [1, 1, 1], sensor_size=(4, 4))
+    for call in (
+        lambda: as_window_us(value),
+        lambda: binary_frames(ev, value, sensor_size=(4, 4), frame_size=(4, 4)),
+        lambda: event_statistics(ev, [value], sensor_size=(4, 4), frame_size=(4, 4)),
+    ):
+        with pytest.raises(ValueError, match=match) as info:
+            call()
+        name = value if isinstance(value, str) else repr(value)
+        assert name[:40] in str(info.value) or "..." in str(info.value), str(info.value)
+
+
+@pytest.mark.parametrize(
+    "value, expected",
+    [
+        ("1e-18us", Fraction(1, 10**18)),
+        ("1e-10ns", Fraction(1, 10**13)),
+        ("1e30us", Fraction(10**30)),
+        ("1e300s", Fraction(10**306)),
+        (1e308, Fraction(10**308)),
+        (Fraction(1, 2**62), Fraction(1, 2**62)),
+        ("+2ms", Fraction(2000)),
+    ],
+    ids=lambda v: repr(v)[:30],
+)
+def test_extreme_but_usable_windows_are_exact(value, expected):
+    assert as_window_us(value) == expected
+
+
+def test_a_window_longer_than_the_stream_has_no_complete_window():
+    from flash_jax.events import make_events
+    from flash_jax.frames import binary_frames
+
+    ev = make_events([0, 5, 10], [0, 1, 2], [0, 0, 0], [1, 1, 1], sensor_size=(4, 4))
+    for window in ("1e30us", 1e308, "12us"):  # the stream spans [0, 11)
+        frames, starts = binary_frames(ev, window, sensor_size=(4, 4), frame_size=(4, 4))
+        assert frames.shape == (0, 4, 4) and starts.shape == (0,)
+
+
 # --- window_grid ------------------------------------------------------------------------
 
 
