@@ -541,10 +541,12 @@ def event_statistics(
 
     Returns:
       One dict per window size, in the given order: ``window_us`` (float),
-      ``window_ms``, ``n_windows``, ``n_events`` (in complete windows),
-      ``mean_events``, ``mean_active_pixels``, ``active_fraction``
-      (``mean_active_pixels / (W' * H')``). Means are NaN when not one window
-      is complete.
+      ``window_ms``, ``span_us`` (``t_end - t_start``, int), ``n_windows``,
+      ``n_events`` (in complete windows), ``mean_events``,
+      ``mean_active_pixels``, ``active_fraction`` (``mean_active_pixels /
+      (W' * H')``). When no complete window fits (the window is longer than
+      ``span_us``) ``n_windows`` is 0 and the three means are ``None``: there
+      is no mean, and no NaN stands in for one.
 
     Raises:
       ValueError: no events and no explicit ``t_start``/``t_end``,
@@ -565,6 +567,8 @@ def event_statistics(
     t = ev["t"]
     n_pix = fw * fh
     pix = (ev["y"].astype(np.int64) * fh // height) * fw + ev["x"].astype(np.int64) * fw // width
+    # t_end - t_start in µs, with window_grid's defaults and checks: 1 µs windows all fit
+    span_us = window_grid(t, 1, t_start=t_start, t_end=t_end).n_windows
     rows = []
     for w in sizes:
         grid = window_grid(t, w, t_start=t_start, t_end=t_end)
@@ -573,17 +577,18 @@ def event_statistics(
         keep = (idx >= 0) & (idx < n_windows)
         n_events = int(np.count_nonzero(keep))
         n_active = _distinct_pairs(idx[keep], pix[keep], n_pix, n_windows)
-        mean_ev = n_events / n_windows if n_windows else float("nan")
-        mean_act = n_active / n_windows if n_windows else float("nan")
+        mean_ev = n_events / n_windows if n_windows else None
+        mean_act = n_active / n_windows if n_windows else None
         rows.append(
             {
                 "window_us": float(w),
                 "window_ms": float(w / 1000),
+                "span_us": span_us,
                 "n_windows": n_windows,
                 "n_events": n_events,
                 "mean_events": mean_ev,
                 "mean_active_pixels": mean_act,
-                "active_fraction": mean_act / n_pix,
+                "active_fraction": None if mean_act is None else mean_act / n_pix,
             }
         )
     return rows

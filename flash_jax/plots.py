@@ -99,6 +99,18 @@ def _groups(rows: list[dict], key: str) -> dict[str, list[dict]]:
     return out
 
 
+def _has_windows(row) -> bool:
+    """Whether an event-statistics row has means (at least one complete window)."""
+    mean = row["mean_events"]
+    return row.get("n_windows", 1) != 0 and mean is not None and np.isfinite(float(mean))
+
+
+def _no_window_text(row) -> str:
+    span = row.get("span_us")
+    within = "" if span is None else f" in the stream's {span:,} us"
+    return f"no complete window fits{within}"
+
+
 def _ms_label(v: float, _pos=None) -> str:
     return f"{v:g}"
 
@@ -136,7 +148,7 @@ def plot_recall_vs_window(
     fig = _new_figure()
     ax = fig.add_subplot()
     for i, (method, group) in enumerate(_groups(rows, "method").items()):
-        group = sorted(group, key=lambda r: float(r["window_ms"]))
+        group = sorted((r for r in group if _has_windows(r)), key=lambda r: float(r["window_ms"]))
         x = np.array([float(r["window_ms"]) for r in group])
         y = 100.0 * np.array([float(r[metric]) for r in group])
         ax.plot(x, y, marker=_MARKERS[i % len(_MARKERS)], ms=4, lw=1.4, label=method)
@@ -402,7 +414,8 @@ def plot_event_statistics(
     Args:
       rows: rows of :func:`flash_jax.metrics.event_statistics` (``window_ms``,
         ``mean_events``, ``mean_active_pixels``), optionally with a
-        ``dataset`` key.
+        ``dataset`` key; rows without a complete window (means ``None``) are
+        left out of the curves and read ``no window`` in the table.
       path: optional PNG destination.
       title: optional title.
       dpi: PNG resolution.
@@ -415,7 +428,7 @@ def plot_event_statistics(
     ax, tab = fig.subplots(1, 2, width_ratios=[1.1, 1.0])
     groups = _groups(rows, "dataset")
     for i, (dataset, group) in enumerate(groups.items()):
-        group = sorted(group, key=lambda r: float(r["window_ms"]))
+        group = sorted((r for r in group if _has_windows(r)), key=lambda r: float(r["window_ms"]))
         x = np.array([float(r["window_ms"]) for r in group])
         ev = np.array([float(r["mean_events"]) for r in group])
         act = np.array([float(r["mean_active_pixels"]) for r in group])
@@ -442,7 +455,9 @@ def plot_event_statistics(
         line = [f"{w:g}"]
         for group in groups.values():
             match = [r for r in group if float(r["window_ms"]) == w]
-            if match:
+            if match and not _has_windows(match[0]):
+                line += ["no window", "-"]
+            elif match:
                 line += [
                     f"{float(match[0]['mean_events']):.2f}",
                     f"{float(match[0]['mean_active_pixels']):.2f}",
@@ -467,7 +482,9 @@ def event_statistics_markdown(rows) -> str:
         with a ``dataset`` key (one column group per dataset).
 
     Returns:
-      The table as a string, one line per window size.
+      The table as a string, one line per window size; a window longer than
+      the stream (no complete window, means ``None``) reads ``no complete
+      window fits`` with the stream's span, never ``nan``.
     """
     rows = _check_rows(rows, ("window_ms", "mean_events", "mean_active_pixels"), "rows")
     groups = _groups(rows, "dataset")
@@ -480,7 +497,9 @@ def event_statistics_markdown(rows) -> str:
         line = [f"{w:g}"]
         for group in groups.values():
             match = [r for r in group if float(r["window_ms"]) == w]
-            if match:
+            if match and not _has_windows(match[0]):
+                line += [_no_window_text(match[0]), "-", "-"]
+            elif match:
                 r = match[0]
                 frac = r.get("active_fraction")
                 line += [

@@ -162,6 +162,56 @@ def test_stats_prints_the_table_and_writes_out(tmp_path, events_file, capsys):
     assert rows[1]["mean_active_pixels"] == mean_500
 
 
+@pytest.mark.parametrize("suffix", [".json", ".csv"])
+def test_stats_says_no_complete_window_fits_a_window_longer_than_the_stream(
+    tmp_path, events_file, capsys, suffix
+):
+    out = tmp_path / f"stats{suffix}"
+    argv = ["stats", str(events_file), "--windows", "0.25ms,1e30us", "--frame-size", "16x8"]
+    assert main([*argv, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    span = len(PLACES) * W  # the stream covers [T0, T0 + 7 * 250) us
+    assert f"| 1e+27 | no complete window fits in the stream's {span:,} us | - | - |" in printed
+    assert f"| 0.25 | {(10 * 6 + 1) / 7:.2f} |" in printed  # the other window is unaffected
+    assert "nan" not in printed.lower()
+    text = out.read_text()
+    assert "nan" not in text.lower()
+    if suffix == ".json":
+        long = json.loads(text)[1]
+        assert long["window_us"] == 1e30 and long["n_windows"] == 0 and long["n_events"] == 0
+        assert long["span_us"] == span
+        assert long["mean_events"] is None and long["mean_active_pixels"] is None
+        assert long["active_fraction"] is None
+    else:
+        with open(out, newline="") as f:
+            long = list(csv.DictReader(f))[1]
+        assert long["n_windows"] == "0" and long["mean_events"] == ""
+
+
+@pytest.mark.parametrize(
+    "argv, window",
+    [
+        (["stats", "EVENTS", "--windows", "0.25ms,1e-400us"], "1e-400us"),
+        (["stats", "EVENTS", "--windows", "1e400us"], "1e400us"),
+        (["stats", "EVENTS", "--windows", "nan ms"], "nan ms"),
+        (["stats", "EVENTS", "--windows", "0us"], "0us"),
+        (["stats", "EVENTS", "--windows=-3us"], "-3us"),
+        (["index", "EVENTS", "--window", "1e999999999us", "--out", "DB"], "1e999999999us"),
+    ],
+    ids=lambda v: v if isinstance(v, str) else None,
+)
+def test_absurd_windows_are_usage_errors_naming_the_window(
+    tmp_path, events_file, capsys, argv, window
+):
+    argv = [a.replace("EVENTS", str(events_file)).replace("DB", str(tmp_path / "db")) for a in argv]
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "Overflow" not in err
+    assert f"'{window}'" in err.strip().splitlines()[-1]
+
+
 # --------------------------------------------------------------------------- eval
 
 

@@ -322,9 +322,10 @@ def test_event_statistics_against_a_python_loop(seed):
         n_w, mean_ev, mean_act = _loop_stats(
             ev["t"], ev["x"], ev["y"], Fraction(str(w)), t0, t_end, (346, 260), (86, 65)
         )
-        assert row["n_windows"] == n_w
-        if n_w == 0:
-            assert np.isnan(row["mean_events"]) and np.isnan(row["mean_active_pixels"])
+        assert row["n_windows"] == n_w and row["span_us"] == t_end - t0
+        if n_w == 0:  # no complete window: no mean, and no NaN in its place
+            assert row["mean_events"] is None and row["mean_active_pixels"] is None
+            assert row["active_fraction"] is None
         else:
             assert row["mean_events"] == pytest.approx(mean_ev, rel=1e-12)
             assert row["mean_active_pixels"] == pytest.approx(mean_act, rel=1e-12)

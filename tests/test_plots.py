@@ -133,6 +133,18 @@ def test_event_statistics_plot_and_table(tmp_path):
     assert lines[2].startswith("| 0.015625 |")
 
 
+def test_event_statistics_window_longer_than_the_stream(tmp_path):
+    ev = make_events([0, 3, 9], [0, 1, 2], [0, 0, 0], [1, 0, 1], sensor_size=(4, 4))
+    rows = event_statistics(ev, [5, 1e30], sensor_size=(4, 4), frame_size=(2, 2))
+    assert rows[1]["n_windows"] == 0 and rows[1]["mean_events"] is None
+    fig = plot_event_statistics(rows, path=tmp_path / "s.png")
+    (events_line, _) = fig.axes[0].get_lines()
+    assert events_line.get_xdata().tolist() == [0.005]  # the 1e30 us row has no point
+    md = event_statistics_markdown(rows)
+    assert "| 1e+27 | no complete window fits in the stream's 10 us | - | - |" in md
+    assert "| 0.005 | 1.50 |" in md and "nan" not in md
+
+
 def test_save_is_atomic_and_overwrites(tmp_path):
     path = tmp_path / "fig.png"
     path.write_bytes(b"old")

@@ -443,7 +443,9 @@ def measure_rates(
                 "window_ms": float(w_ms),
                 "mean_events": row["mean_events"],
                 "mean_active_pixels": row["mean_active_pixels"],
-                "events_per_ms": row["mean_events"] / float(w_ms),
+                "events_per_ms": (
+                    None if row["mean_events"] is None else row["mean_events"] / float(w_ms)
+                ),
                 "paper_qcr": PAPER_EVENT_STATISTICS["qcr"].get(float(w_ms)),
                 "paper_brisbane": PAPER_EVENT_STATISTICS["brisbane"].get(float(w_ms)),
             }
