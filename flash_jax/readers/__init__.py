@@ -17,7 +17,9 @@ Formats (``format=`` name, what it is, where the sensor size comes from):
 ``es``       Event Stream ``.es``, :mod:`.prophesee`            the header
 ``rosbag``   ROS1/ROS2 bags, dvs_msgs/EventArray or             messages (0x0 ignored),
              event_camera_msgs/EventPacket, :mod:`.rosbag`      else sensor_size=
-``hdf5``     flash_jax or DSEC-style HDF5, :mod:`.hdf5`         attributes / sensor_size=
+``hdf5``     HDF5: flash_jax, DSEC, ``raw_events`` (t float     attributes / Metavision
+             seconds), Prophesee Metavision ``/CD/events``      ``geometry`` attribute /
+             (ECF: Prophesee's hdf5_ecf plugin), :mod:`.hdf5`   sensor_size=
 ``dsec``     DSEC HDF5 (Blosc: hdf5plugin), :mod:`.hdf5`        sensor_size= (640x480)
 ``parquet``  columns t, x, y, p, :mod:`.parquet`                sensor_size=
 ``text``     ``t x y p`` lines or a ``.zip`` of them            ``width height`` line,
@@ -269,7 +271,9 @@ def load_events(
     * ``es``: the Event Stream header.
     * ``rosbag``: the messages' width/height (messages declaring 0x0 are
       ignored; if all do, ``sensor_size=`` is required).
-    * ``hdf5`` (flash_jax): the ``sensor_width``/``sensor_height`` attributes.
+    * ``hdf5`` (flash_jax): the ``sensor_width``/``sensor_height`` attributes;
+      Prophesee Metavision HDF5: the ``geometry`` attribute; ``raw_events``
+      HDF5: not recorded, ``sensor_size=`` is required.
     * ``dsec``, ``parquet``, ``npy``: not recorded; ``sensor_size=`` is required.
     * ``text``: a ``width height`` first line, else ``sensor_size=``.
     * ``npz``: an integer ``sensor_size`` array, else ``sensor_size=``.
@@ -294,7 +298,7 @@ def load_events(
       **reader_options: format-specific keyword options (``time_unit=`` and
         ``chunk_lines=`` for text, ``topic=`` for bags, ``evt_version=`` for
         ``.raw``, ``stream_id=`` for AEDAT4, ``columns=`` for parquet,
-        ``apply_t_offset=`` for DSEC).
+        ``apply_t_offset=`` for DSEC, ``time_unit=`` for ``raw_events`` HDF5).
 
     Returns:
       An :class:`EventFile` with ``events`` (:data:`flash_jax.EVENT_DTYPE`,

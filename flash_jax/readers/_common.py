@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -114,6 +115,67 @@ def check_t_range(t_range_us):
     if t0 is not None and t1 is not None and t1 < t0:
         raise ValueError(f"t_range_us must have t0 <= t1, got ({t0}, {t1})")
     return t0, t1
+
+
+#: Microseconds per unit of the time units readers convert.
+US_PER_UNIT = {"s": 10**6, "ms": 10**3, "us": 1}
+_INT64_MAX = 2**63 - 1
+
+
+def time_to_us(t, time_unit: str, *, name: str) -> np.ndarray:
+    """Timestamps in ``time_unit`` as int64 µs: integers exactly, floats rounded to
+    the nearest microsecond (ties to even) from their exact binary value.
+
+    A float second is rarely a whole number of µs in binary (``1.000001`` is
+    ``1.00000099999999991773...``), so truncating ``t * 1e6`` would move events
+    one µs early; rounding the exact product to nearest undoes the float
+    representation whenever the writer stored the float nearest to a whole µs
+    (true up to ``2**52`` µs, 142 years, where a float64 still resolves
+    0.5 µs). The product is formed in float64 and only values within one ulp
+    of a half-microsecond are recomputed with exact rationals, so the result
+    equals ``round(Fraction(t) * US_PER_UNIT[time_unit])`` for every element.
+    Rounding is monotone: sorted input stays sorted. Memory: ~4 float64
+    temporaries per element.
+
+    Args:
+      t: 1-D integer or floating array.
+      time_unit: ``"s"``, ``"ms"`` or ``"us"``.
+      name: the column's name for error messages (e.g. ``"f.h5: /raw_events/t"``).
+
+    Raises:
+      ValueError: NaN/infinite values, or times beyond int64 µs.
+      TypeError: not an integer or floating array.
+    """
+    if time_unit not in US_PER_UNIT:
+        raise ValueError(f"time_unit must be one of {tuple(US_PER_UNIT)}, got {time_unit!r}")
+    scale = US_PER_UNIT[time_unit]
+    t = np.asarray(t)
+    if t.dtype.kind in "iu":
+        if scale == 1 or t.size == 0:
+            return t
+        lo, hi = int(t.min()), int(t.max())
+        if max(abs(lo), abs(hi)) * scale > _INT64_MAX:
+            raise ValueError(f"{name}: times in {time_unit} overflow int64 microseconds")
+        return t.astype(np.int64) * np.int64(scale)
+    if t.dtype.kind != "f":
+        raise TypeError(f"{name} must hold integer or floating times, has dtype {t.dtype}")
+    bad = ~np.isfinite(t)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{name} holds a non-finite time: t[{i}] = {t[i]}")
+    if t.dtype.itemsize > 8:  # longdouble: exact per element
+        return np.array([round(Fraction(*v.as_integer_ratio()) * scale) for v in t], np.int64)
+    prod = t.astype(np.float64) * scale
+    if prod.size and float(np.abs(prod).max()) >= 2.0**63:
+        raise ValueError(f"{name}: times in {time_unit} overflow int64 microseconds")
+    out = np.rint(prod)  # nearest, ties to even, of the rounded product
+    # The float product is within half an ulp of the exact one, so only a product
+    # within one ulp of a half-integer can round the other way: recompute those exactly.
+    near = np.abs(prod - np.floor(prod) - 0.5) <= np.spacing(np.abs(prod))
+    result = out.astype(np.int64)
+    for i in np.flatnonzero(near):
+        result[i] = round(Fraction(float(t[i])) * scale)
+    return result
 
 
 def finish(t, x, y, p, *, sensor_size, sort, t_range_us, path, t_offset=0) -> np.ndarray:
