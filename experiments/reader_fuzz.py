@@ -18,6 +18,7 @@ outcome is counted:
 Usage::
 
     python experiments/reader_fuzz.py [--trials 300] [--seconds 5] [--seed 0] [--out DIR]
+        [--formats "raw_events hdf5,metavision hdf5"]
 """
 
 from __future__ import annotations
@@ -83,6 +84,27 @@ def sources(tmp: Path, n: int, seed: int) -> tuple[dict[str, Path], list[str]]:
         files["dsec blosc"] = tmp / "dsec.h5"
     except ImportError:
         skipped.append("dsec blosc (hdf5plugin)")
+    import h5py
+
+    # raw_events as evlib writes it (gzip, float64 seconds, int32 x/y, bool p) and
+    # Prophesee Metavision HDF5 records (gzip-compressed: the fuzz cannot use ECF here)
+    with h5py.File(tmp / "raw_events.h5", "w") as f:
+        for k, v in (
+            ("t", ev["t"] / 1e6),
+            ("x", ev["x"].astype(np.int32)),
+            ("y", ev["y"].astype(np.int32)),
+            ("p", ev["p"] == 1),
+        ):
+            f.create_dataset(f"raw_events/{k}", data=v, compression="gzip", maxshape=(None,))
+    files["raw_events hdf5"] = tmp / "raw_events.h5"
+    cd = np.zeros(n, {"names": list("xypt"), "formats": ["<u2", "<u2", "<i2", "<i8"]})
+    for k in "txyp":
+        cd[k] = ev[k]
+    with h5py.File(tmp / "metavision.hdf5", "w") as f:
+        f.attrs["geometry"] = f"{SIZE[0]}x{SIZE[1]}".encode()
+        f.attrs["format"] = b"ECF"
+        f.create_dataset("CD/events", data=cd, chunks=(max(1, n // 5),), compression="gzip")
+    files["metavision hdf5"] = tmp / "metavision.hdf5"
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -154,6 +176,9 @@ def main(argv=None) -> None:
     p.add_argument("--events", type=int, default=5000, help="events per valid file")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output folder (default results/reader_fuzz/)")
+    p.add_argument(
+        "--formats", default=None, help="comma-separated format labels to run (default: all)"
+    )
     args = p.parse_args(argv)
     out = Path(args.out) if args.out else common.RESULTS / "reader_fuzz"
     signal.signal(signal.SIGALRM, _alarm)
@@ -162,6 +187,12 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as name:
         tmp = Path(name)
         files, skipped = sources(tmp, args.events, args.seed)
+        if args.formats:
+            wanted = [w.strip() for w in args.formats.split(",") if w.strip()]
+            unknown = [w for w in wanted if w not in files]
+            if unknown:
+                p.error(f"unknown --formats {unknown}; available: {sorted(files)}")
+            files = {k: v for k, v in files.items() if k in wanted}
         for fmt, path in files.items():
             data = path.read_bytes()
             counts: collections.Counter = collections.Counter()

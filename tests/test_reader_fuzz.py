@@ -18,7 +18,7 @@ def test_reader_fuzz_tiny(tmp_path):
     reader_fuzz.main(["--trials", "6", "--events", "200", "--out", str(tmp_path)])
     data = json.loads((tmp_path / "reader_fuzz.json").read_text())
     formats = {r["format"] for r in data["rows"]}
-    assert {"npy", "npz", "flash hdf5", "text"} <= formats
+    assert {"npy", "npz", "flash hdf5", "text", "raw_events hdf5", "metavision hdf5"} <= formats
     for r in data["rows"]:
         assert r["read"] + r["clear_error"] + r["hang"] + sum(r["other"].values()) == 6
         assert r["other"] == {} and r["hang"] == 0, r  # no traceback, no hang
