@@ -148,7 +148,7 @@ def plot_recall_vs_window(
     fig = _new_figure()
     ax = fig.add_subplot()
     for i, (method, group) in enumerate(_groups(rows, "method").items()):
-        group = sorted((r for r in group if _has_windows(r)), key=lambda r: float(r["window_ms"]))
+        group = sorted(group, key=lambda r: float(r["window_ms"]))
         x = np.array([float(r["window_ms"]) for r in group])
         y = 100.0 * np.array([float(r[metric]) for r in group])
         ax.plot(x, y, marker=_MARKERS[i % len(_MARKERS)], ms=4, lw=1.4, label=method)
