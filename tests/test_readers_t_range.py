@@ -158,6 +158,26 @@ def write_rosbag(path, ev):
     return path, {}
 
 
+def write_raw_events_h5(path, ev):
+    path = path.with_suffix(".h5")
+    with h5py.File(path, "w") as f:
+        f["raw_events/t"] = ev["t"] / 1e6  # float seconds, read back as the nearest µs
+        for c in "xyp":
+            f[f"raw_events/{c}"] = ev[c].astype(np.int32)
+    return path, {"sensor_size": SIZE}
+
+
+def write_metavision(path, ev):
+    rec = np.zeros(len(ev), [("x", "<u2"), ("y", "<u2"), ("p", "<i2"), ("t", "<i8")])
+    for c in "txyp":
+        rec[c] = ev[c]
+    path = path.with_suffix(".hdf5")
+    with h5py.File(path, "w") as f:
+        f.attrs["geometry"] = f"{SIZE[0]}x{SIZE[1]}"
+        f.create_dataset("CD/events", data=rec, chunks=(7,), compression="gzip")
+    return path, {}
+
+
 WRITERS = {
     "hdf5": write_h5,
     "dsec": write_dsec,
@@ -171,6 +191,8 @@ WRITERS = {
     "es": write_es,
     "aedat4": write_aedat4,
     "rosbag": write_rosbag,
+    "raw_events": write_raw_events_h5,
+    "metavision": write_metavision,
 }
 
 T0 = BASE + 10
