@@ -37,7 +37,8 @@ def camera_like(n=30_000, seed=0, size=SIZE, t_start=16_000_000, span=2_000_000)
 def as_reference(ev):
     out = np.empty(len(ev), EVENT_DTYPE)
     out["t"], out["x"], out["y"] = ev["t"], ev["x"], ev["y"]
-    out["p"] = ev["on"] if "on" in ev.dtype.names else ev["payload"]
+    names = ev.dtype.names
+    out["p"] = ev["on"] if "on" in names else ev["p"] if "p" in names else ev["payload"]
     return out
 
 
@@ -129,14 +130,25 @@ def test_dat_payload_other_than_polarity_is_an_error(tmp_path):
         load_events(path)
 
 
+def es_flipped(ev, height):
+    """Events as flash_jax reads them from an Event Stream file whose raw rows are
+    ``ev["y"]``: the format counts y from the bottom row, flash_jax from the top."""
+    out = as_reference(ev)
+    out["y"] = height - 1 - ev["y"].astype(np.int64)
+    return out
+
+
 def test_es_dvs_and_atis(tmp_path):
     src = camera_like(4000, size=(346, 260))
     path = tmp_path / "rec.es"
     with faery.es.Encoder(str(path), "dvs", False, (346, 260)) as enc:
-        enc.write(src)
+        enc.write(src)  # the low-level encoder writes y as given: rows from the bottom
     out = load_events(path)
     assert out.metadata["format"] == "es" and out.sensor_size == (346, 260)
-    np.testing.assert_array_equal(out.events, as_reference(src))
+    np.testing.assert_array_equal(out.events, es_flipped(src, 260))
+    # faery's own file reader flips the rows the same way.
+    high_level = faery.events_stream_from_file(path).to_array()
+    np.testing.assert_array_equal(out.events, as_reference(high_level))
     atis = np.zeros(
         len(src),
         [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("exposure", "?"), ("polarity", "?")],
@@ -150,12 +162,77 @@ def test_es_dvs_and_atis(tmp_path):
     got = load_events(apath).events
     assert len(got) == int(keep.sum())
     np.testing.assert_array_equal(got["t"], atis["t"][keep])
+    np.testing.assert_array_equal(got["x"], atis["x"][keep])
+    np.testing.assert_array_equal(got["y"], 259 - atis["y"][keep].astype(np.int64))
     np.testing.assert_array_equal(got["p"], atis["polarity"][keep].astype(np.int8))
+    np.testing.assert_array_equal(
+        got, as_reference(faery.events_stream_from_file(apath).to_array())
+    )
     generic = tmp_path / "generic.es"
     with faery.es.Encoder(str(generic), "generic", False, None):
         pass
     with pytest.raises(ValueError, match="'generic' has no DVS polarity events"):
         load_events(generic)
+
+
+def es_dvs_bytes(size, events):
+    """An Event Stream 2.0.0 DVS file written byte by byte from the format's definition
+    (neuromorphic-systems ``sepia.hpp``): the signature ``Event Stream``, version bytes
+    2 0 0, type byte 1 (DVS), width and height as uint16 LE; then per event, after
+    ``0xFF`` bytes that each add 127 µs, one byte ``(dt << 1) | on`` (dt < 127) and x, y
+    as uint16 LE, y counted from the **bottom** row."""
+    out = bytearray(b"Event Stream" + bytes([2, 0, 0, 1]))
+    out += np.array(size, "<u2").tobytes()
+    t_prev = 0
+    for t, x, y, on in events:
+        dt = t - t_prev
+        t_prev = t
+        while dt >= 127:
+            out.append(0xFF)
+            dt -= 127
+        out.append((dt << 1) | on)
+        out += np.array([x, y], "<u2").tobytes()
+    return bytes(out)
+
+
+def test_es_rows_count_from_the_bottom_so_the_top_left_event_is_row_0(tmp_path):
+    import flash_jax as fj
+
+    width, height = 8, 6
+    # ES coordinates (y from the bottom): top-left, bottom-right, then one more row up.
+    raw = [(10, 0, height - 1, 1), (300, width - 1, 0, 0), (301, 3, 1, 1)]
+    data = es_dvs_bytes((width, height), raw)
+    path = tmp_path / "hand.es"
+    path.write_bytes(data)
+    # The bytes are what faery's encoder writes for the same raw events.
+    ev = np.zeros(len(raw), faery.EVENTS_DTYPE)
+    ev["t"], ev["x"], ev["y"], ev["on"] = zip(*raw, strict=True)
+    with faery.es.Encoder(str(tmp_path / "faery.es"), "dvs", False, (width, height)) as enc:
+        enc.write(ev)
+    assert (tmp_path / "faery.es").read_bytes() == data
+    out = load_events(path)
+    assert out.sensor_size == (width, height)
+    assert [tuple(int(v) for v in e) for e in out.events] == [
+        (10, 0, 0, 1),  # the top-left pixel is row 0, column 0
+        (300, width - 1, height - 1, 0),  # bottom-right: the last row
+        (301, 3, height - 2, 1),
+    ]
+    np.testing.assert_array_equal(
+        out.events, as_reference(faery.events_stream_from_file(path).to_array())
+    )
+    # Frames of the .es file equal those of the same scene in any other format (.npy here):
+    # row 0 is the top row.
+    same = tmp_path / "same.npy"
+    np.save(same, out.events.copy())
+    kw = dict(sensor_size=(width, height), frame_size=(width, height), t_start=0, t_end=400)
+    es_frames, _ = fj.binary_frames(out.events, 400, **kw)
+    npy_frames, _ = fj.binary_frames(
+        load_events(same, sensor_size=(width, height)).events, 400, **kw
+    )
+    expected = np.zeros((1, height, width), bool)
+    expected[0, 0, 0] = expected[0, height - 1, width - 1] = expected[0, height - 2, 3] = True
+    np.testing.assert_array_equal(es_frames, expected)
+    np.testing.assert_array_equal(npy_frames, expected)
 
 
 def test_content_sniffing_names_formats(tmp_path):
@@ -217,10 +294,10 @@ def test_sniffing_by_format_line_and_event_stream_magic(tmp_path):
     assert load_events(es).metadata["format"] == "es"
 
 
-def test_evt3_silence_across_a_wrap_is_refused_not_misread(tmp_path):
-    """faery 0.7.1 loses the time wrap after a long silence: the reader detects it."""
-    from flash_jax.readers.prophesee import evt3_wraps_before_last_event
-
+def test_evt3_silence_across_a_wrap_decodes_exactly(tmp_path):
+    """faery 0.7.1 alone loses the 2**24 µs loop after a silence of ~0.1 s; the reader's
+    own time base (OpenEB's TIME_HIGH rule) counts it (the guard that refused such files
+    is gone)."""
     base = np.arange(15_000_000, 19_000_000, 100, dtype=np.uint64)
     gapped = np.concatenate([base[base < 16_700_000], base[base >= 16_700_000] + 200_000])
     ev = np.zeros(len(gapped), faery.EVENTS_DTYPE)
@@ -229,14 +306,8 @@ def test_evt3_silence_across_a_wrap_is_refused_not_misread(tmp_path):
     ev["y"] = np.arange(len(ev)) % 480
     ev["on"] = np.arange(len(ev)) % 2 == 0
     path = write_evt(tmp_path / "gap.raw", ev, "evt3")
-    assert evt3_wraps_before_last_event(path) == 1
     assert faery_decode_evt(path)["t"][-1] < 2**24  # the library's own result is wrong
-    with pytest.raises(ValueError, match="wrap 1 time"):
-        load_events(path)
-    # The same stream without the silence decodes and passes the check.
-    dense = write_evt(tmp_path / "dense.raw", camera_like(), "evt3")
-    assert evt3_wraps_before_last_event(dense) == 1
-    assert len(load_events(dense)) == 30_000
+    np.testing.assert_array_equal(load_events(path).events, as_reference(ev))
 
 
 # faery's contract that the reader relies on instead of re-checking every event
@@ -306,7 +377,9 @@ def test_faery_contract_timestamps_come_back_non_decreasing(tmp_path):
     for sort in (False, True):
         with pytest.raises(ValueError, match=r"DAT timestamps are not sorted \(event 10 is"):
             load_events(bad, sort=sort)
-    # The same for EVT 2.0/3.0 streams written without faery's monotonic check.
+    # The same for EVT 2.0 streams written without faery's monotonic check. EVT 3.0 times
+    # come from the reader's own time base, which takes them as sent (tests/test_evt3_time.py):
+    # the decrease is reported, and sort=True sorts the written times.
     ev = camera_like(2000, t_start=0)
     ev["t"][100] = ev["t"][99] - 500 if ev["t"][99] >= 500 else 0
     for version in ("evt2", "evt3"):
@@ -316,7 +389,14 @@ def test_faery_contract_timestamps_come_back_non_decreasing(tmp_path):
         decoded = faery_decode_evt(path)
         t = decoded["t"].astype(np.int64)
         assert np.all(t[1:] >= t[:-1]), version
-        np.testing.assert_array_equal(load_events(path).events, as_reference(decoded))
+        if version == "evt2":
+            np.testing.assert_array_equal(load_events(path).events, as_reference(decoded))
+            continue
+        assert t[100] == t[99]  # faery alone: clamped
+        with pytest.raises(ValueError, match=r"not sorted: t\[100\] = .* < t\[99\]"):
+            load_events(path)
+        want = as_reference(ev)[np.argsort(ev["t"], kind="stable")]
+        np.testing.assert_array_equal(load_events(path, sort=True).events, want)
 
 
 def test_faery_chunks_are_taken_with_faerys_guarantees(monkeypatch, tmp_path):
@@ -358,44 +438,14 @@ def test_tiny_files_equal_faery_alone(tmp_path, fmt, n):
         with faery.es.Encoder(str(path), "dvs", False, SIZE) as enc:
             if n:
                 enc.write(ev)
-        alone = list(faery.es.Decoder(str(path), 0))
+        alone = list(faery.events_stream_from_file(path))  # faery's reader: rows flipped
+        ev = es_flipped(ev, SIZE[1])
     alone = [a for a in alone if len(a)]
     want = as_reference(np.concatenate(alone)) if alone else np.empty(0, EVENT_DTYPE)
     out = load_events(path)
     assert out.events.dtype == EVENT_DTYPE and len(out.events) == len(want) == n
     np.testing.assert_array_equal(out.events, want)
     np.testing.assert_array_equal(out.events, as_reference(ev))
-
-
-@settings(max_examples=80, deadline=None, phases=PHASES)
-@given(
-    st.lists(
-        st.one_of(
-            st.tuples(st.just(0x8), st.integers(0, 0xFFF)),  # TIME_HIGH
-            st.tuples(st.sampled_from([0x2, 0x4, 0x5]), st.integers(0, 0xFFF)),  # events
-            st.tuples(st.sampled_from([0x0, 0x3, 0x6, 0xA, 0xE, 0xF]), st.integers(0, 0xFFF)),
-        ),
-        max_size=60,
-    ),
-    st.sampled_from([1, 2, 3, 7, 1 << 23]),
-    st.booleans(),
-)
-def test_evt3_wrap_count_matches_a_word_by_word_reference(tmp_path_factory, words, block, odd_tail):
-    """The memory-mapped, blocked wrap count equals a plain loop over the 16-bit words."""
-    from flash_jax.readers import prophesee
-
-    last_event = max((i for i, (k, _) in enumerate(words) if k in (0x2, 0x4, 0x5)), default=None)
-    want, prev = 0, None
-    for k, v in words[: last_event or 0]:
-        if k == 0x8:
-            want += prev is not None and v < prev
-            prev = v
-    raw = np.array([(k << 12) | v for k, v in words], "<u2").tobytes()
-    path = tmp_path_factory.mktemp("evt3") / "w.raw"
-    path.write_bytes(
-        b"% evt 3.0\n% format EVT3;width=640;height=480\n% end\n" + raw + b"\x01" * odd_tail
-    )
-    assert prophesee.evt3_wraps_before_last_event(path, block_words=block) == want
 
 
 def _dat_with_raw_times(path, times):

@@ -77,11 +77,11 @@ from ._common import (
     percent_header_lines,
     resolve_sensor_size,
 )
+from .evt3 import Evt3FileTimes
 
 __all__ = [
     "PROPHESEE_FORMATS",
     "dat_first_decrease",
-    "evt3_wraps_before_last_event",
     "iter_prophesee",
     "read_prophesee",
 ]
@@ -189,8 +189,12 @@ def _open_decoder(faery, fmt, path, sensor_size, evt_version):
     return decoder, None
 
 
-def _records(fmt, packet, path):
-    """faery packet -> (structured records, polarity field name), or None to skip."""
+def _records(fmt, packet, path, height):
+    """faery packet -> (structured records, polarity field name), or None to skip.
+
+    Event Stream rows are flipped here (``y = height - 1 - y``): the format
+    counts y from the bottom row, flash_jax from the top.
+    """
     if fmt == "evt":
         packet = packet.get("events")
         if packet is None or len(packet) == 0:
@@ -209,8 +213,12 @@ def _records(fmt, packet, path):
         packet = packet[~packet["exposure"]]
         if len(packet) == 0:
             return None
-        return packet, "polarity"
-    return packet, "on"
+        name = "polarity"
+    else:
+        name = "on"
+    y = packet["y"]
+    np.subtract(height - 1, y, out=y)  # faery's decoder raised on y >= height: no wrap
+    return packet, name
 
 
 def iter_prophesee(
@@ -242,102 +250,82 @@ def iter_prophesee(
     # decode with; polarity is a Rust bool (EVT, ES) or the DAT payload checked in
     # _records. Those O(n) checks are then not repeated.
     guaranteed = FAERY_GUARANTEES if tuple(decoder.dimensions) == size else frozenset()
-    top = -1
-    with decoder:
-        if fmt == "dat":
-            _check_dat_order(path)
-        while True:
-            try:
-                packet = next(decoder)
-            except StopIteration:
-                break
-            except Exception as err:
-                raise ValueError(
-                    f"{path}: faery cannot decode the events ({err}): truncated or corrupt "
-                    "file, or a sensor_size smaller than the recording"
-                ) from None
-            except BaseException as err:
-                if not is_rust_panic(err):
-                    raise
-                raise ValueError(
-                    f"{path}: faery failed while decoding (a Rust panic: {str(err)[:200]}); "
-                    "this file cannot be read with faery 0.7.1"
-                ) from None
-            recs = _records(fmt, packet, path)
-            if recs is None:
-                continue
-            if sort and version == "evt3":  # chunks are sorted one by one: track the max
-                top = max(top, int(recs[0]["t"].max()))
-            chunk = assembler.add_records(recs[0], p=recs[1], guaranteed=guaranteed)
-            if chunk is not None and len(chunk):
-                yield chunk
-            if assembler.past_end:
-                return
-    if version == "evt3" and assembler.last_t is not None:
-        _check_evt3_wraps(path, top if sort else assembler.last_t)
-
-
-_WRAP = 1 << 24  # EVT3 timestamps are 24-bit µs counters
-
-
-def evt3_wraps_before_last_event(path, *, block_words: int = 1 << 18) -> int:
-    """How often the EVT3 time-high words wrap before the file's last CD event word.
-
-    An independent count from the raw 16-bit words (type ``0x8`` = TIME_HIGH,
-    12 bits; ``0x2``/``0x4``/``0x5`` = event words), read through a memory map
-    (no copy of the file) in blocks of ``block_words`` words (temporaries:
-    ~3 bytes per word of one block, per thread): the last event word is found
-    from the end, then the time-high values before it are taken out block by
-    block, over contiguous ranges of the file on the available cores
-    (:mod:`flash_jax.parallel`), and their decreases counted. The ``%`` header
-    lines are skipped.
-    """
-    block_words = check_int("block_words", block_words, minimum=1)
-    header, size = _header_end(path)
-    n_words = (size - header) // 2
-    if n_words == 0:
-        return 0
-    words = np.memmap(path, dtype="<u2", mode="r", offset=header, shape=(n_words,))
+    times = None
+    if version == "evt3":
+        # Times from the words with OpenEB's rule (flash_jax.readers.evt3), which can step
+        # back: faery's order guarantee no longer applies to them.
+        times = _evt3_times(path, decoder.dimensions[0])
+        guaranteed = guaranteed - {"sorted"}
+    height = decoder.dimensions[1]
     try:
-        last_event = _last_event_word(words)
-        if last_event is None:
-            return 0
-        th = np.concatenate(
-            map_ranges(
-                functools.partial(_time_high_values, words, block_words),
-                last_event,
-                block=block_words,
-                min_range=4 * block_words,
-            )
-        )
-        return int(np.count_nonzero(th[1:] < th[:-1]))
+        with decoder:
+            if fmt == "dat":
+                _check_dat_order(path)
+            while True:
+                try:
+                    packet = next(decoder)
+                except StopIteration:
+                    break
+                except Exception as err:
+                    raise ValueError(
+                        f"{path}: faery cannot decode the events ({err}): truncated or corrupt "
+                        "file, or a sensor_size smaller than the recording"
+                    ) from None
+                except BaseException as err:
+                    if not is_rust_panic(err):
+                        raise
+                    raise ValueError(
+                        f"{path}: faery failed while decoding (a Rust panic: {str(err)[:200]}); "
+                        "this file cannot be read with faery 0.7.1"
+                    ) from None
+                recs = _records(fmt, packet, path, height)
+                if recs is None:
+                    continue
+                if times is not None:
+                    recs = (_retime_evt3(times, recs[0], path), recs[1])
+                    if not len(recs[0]):
+                        continue
+                chunk = assembler.add_records(recs[0], p=recs[1], guaranteed=guaranteed)
+                if chunk is not None and len(chunk):
+                    yield chunk
+                if assembler.past_end:
+                    return
+            if times is not None and times.remaining():
+                raise ValueError(
+                    f"{path}: the EVT3 words yield {times.remaining()} more CD events than "
+                    "faery decoded; the file cannot be read consistently"
+                )
     finally:
-        del words
+        if times is not None:
+            times.close()
 
 
-def _time_high_values(words, block_words, lo, hi):
-    """The 12-bit values of the TIME_HIGH words among ``words[lo:hi]``, in order."""
-    parts = [np.empty(0, np.uint16)]
-    for start in range(lo, hi, block_words):
-        seg = words[start : min(hi, start + block_words)]
-        parts.append(seg[(seg >> 12) == 0x8] & 0xFFF)
-    return np.concatenate(parts)
+def _evt3_times(path, width) -> Evt3FileTimes:
+    """The OpenEB time base of an EVT3 file (faery's header rules: the body starts after
+    the ``%`` lines, a ``% t0 N`` line adds N µs)."""
+    header, _ = _header_end(path)
+    with open(path, "rb") as fh:
+        head = fh.read(min(header, 1 << 16))
+    t0 = 0
+    for line in percent_header_lines(head):
+        parts = line[1:].replace(";", " ").split()
+        if len(parts) > 1 and parts[0] == "t0" and parts[1].isdigit():
+            t0 = int(parts[1])
+    return Evt3FileTimes(path, offset=header, width=width, t0=t0)
 
 
-def _last_event_word(words):
-    """Index of the last CD event word (types 0x2, 0x4, 0x5), searched from the end in
-    growing windows (events are dense, so this reads only the tail)."""
-    n = len(words)
-    width = 1024
-    while True:
-        lo = max(0, n - width)
-        kinds = words[lo:] >> 12
-        hits = np.flatnonzero((kinds == 0x2) | (kinds == 0x4) | (kinds == 0x5))
-        if hits.size:
-            return lo + int(hits[-1])
-        if lo == 0:
-            return None
-        width *= 8
+def _retime_evt3(times: Evt3FileTimes, records, path):
+    """faery's EVT3 records with ``t`` from the time base; the events before the first
+    TIME_HIGH (no defined time) are dropped."""
+    dropped, t = times.take(len(records))
+    if t is None:
+        raise ValueError(
+            f"{path}: faery decoded more CD events than the EVT3 words yield; the file "
+            "cannot be read consistently"
+        )
+    records = records[dropped:]
+    records["t"] = t
+    return records
 
 
 def _header_end(path) -> tuple[int, int]:
@@ -417,18 +405,6 @@ def _check_dat_order(path) -> None:
             f"{path}: the DAT timestamps are not sorted (event {bad} is earlier than event "
             f"{bad - 1}); faery returns such timestamps raised to their predecessor's, so "
             "this file cannot be read exactly, with or without sort=True"
-        )
-
-
-def _check_evt3_wraps(path, last_t: int) -> None:
-    """Refuse faery's result when it lost EVT3 time wraps (its known 0.7.1 limit)."""
-    expected = evt3_wraps_before_last_event(path)
-    if last_t // _WRAP < expected:
-        raise ValueError(
-            f"{path}: faery decoded the EVT3 stream up to t = {last_t} µs, but its time-high "
-            f"words wrap {expected} time(s) before the last event (so t >= {expected * _WRAP} "
-            "µs): faery 0.7.1 misdecodes silences of ~0.1 s or more across a 2**24 µs wrap; "
-            "this file cannot be read exactly with it"
         )
 
 

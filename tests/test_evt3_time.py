@@ -1,0 +1,248 @@
+"""The EVT 3.0 time base (flash_jax.readers.evt3) against a word-by-word reference decoder
+written from Prophesee's format documentation (tests/evt3_reference.py), and the readers
+(.raw files) that use it with faery's x, y and polarity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from evt3_reference import as_events, decode, encode, raw_file
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flash_jax.readers import iter_events, load_events
+from flash_jax.readers.evt3 import Evt3Clock, Evt3FileTimes
+
+faery = pytest.importorskip(
+    "faery", reason="faery (flash-jax[prophesee]) is not installed: EVT3 reader untested"
+)
+
+SIZE = (640, 480)
+
+
+def th(v):
+    return 0x8000 | v
+
+
+def tl(v):
+    return 0x6000 | v
+
+
+def addr_y(v):
+    return v
+
+
+def addr_x(v, p=0):
+    return 0x2000 | (p << 11) | v
+
+
+def faery_alone(path):
+    with faery.evt.Decoder(str(path), None, None) as dec:
+        parts = [q["events"] for q in dec if "events" in q]
+    return np.concatenate(parts) if parts else np.zeros(0, faery.EVENTS_DTYPE)
+
+
+# Hand-made streams, with the times worked out by hand from the format's rules.
+CASES = {
+    # TIME_HIGH, TIME_LOW X, TIME_LOW Y < X, no event between: only Y counts.
+    "marker": (
+        [th(1), tl(0x100), addr_y(5), addr_x(1), th(2), tl(0x200), tl(0x100), addr_x(2)],
+        [4096 + 0x100, 8192 + 0x100],
+    ),
+    "time low back with events": ([th(3), tl(50), addr_x(1), tl(20), addr_x(2)], [12338, 12308]),
+    "same time high keeps time low": ([th(1), tl(7), th(1), addr_x(3)], [4096 + 7]),
+    "new time high resets time low": ([th(1), tl(7), th(2), addr_x(3)], [8192]),
+    "loop": ([th(4095), tl(5), addr_x(1), th(0), addr_x(2)], [4095 * 4096 + 5, 1 << 24]),
+    "silence across a loop": (
+        [th(4000), addr_x(1), th(100), addr_x(2)],
+        [4000 * 4096, 2**24 + 100 * 4096],
+    ),
+    "step back 2047 is not a loop": ([th(2047), addr_x(1), th(0), addr_x(2)], [2047 * 4096, 0]),
+    "step back 2048 is a loop": ([th(2048), addr_x(1), th(0), addr_x(2)], [2048 * 4096, 1 << 24]),
+    "two loops": ([th(4095), th(0), th(4095), th(0), tl(1), addr_x(9)], [(2 << 24) + 1]),
+    "events before the first time high are dropped": (
+        [tl(9), addr_y(3), addr_x(1), 0x3000, 0x4003, th(1), addr_x(2)],
+        [4096],
+    ),
+    "trigger and other words do not move time": (
+        [th(1), tl(4), 0xA001, 0xE123, 0xF00F, 0x7003, addr_x(5)],
+        [4096 + 4],
+    ),
+    "vector 12-12-8 at one time": (
+        [th(1), tl(2), 0x3000 | 100, 0x4801, 0x4001, 0x5001],
+        [4098] * 4,  # bits: 0x801 -> x 100, 111; 0x001 -> 112; 0x01 -> 124
+    ),
+}
+
+
+@pytest.mark.parametrize("words, times", CASES.values(), ids=CASES.keys())
+def test_hand_made_streams(tmp_path, words, times):
+    dropped, ref = decode(words, SIZE[0])
+    assert [e[0] for e in ref] == times  # the reference agrees with the hand-worked times
+    path = raw_file(tmp_path / "h.raw", words, SIZE)
+    got = load_events(path, sort=True).events
+    order = np.argsort([e[0] for e in ref], kind="stable")
+    np.testing.assert_array_equal(got, as_events(ref)[order])
+    # faery's own x, y, polarity and count (it keeps the dropped events, at t = 0).
+    alone = faery_alone(path)
+    assert len(alone) == dropped + len(ref)
+    np.testing.assert_array_equal(got["x"], alone["x"][dropped:][order])
+
+
+def test_the_marker_makes_faery_alone_late(tmp_path):
+    """The bug the time base fixes: faery 0.7.1 ignores a TIME_LOW below its predecessor."""
+    words, times = CASES["marker"]
+    path = raw_file(tmp_path / "m.raw", words, SIZE)
+    assert faery_alone(path)["t"].tolist() == [4096 + 0x100, 8192 + 0x200]  # 256 µs late
+    assert load_events(path).events["t"].tolist() == times == [4096 + 0x100, 8192 + 0x100]
+
+
+def test_marker_stream_of_a_camera_decodes_exactly_where_faery_is_late(tmp_path):
+    rng = np.random.default_rng(4)
+    n = 40_000
+    t = np.sort(rng.integers(16_500_000, 17_500_000, n))  # across the 2**24 µs loop
+    x = rng.integers(0, SIZE[0], n)
+    y = rng.integers(0, SIZE[1], n)
+    p = rng.integers(0, 2, n)
+    words = encode(t, x, y, p, markers=range(0, 4096, 7))
+    path = raw_file(tmp_path / "cam.raw", words, SIZE)
+    want = np.zeros(n, [("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "i1")])
+    want["t"], want["x"], want["y"], want["p"] = t, x, y, p
+    assert decode(words, SIZE[0]) == (0, [tuple(int(v) for v in e) for e in want])
+    out = load_events(path)
+    np.testing.assert_array_equal(out.events, want)
+    alone = faery_alone(path)["t"].astype(np.int64)
+    late = alone - t
+    assert late.min() == 0 and np.count_nonzero(late) > 100  # faery alone: late events
+
+
+def test_vectors_at_every_column_and_across_the_right_edge(tmp_path):
+    width = 64
+    words = [th(1), addr_y(2)]
+    for base in range(width):
+        words += [tl(base), 0x3000 | (base % 2) << 11 | base, 0x4FFF, 0x4ABC, 0x50FF]
+    path = raw_file(tmp_path / "v.raw", words, (width, 4))
+    dropped, ref = decode(words, width)
+    assert dropped == 0
+    got = load_events(path).events
+    np.testing.assert_array_equal(got, as_events(ref))
+    # Masks 0xFFF, 0xABC (7 bits), 0xFF. At the edge they are cut to the columns left and x
+    # stops at 63: base 40 yields 12 + 7 + 1 events, base 60 yields 4 + 0 + 1 (faery's rule).
+    per_base = [len(got[got["t"] == 4096 + b]) for b in (0, 32, 40, 60, 63)]
+    assert per_base == [12 + 7 + 8, 12 + 7 + 8, 12 + 7 + 1, 4 + 0 + 1, 1 + 0 + 1]
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.lists(
+        st.one_of(
+            st.tuples(st.just(0x8), st.integers(0, 0xFFF)),  # TIME_HIGH
+            st.tuples(st.just(0x6), st.integers(0, 0xFFF)),  # TIME_LOW
+            st.tuples(st.sampled_from([0x2, 0x3]), st.integers(0, 63), st.integers(0, 1)),
+            st.tuples(st.sampled_from([0x4, 0x5]), st.integers(0, 0xFFF)),
+            st.tuples(st.just(0x0), st.integers(0, 15)),  # EVT_ADDR_Y
+            st.tuples(st.sampled_from([0x1, 0x7, 0x9, 0xA, 0xE, 0xF]), st.integers(0, 0xFFF)),
+        ),
+        max_size=80,
+    ),
+    st.lists(st.integers(0, 80), max_size=4),
+)
+def test_clock_equals_the_reference_for_any_words_and_blocks(spec, cuts):
+    words = np.array(
+        [(k << 12) | (v[0] | (v[1] << 11) if len(v) == 2 else v[0]) for k, *v in spec], "<u2"
+    )
+    dropped, ref = decode(words, 64)
+    clock = Evt3Clock(width=64)
+    parts = [
+        clock.feed(block) for block in np.split(words, sorted(min(c, len(words)) for c in cuts))
+    ]
+    assert sum(d for d, _ in parts) == dropped
+    got = np.concatenate([t for _, t in parts])
+    assert got.dtype == np.uint64 and got.tolist() == [e[0] for e in ref]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(
+        st.one_of(
+            st.tuples(st.just(0x8), st.integers(0, 0xFFF)),
+            st.tuples(st.just(0x6), st.integers(0, 0xFFF)),
+            st.tuples(st.sampled_from([0x2, 0x3]), st.integers(0, 63), st.integers(0, 1)),
+            st.tuples(st.sampled_from([0x4, 0x5]), st.integers(0, 0xFFF)),
+            st.tuples(st.just(0x0), st.integers(0, 15)),
+        ),
+        max_size=60,
+    ),
+    st.integers(1, 9),
+    st.lists(st.integers(1, 7), min_size=1, max_size=5),
+)
+def test_file_times_served_in_any_packets_and_blocks(tmp_path_factory, spec, block, takes):
+    words = np.array(
+        [(k << 12) | (v[0] | (v[1] << 11) if len(v) == 2 else v[0]) for k, *v in spec], "<u2"
+    )
+    dropped, ref = decode(words, 64)
+    path = raw_file(tmp_path_factory.mktemp("ft") / "w.raw", words, (64, 16))
+    offset = path.read_bytes().index(b"% end\n") + 6
+    times = Evt3FileTimes(path, offset=offset, width=64, block_words=block)
+    total = dropped + len(ref)
+    got_drop, got = 0, []
+    i = 0
+    while True:
+        n = min(takes[i % len(takes)], total - got_drop - len(got))
+        if n == 0:
+            break
+        d, t = times.take(n)
+        assert t is not None and d + len(t) == n
+        got_drop += d
+        got += t.tolist()
+        i += 1
+    assert times.remaining() == 0 and times.take(1)[1] is None
+    assert (got_drop, got) == (dropped, [e[0] for e in ref])
+    # Through the reader: faery's x, y, p with these times.
+    out = load_events(path, sort=True).events
+    order = np.argsort([e[0] for e in ref], kind="stable")
+    np.testing.assert_array_equal(out, as_events(ref)[order] if ref else out[:0])
+
+
+def test_t0_header_line_is_added_as_faery_does(tmp_path):
+    words = [th(1), tl(3), addr_x(4)]
+    path = raw_file(tmp_path / "t0.raw", words, SIZE, extra_header=b"% t0 1000000\n")
+    assert load_events(path).events["t"].tolist() == [1_000_000 + 4096 + 3]
+    assert faery_alone(path)["t"].tolist() == [1_000_000 + 4096 + 3]
+
+
+def test_event_count_disagreement_is_an_error(tmp_path, monkeypatch):
+    from flash_jax.readers import evt3
+
+    path = raw_file(tmp_path / "c.raw", [th(1), addr_x(1), addr_x(2)], SIZE)
+    real = evt3.Evt3Clock._counts
+
+    def one_less(self, words, kind):
+        counts, pos = real(self, words, kind)
+        return counts[:-1], pos[:-1]
+
+    monkeypatch.setattr(evt3.Evt3Clock, "_counts", one_less)
+    with pytest.raises(ValueError, match="more CD events than the EVT3 words yield"):
+        load_events(path)
+
+    def one_more(self, words, kind):
+        counts, pos = real(self, words, kind)
+        return np.append(counts, 1), np.append(pos, pos[-1])
+
+    monkeypatch.setattr(evt3.Evt3Clock, "_counts", one_more)
+    with pytest.raises(ValueError, match="yield 1 more CD events than faery decoded"):
+        load_events(path)
+
+
+def test_iter_events_of_a_marker_stream_equals_load_events(tmp_path):
+    rng = np.random.default_rng(5)
+    n = 9000
+    t = np.sort(rng.integers(0, 3_000_000, n))
+    x, y, p = rng.integers(0, 640, n), rng.integers(0, 480, n), rng.integers(0, 2, n)
+    path = raw_file(tmp_path / "m.raw", encode(t, x, y, p, markers=range(0, 4096, 3)), SIZE)
+    whole = load_events(path).events
+    np.testing.assert_array_equal(whole["t"], t)
+    for chunk in (1, 777, 5000):
+        np.testing.assert_array_equal(
+            np.concatenate(list(iter_events(path, chunk_events=chunk))), whole
+        )
