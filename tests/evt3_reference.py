@@ -19,20 +19,25 @@ from __future__ import annotations
 import numpy as np
 
 
-def decode(words, width):
-    """-> (events before the first TIME_HIGH, [(t, x, y, p), ...] of the others)."""
+def decode(words, width, *, word_index=None):
+    """-> (events before the first TIME_HIGH, [(t, x, y, p), ...] of the others).
+    ``word_index``: a list that receives the index of the word of every event (dropped
+    ones included)."""
     started, high, loops, low = False, 0, 0, 0
     x = y = pol = 0
     dropped, out = 0, []
+    i = 0
 
     def emit(col):
         nonlocal dropped
+        if word_index is not None:
+            word_index.append(i)
         if started:
             out.append(((loops << 24) | (high << 12) | low, col, y, pol))
         else:
             dropped += 1
 
-    for word in words:
+    for i, word in enumerate(words):
         kind, value = int(word) >> 12, int(word) & 0xFFF
         if kind == 0x8:
             if started and high >= 2048 + value:
@@ -55,6 +60,37 @@ def decode(words, width):
                     emit(x + bit)
             x = min(x + size, width - 1)
     return dropped, out
+
+
+def faery_times(words, width):
+    """The times faery 0.7.1 gives every event (those before the first TIME_HIGH
+    included), from its EVT3 decoder's rules (``src/evt/decoder.rs``): a TIME_LOW that
+    differs from the previous one and gives a time not below the current one is taken; a
+    TIME_HIGH is taken when it steps forward by less than 4094 (TIME_LOW then 0), or
+    from 4095 to 0 (a loop); otherwise ignored."""
+    t = overflows = msb = lsb = 0
+    x = 0
+    out = []
+    for word in words:
+        kind, value = int(word) >> 12, int(word) & 0xFFF
+        if kind == 0x6 and value != lsb:
+            lsb = value
+            t = max(t, (overflows << 24) | (msb << 12) | lsb)
+        elif kind == 0x8 and value != msb:
+            if value > msb and value - msb < 4094:
+                lsb, msb = 0, value
+            elif value < msb and msb - value > 4094:
+                overflows, lsb, msb = overflows + 1, 0, value
+            t = max(t, (overflows << 24) | (msb << 12) | lsb)
+        elif kind in (0x2, 0x3):
+            x = value & 0x7FF
+            if kind == 0x2:
+                out.append(t)
+        elif kind in (0x4, 0x5):
+            size = 12 if kind == 0x4 else 8
+            out += [t] * sum(value >> b & 1 for b in range(min(size, width - x)))
+            x = min(x + size, width - 1)
+    return out
 
 
 def as_events(decoded):

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from evt3_reference import as_events, decode, encode, raw_file
+from evt3_reference import as_events, decode, encode, faery_times, raw_file
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flash_jax.readers import iter_events, load_events
-from flash_jax.readers.evt3 import Evt3Clock, Evt3FileTimes
+from flash_jax.readers.evt3 import FAERY_PACKET_WORDS, Evt3Clock, Evt3Packets
 
 faery = pytest.importorskip(
     "faery", reason="faery (flash-jax[prophesee]) is not installed: EVT3 reader untested"
@@ -161,47 +161,84 @@ def test_clock_equals_the_reference_for_any_words_and_blocks(spec, cuts):
     assert got.dtype == np.uint64 and got.tolist() == [e[0] for e in ref]
 
 
-@settings(max_examples=60, deadline=None)
-@given(
-    st.lists(
-        st.one_of(
-            st.tuples(st.just(0x8), st.integers(0, 0xFFF)),
-            st.tuples(st.just(0x6), st.integers(0, 0xFFF)),
-            st.tuples(st.sampled_from([0x2, 0x3]), st.integers(0, 63), st.integers(0, 1)),
-            st.tuples(st.sampled_from([0x4, 0x5]), st.integers(0, 0xFFF)),
-            st.tuples(st.just(0x0), st.integers(0, 15)),
-        ),
-        max_size=60,
+WORDS = st.lists(
+    st.one_of(
+        st.tuples(st.just(0x8), st.integers(0, 0xFFF)),
+        st.tuples(st.just(0x8), st.integers(0, 40)),  # TIME_HIGH steps near each other
+        st.tuples(st.just(0x6), st.integers(0, 0xFFF)),
+        st.tuples(st.sampled_from([0x2, 0x3]), st.integers(0, 63), st.integers(0, 1)),
+        st.tuples(st.sampled_from([0x4, 0x5]), st.integers(0, 0xFFF)),
+        st.tuples(st.just(0x0), st.integers(0, 15)),
     ),
-    st.integers(1, 9),
-    st.lists(st.integers(1, 7), min_size=1, max_size=5),
+    max_size=60,
 )
-def test_file_times_served_in_any_packets_and_blocks(tmp_path_factory, spec, block, takes):
-    words = np.array(
+
+
+def as_words(spec):
+    return np.array(
         [(k << 12) | (v[0] | (v[1] << 11) if len(v) == 2 else v[0]) for k, *v in spec], "<u2"
     )
-    dropped, ref = decode(words, 64)
-    path = raw_file(tmp_path_factory.mktemp("ft") / "w.raw", words, (64, 16))
+
+
+@settings(max_examples=100, deadline=None)
+@given(WORDS)
+def test_the_faery_model_of_the_reference_is_faery(tmp_path_factory, spec):
+    """tests/evt3_reference.faery_times (written from faery's source) equals faery 0.7.1."""
+    words = as_words(spec)
+    path = raw_file(tmp_path_factory.mktemp("fm") / "w.raw", words, (64, 16))
+    assert faery_alone(path)["t"].tolist() == faery_times(words, 64)
+
+
+@settings(max_examples=150, deadline=None)
+@given(WORDS, st.integers(1, 9), st.sampled_from([False, True]))
+def test_packets_keep_faerys_times_only_where_they_are_openebs(
+    tmp_path_factory, spec, packet_words, regular_start
+):
+    """Per packet the time base either says faery's times are right or gives its own;
+    composed with faery's (its model), the result is the reference's in every case."""
+    words = as_words(spec)
+    if regular_start:  # a stream that starts as cameras do, so the shortcut is tried
+        words = np.concatenate([np.array([0x8001, 0x6000], "<u2"), words])
+    at = []
+    dropped, ref = decode(words, 64, word_index=at)
+    faery_t = faery_times(words, 64)
+    path = raw_file(tmp_path_factory.mktemp("pk") / "w.raw", words, (64, 16))
     offset = path.read_bytes().index(b"% end\n") + 6
-    times = Evt3FileTimes(path, offset=offset, width=64, block_words=block)
-    total = dropped + len(ref)
-    got_drop, got = 0, []
-    i = 0
-    while True:
-        n = min(takes[i % len(takes)], total - got_drop - len(got))
-        if n == 0:
-            break
-        d, t = times.take(n)
-        assert t is not None and d + len(t) == n
-        got_drop += d
-        got += t.tolist()
-        i += 1
-    assert times.remaining() == 0 and times.take(1)[1] is None
-    assert (got_drop, got) == (dropped, [e[0] for e in ref])
-    # Through the reader: faery's x, y, p with these times.
-    out = load_events(path, sort=True).events
-    order = np.argsort([e[0] for e in ref], kind="stable")
-    np.testing.assert_array_equal(out, as_events(ref)[order] if ref else out[:0])
+    packets = Evt3Packets(path, offset=offset, width=64, packet_words=packet_words)
+    got, got_dropped, kept = [], 0, 0
+    for start in range(0, len(words), packet_words):
+        mine = [i for i, w in enumerate(at) if start <= w < start + packet_words]
+        result = packets.next_packet(len(mine))
+        if result is None:
+            got += [faery_t[i] for i in mine]
+            kept += 1
+        else:
+            got_dropped += result[0]
+            got += result[1].tolist()
+    assert packets.words_left() == 0
+    assert (got_dropped, got) == (dropped, [e[0] for e in ref])
+    with pytest.raises(ValueError, match="more packets"):
+        packets.next_packet(0)
+
+
+def test_a_packet_with_another_event_count_is_refused(tmp_path):
+    words = [th(1), tl(1), addr_x(1), tl(2), addr_x(2)]
+    path = raw_file(tmp_path / "n.raw", words, SIZE)
+    offset = path.read_bytes().index(b"% end\n") + 6
+    first = Evt3Packets(path, offset=offset, width=640, packet_words=2)
+    assert first.next_packet(0) is not None  # the first packet always gets computed times
+    with pytest.raises(ValueError, match="yield 1 CD events, faery decoded 2"):
+        first.next_packet(2)  # faery's times would be kept here: the count is still checked
+
+
+def test_faery_packets_are_65536_bytes(tmp_path):
+    """The packet cut the time base relies on (FAERY_PACKET_WORDS)."""
+    words = [th(1)] + [tl(5)] * 40_000 + [addr_x(1)] + [tl(6)] * 40_000 + [addr_x(2)]
+    path = raw_file(tmp_path / "p.raw", words, SIZE)
+    with faery.evt.Decoder(str(path), None, None) as dec:
+        sizes = [len(q.get("events", ())) for q in dec]
+    assert FAERY_PACKET_WORDS == 32768 and sizes == [0, 1, 1]  # words 40001, 80002
+    assert load_events(path).events["t"].tolist() == [4096 + 5, 4096 + 6]
 
 
 def test_t0_header_line_is_added_as_faery_does(tmp_path):
@@ -212,26 +249,27 @@ def test_t0_header_line_is_added_as_faery_does(tmp_path):
 
 
 def test_event_count_disagreement_is_an_error(tmp_path, monkeypatch):
+    """The times are matched to faery's events by count: a mismatch is refused, not shifted."""
     from flash_jax.readers import evt3
 
     path = raw_file(tmp_path / "c.raw", [th(1), addr_x(1), addr_x(2)], SIZE)
-    real = evt3.Evt3Clock._counts
+    real = evt3.Evt3Clock.feed
 
-    def one_less(self, words, kind):
-        counts, pos = real(self, words, kind)
-        return counts[:-1], pos[:-1]
+    def one_less(self, words):
+        dropped, t = real(self, words)
+        return dropped, t[:-1]
 
-    monkeypatch.setattr(evt3.Evt3Clock, "_counts", one_less)
-    with pytest.raises(ValueError, match="more CD events than the EVT3 words yield"):
+    monkeypatch.setattr(evt3.Evt3Clock, "feed", one_less)
+    with pytest.raises(ValueError, match="yield 1 CD events, faery decoded 2"):
         load_events(path)
-
-    def one_more(self, words, kind):
-        counts, pos = real(self, words, kind)
-        return np.append(counts, 1), np.append(pos, pos[-1])
-
-    monkeypatch.setattr(evt3.Evt3Clock, "_counts", one_more)
-    with pytest.raises(ValueError, match="yield 1 more CD events than faery decoded"):
-        load_events(path)
+    monkeypatch.undo()
+    longer = raw_file(tmp_path / "l.raw", [th(1), addr_x(1)] + [tl(3)] * 40_000, SIZE)
+    monkeypatch.setattr(evt3, "FAERY_PACKET_WORDS", 1 << 14)  # as if faery read 64 KiB
+    with pytest.raises(ValueError, match="EVT3 words are left after faery's last packet"):
+        load_events(longer)
+    monkeypatch.setattr(evt3, "FAERY_PACKET_WORDS", 1 << 16)  # as if faery read 128 KiB
+    with pytest.raises(ValueError, match="faery decoded more packets than the EVT3 words fill"):
+        load_events(longer)
 
 
 def test_iter_events_of_a_marker_stream_equals_load_events(tmp_path):

@@ -35,14 +35,26 @@ streams hold periodic markers ``TIME_HIGH, TIME_LOW X, TIME_LOW Y`` with
 counts, so they do not shift later events (faery 0.7.1 ignores a TIME_LOW
 below its predecessor and returns such events late by ``X - Y`` µs).
 
-:class:`Evt3Clock` computes these times vectorised with numpy, block by
-block (state carried across blocks): one time per event word, repeated by
-the events the word yields, so the result is aligned with any decoder that
-yields the CD events in word order. The number of events per word mirrors
-faery 0.7.1 (the decoder that :mod:`flash_jax.readers.prophesee` takes
-``x``, ``y`` and polarity from), including its rule at the right edge of
-the sensor: a vector mask is cut to the ``width - x`` columns left and
+:meth:`Evt3Clock.feed` computes these times vectorised with numpy, block
+by block (state carried across blocks): one time per event word, repeated
+by the events the word yields, so the result is aligned with any decoder
+that yields the CD events in word order. The number of events per word
+mirrors faery 0.7.1 (the decoder that :mod:`flash_jax.readers.prophesee`
+takes ``x``, ``y`` and polarity from), including its rule at the right edge
+of the sensor: a vector mask is cut to the ``width - x`` columns left and
 ``x`` stops at ``width - 1``.
+
+Where faery's own times are already OpenEB's, they are kept
+(:meth:`Evt3Clock.feed_packet`, much cheaper than recomputing them). faery
+0.7.1 accepts a TIME_HIGH that steps forward by less than 4094 or from
+4095 to 0 (a loop), ignores any other, and keeps the largest time seen.
+So while every TIME_HIGH so far stepped like that ("regular"; OpenEB then
+counts the same loops), faery's time is the running maximum of OpenEB's,
+restarted at each new TIME_HIGH, and the two agree on a packet exactly when
+its TIME_LOW words never fall below the largest earlier TIME_LOW of their
+TIME_HIGH step (and no TIME_HIGH repeats its predecessor, kept out of this
+shortcut for simplicity). Any other packet gets the computed times, and
+after an irregular TIME_HIGH every packet does.
 """
 
 from __future__ import annotations
@@ -51,9 +63,8 @@ import os
 
 import numpy as np
 
-__all__ = ["Evt3Clock", "Evt3FileTimes", "TIME_HIGH_LOOP_THRESHOLD"]
+__all__ = ["FAERY_PACKET_WORDS", "Evt3Clock", "Evt3Packets", "TIME_HIGH_LOOP_THRESHOLD"]
 
-EVT_ADDR_Y = 0x0
 EVT_ADDR_X = 0x2
 VECT_BASE_X = 0x3
 VECT_12 = 0x4
@@ -63,6 +74,8 @@ EVT_TIME_HIGH = 0x8
 
 #: A TIME_HIGH at least this much below its predecessor counts a 2**24 µs loop (OpenEB).
 TIME_HIGH_LOOP_THRESHOLD = 1 << 11
+#: faery 0.7.1 decodes 65536 bytes per packet (one ``read``), from the end of the header.
+FAERY_PACKET_WORDS = 1 << 15
 
 
 class Evt3Clock:
@@ -74,8 +87,10 @@ class Evt3Clock:
       t0: µs added to every time (faery adds a ``% t0`` header line's value).
 
     :meth:`feed` takes the next words (any block sizes; the state is carried)
-    and returns the times of the events they yield. Memory: a few temporaries
-    of 1-8 bytes per word of the block and 8 bytes per event.
+    and returns the times of the events they yield; :meth:`feed_packet` does
+    the same for the words of one faery packet, or says that faery's own times
+    are right. Memory: temporaries of ~30 bytes per word of the block and
+    8 bytes per event.
     """
 
     def __init__(self, *, width: int, t0: int = 0):
@@ -86,8 +101,10 @@ class Evt3Clock:
         self.loops = 0
         self.low = 0
         self.x = 0  # the decoder's column state (vectors advance it)
-        self.dropped = 0  # events before the first TIME_HIGH
-        self.events = 0  # events timed so far
+        # faery's state, modelled (module docstring): every TIME_HIGH so far regular, and
+        # the largest TIME_LOW of the current TIME_HIGH step (faery's time = high | this).
+        self.regular = True
+        self.step_max = 0
 
     def feed(self, words: np.ndarray) -> tuple[int, np.ndarray]:
         """Times of the events that ``words`` (uint16, in stream order) yield.
@@ -98,97 +115,211 @@ class Evt3Clock:
           are dropped), and the ``uint64`` µs times of the rest, in order.
         """
         words = np.asarray(words, np.uint16)
-        kind = (words >> 12).astype(np.uint8)
-        counts, event_pos = self._counts(words, kind)
-        th = np.flatnonzero(kind == EVT_TIME_HIGH)
-        high_time, low_pos, low_val = self._time_words(words, kind, th)
-        # The last TIME_HIGH and the last low-setting word before each event word.
-        j = np.searchsorted(th, event_pos) - 1
-        times = np.where(j >= 0, high_time[np.maximum(j, 0)] if th.size else 0, self._high_time())
-        k = np.searchsorted(low_pos, event_pos) - 1
-        times += np.where(k >= 0, low_val[np.maximum(k, 0)] if low_pos.size else 0, self.low)
+        kind = words >> 12
+        is_vector = (kind == VECT_12) | (kind == VECT_8)
+        vectors = bool(is_vector.any())
+        # The words that yield events or set the time, in order ("compressed" below).
+        pos = np.flatnonzero(
+            (kind == EVT_ADDR_X) | (kind == EVT_TIME_LOW) | (kind == EVT_TIME_HIGH) | is_vector
+        )
+        cwords = words[pos]
+        tw = np.flatnonzero(cwords >= EVT_TIME_LOW << 12)  # time words (compressed indices)
+        tval = cwords[tw]
+        is_th = tval >= EVT_TIME_HIGH << 12
+        # Event words between consecutive time words (before the first, after the last).
+        runs = np.diff(np.concatenate([[-1], tw, [len(pos)]])) - 1
+        if vectors:  # events per event word; then per run
+            counts, self.x = self._counts(words, kind)
+            cum = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
+            runs = np.diff(cum[np.concatenate([[0], tw - np.arange(len(tw)), [len(cum) - 1]])])
+        else:
+            self.x = self._x_after(words, kind)
+        self._model_faery(tval, is_th)
+        # The carried time, then the time after each time word (OpenEB's rule).
+        was_started = self.started
+        times = self._time_after(is_th, (tval & 0xFFF).astype(np.int64))
         dropped = 0
-        if not self.started:
-            before = event_pos < th[0] if th.size else np.ones(len(event_pos), bool)
-            dropped = int(counts[before].sum())
-            keep = ~before
-            times, counts = times[keep], counts[keep]
-        self._advance(words, th, high_time, low_pos, low_val)
+        if not was_started:  # runs before the first TIME_HIGH have no time
+            first = int(np.argmax(is_th)) + 1 if is_th.any() else len(runs)
+            dropped = int(runs[:first].sum())
+            runs[:first] = 0
         if self.t0:
             times += self.t0
-        out = np.repeat(times.astype(np.uint64), counts)
-        self.dropped += dropped
-        self.events += len(out)
+        out = np.repeat(times.astype(np.uint64), runs)
         return dropped, out
 
-    def _high_time(self) -> int:
-        return (self.loops << 24) | (self.high << 12)
+    def feed_packet(self, words: np.ndarray, n_events: int) -> tuple[int, np.ndarray] | None:
+        """:meth:`feed` for the words of one faery packet that holds ``n_events``
+        events; None when faery's own times of them are OpenEB's already.
+
+        Raises:
+          ValueError: the words yield another number of events than ``n_events``.
+        """
+        words = np.asarray(words, np.uint16)
+        kind = words >> 12
+        if self.regular and self.started and self._faery_agrees(words, kind):
+            counts = self._quick_count(words, kind)
+            if counts != n_events:
+                counts = int(self._counts(words, kind)[0].sum())
+            if counts != n_events:
+                raise ValueError(
+                    f"the EVT3 words of a packet yield {counts} CD events, faery decoded {n_events}"
+                )
+            self.x = self._x_after(words, kind)
+            return None
+        dropped, times = self.feed(words)
+        if dropped + len(times) != n_events:
+            raise ValueError(
+                f"the EVT3 words of a packet yield {dropped + len(times)} CD events, faery "
+                f"decoded {n_events}"
+            )
+        return dropped, times
+
+    def _faery_agrees(self, words, kind) -> bool:
+        """Whether faery's times of these words' events are OpenEB's (module docstring);
+        if so, the state is advanced past the words."""
+        tval = words[np.flatnonzero((kind == EVT_TIME_LOW) | (kind == EVT_TIME_HIGH))]
+        if not tval.size:
+            return True
+        # Each TIME_LOW at least the previous time word when that is a TIME_LOW (the type
+        # bits compare too: 0x6... < 0x8...), the first at least the step's largest so far.
+        if tval[0] < ((EVT_TIME_LOW << 12) | self.step_max):
+            return False
+        if not np.all((tval[1:] >= tval[:-1]) | (tval[:-1] >= EVT_TIME_HIGH << 12)):
+            return False
+        th = tval[tval >= EVT_TIME_HIGH << 12]
+        if th.size:
+            th = (th & 0xFFF).astype(np.int64)
+            step = np.diff(th, prepend=self.high)
+            loop = step == -0xFFF  # 4095 -> 0
+            if not np.all(((step > 0) & (step < 4094)) | loop):  # repeats excluded too
+                return False
+            self.loops += int(np.count_nonzero(loop))
+            self.high = int(th[-1])
+        last = int(tval[-1])
+        self.low = 0 if last >= EVT_TIME_HIGH << 12 else last & 0xFFF
+        self.step_max = self.low
+        return True
+
+    def _model_faery(self, tval, is_th) -> None:
+        """Advance the model of faery's state (``regular``, ``step_max``) past these time
+        words (before :meth:`_time_after` moves ``high``)."""
+        th = np.flatnonzero(is_th)
+        thv = (tval[th] & 0xFFF).astype(np.int64)
+        prev = np.concatenate([[self.high], thv[:-1]])
+        forward = (thv > prev) & (thv - prev < 4094)
+        regular = forward | (thv == prev) | ((prev == 0xFFF) & (thv == 0))
+        if not regular.all():
+            self.regular = False
+        if not self.regular:
+            return
+        low = tval & 0xFFF
+        new = th[thv != prev]  # faery restarts its step at a TIME_HIGH it accepts
+        if new.size:
+            after = low[new[-1] + 1 :][~is_th[new[-1] + 1 :]]
+            self.step_max = int(after.max()) if after.size else 0
+        else:
+            tl = low[~is_th]
+            if tl.size:
+                self.step_max = max(self.step_max, int(tl.max()))
+
+    def _time_after(self, is_th, tval):
+        """[carried time, time after each time word] (int64 µs, before ``t0``); updates the
+        TIME_HIGH / TIME_LOW / loop state."""
+        th = np.flatnonzero(is_th)
+        thv = tval[th]
+        prev = np.concatenate([[self.high], thv[:-1]])
+        loop = prev >= TIME_HIGH_LOOP_THRESHOLD + thv
+        changed = thv != prev
+        if not self.started and th.size:
+            loop[0], changed[0] = False, True  # the first TIME_HIGH: nothing before it
+        loops = self.loops + np.cumsum(loop)
+        high = np.concatenate(
+            [[(self.loops << 24) | (self.high << 12)], (loops << 24) | (thv << 12)]
+        )
+        # The TIME_HIGH part after each time word: that of the last TIME_HIGH at or before it.
+        high = np.repeat(high, np.diff(np.concatenate([[0], th + 1, [len(tval) + 1]])))
+        # TIME_LOW: a TIME_LOW word's value; 0 after a new TIME_HIGH; unchanged otherwise.
+        low = np.concatenate([[self.low], np.where(is_th, 0, tval)])
+        if not changed.all():
+            keep = np.ones(len(low), bool)
+            keep[th[~changed] + 1] = False
+            last = np.maximum.accumulate(np.where(keep, np.arange(len(low)), 0))
+            low = low[last]
+        if th.size:
+            self.started = True
+            self.high, self.loops = int(thv[-1]), int(loops[-1])
+        self.low = int(low[-1])
+        return high + low
+
+    def _x_after(self, words, kind) -> int:
+        """The column state after these words: the last EVT_ADDR_X / VECT_BASE_X, advanced
+        by the vectors after it (faery's rule, :meth:`_counts`); searched from the end."""
+        x, start, width = self.x, 0, 64
+        while True:
+            lo = max(0, len(kind) - width)
+            tail = kind[lo:]
+            hits = np.flatnonzero((tail == EVT_ADDR_X) | (tail == VECT_BASE_X))
+            if hits.size:
+                x, start = int(words[lo + hits[-1]] & 0x7FF), lo + int(hits[-1]) + 1
+                break
+            if lo == 0:
+                break
+            width *= 16
+        tail = kind[start:]
+        advance = 12 * int(np.count_nonzero(tail == VECT_12)) + 8 * int(
+            np.count_nonzero(tail == VECT_8)
+        )
+        return min(x + advance, self.width - 1)
+
+    def _quick_count(self, words, kind) -> int:
+        """Events of these words when no vector mask is cut at the right edge."""
+        n = int(np.count_nonzero(kind == EVT_ADDR_X))
+        is_vector = (kind == VECT_12) | (kind == VECT_8)
+        if is_vector.any():
+            masks = np.where(
+                kind == VECT_12, words & 0xFFF, np.where(kind == VECT_8, words & 0xFF, 0)
+            )
+            n += int(np.bitwise_count(masks).sum(dtype=np.int64))
+        return n
 
     def _counts(self, words, kind):
-        """(events per event word, positions of the event words) for this block."""
+        """(events per event word (EVT_ADDR_X, VECT_12, VECT_8) of these words, in order;
+        the column state after them). Mirrors faery 0.7.1: EVT_ADDR_X and VECT_BASE_X set
+        the column, a vector advances it by 12 / 8 but not past ``width - 1``, and its mask
+        is cut to the ``width - x`` columns left."""
         sel = np.flatnonzero((kind >= EVT_ADDR_X) & (kind <= VECT_8))
         k = kind[sel]
         v = (words[sel] & 0xFFF).astype(np.int64)
-        is_set = k <= VECT_BASE_X  # EVT_ADDR_X and VECT_BASE_X set the column
+        is_set = k <= VECT_BASE_X
         inc = np.where(k == VECT_12, 12, np.where(k == VECT_8, 8, 0))
         before = np.cumsum(inc) - inc  # column advance before each word
         seg = np.cumsum(is_set)  # which setter the word follows (0: the carried state)
         base = np.concatenate([[self.x], v[is_set] & 0x7FF])
         start = np.concatenate([[0], before[is_set]])
         x = np.minimum(base[seg] + before - start[seg], self.width - 1)
-        if len(sel):
-            self.x = int(min(x[-1] + inc[-1], self.width - 1))
-        is_event = ~(k == VECT_BASE_X)
+        x_after = int(min(x[-1] + inc[-1], self.width - 1)) if len(sel) else self.x
         room = np.clip(self.width - x, 0, 12)
         bits = np.minimum(np.where(k == VECT_12, 12, 8), room)
-        masked = v & ((1 << bits) - 1)
-        counts = np.where(k == EVT_ADDR_X, 1, np.bitwise_count(masked))
-        return counts[is_event], sel[is_event]
-
-    def _time_words(self, words, kind, th):
-        """(time of each TIME_HIGH, positions and values of the words that set TIME_LOW)."""
-        thv = (words[th] & 0xFFF).astype(np.int64)
-        prev = np.concatenate([[self.high], thv[:-1]])
-        loop = prev >= TIME_HIGH_LOOP_THRESHOLD + thv
-        changed = thv != prev
-        if not self.started and th.size:
-            loop[0], changed[0] = False, True
-        loops = self.loops + np.cumsum(loop)
-        high_time = (loops << 24) | (thv << 12)
-        sets_low = kind == EVT_TIME_LOW
-        sets_low[th[changed]] = True  # a new TIME_HIGH resets TIME_LOW to 0
-        low_pos = np.flatnonzero(sets_low)
-        low_val = np.where(kind[low_pos] == EVT_TIME_LOW, words[low_pos] & 0xFFF, 0).astype(
-            np.int64
-        )
-        self._loops_after = int(loops[-1]) if th.size else self.loops
-        return high_time, low_pos, low_val
-
-    def _advance(self, words, th, high_time, low_pos, low_val):
-        if th.size:
-            self.started = True
-            self.high = int(words[th[-1]] & 0xFFF)
-            self.loops = self._loops_after
-        if low_pos.size:
-            self.low = int(low_val[-1])
+        counts = np.where(k == EVT_ADDR_X, 1, np.bitwise_count(v & ((1 << bits) - 1)))
+        return counts[k != VECT_BASE_X], x_after
 
 
-class Evt3FileTimes:
-    """The event times of an EVT 3.0 file, served in order, ``n`` at a time.
+class Evt3Packets:
+    """The words of an EVT 3.0 file cut as faery 0.7.1 cuts them into packets, each timed
+    by an :class:`Evt3Clock` (:meth:`Evt3Clock.feed_packet`).
 
-    The words after the header are read through a memory map (no copy of
-    the file), ``block_words`` at a time, with an :class:`Evt3Clock`; the
-    times wait in a queue until :meth:`take` asks for them, so the blocks
-    need not line up with the packets of the decoder they are paired with.
+    The words after the header are read through a memory map (no copy of the
+    file), ``packet_words`` at a time.
 
     Args:
       path: the file.
-      offset: byte offset of the first word (the end of the ``%`` header).
+      offset: byte offset of the first word (faery's end of the header).
       width, t0: as :class:`Evt3Clock`.
-      block_words: words per block (temporaries ~30 bytes per word of one block).
+      packet_words: words per packet (:data:`FAERY_PACKET_WORDS`).
     """
 
-    def __init__(self, path, *, offset: int, width: int, t0: int = 0, block_words: int = 1 << 18):
+    def __init__(self, path, *, offset: int, width: int, t0: int = 0, packet_words=None):
         size = os.path.getsize(path)
         self.n_words = max(0, (size - offset) // 2)
         self.words = (
@@ -197,44 +328,25 @@ class Evt3FileTimes:
             else np.empty(0, np.uint16)
         )
         self.clock = Evt3Clock(width=width, t0=t0)
-        self.block_words = int(block_words)
+        self.packet_words = int(packet_words or FAERY_PACKET_WORDS)
         self.pos = 0
-        self.queue = np.empty(0, np.uint64)
-        self.head = 0  # times of self.queue already taken
-        self.to_drop = 0  # events not yet taken that come before the first TIME_HIGH
 
-    def _feed_block(self) -> bool:
+    def next_packet(self, n_events: int) -> tuple[int, np.ndarray] | None:
+        """The times of the next packet's ``n_events`` events: None when faery's own are
+        right, else ``(dropped, t)`` as :meth:`Evt3Clock.feed`.
+
+        Raises:
+          ValueError: no words are left, or they yield another number of events.
+        """
         if self.pos >= self.n_words:
-            return False
-        stop = min(self.n_words, self.pos + self.block_words)
-        dropped, times = self.clock.feed(self.words[self.pos : stop])
+            raise ValueError("faery decoded more packets than the EVT3 words fill")
+        stop = min(self.n_words, self.pos + self.packet_words)
+        block = self.words[self.pos : stop]
         self.pos = stop
-        self.to_drop += dropped
-        rest = self.queue[self.head :]
-        self.queue = np.concatenate([rest, times]) if len(rest) else times
-        self.head = 0
-        return True
+        return self.clock.feed_packet(block, n_events)
 
-    def take(self, n: int) -> tuple[int, np.ndarray | None]:
-        """The next ``n`` events: ``(dropped, t)``, the first ``dropped`` of them come
-        before the first TIME_HIGH (no time), ``t`` the times of the other
-        ``n - dropped``; ``t`` is None when the words yield fewer than ``n`` events."""
-        while self.to_drop + len(self.queue) - self.head < n and self._feed_block():
-            pass
-        drop = min(self.to_drop, n)  # the dropped events come before every timed one
-        self.to_drop -= drop
-        need = n - drop
-        if len(self.queue) - self.head < need:
-            return drop, None
-        out = self.queue[self.head : self.head + need]
-        self.head += need
-        return drop, out
-
-    def remaining(self) -> int:
-        """How many events the words not yet taken yield (reads to the end of the file)."""
-        while self._feed_block():
-            pass
-        return self.to_drop + len(self.queue) - self.head
+    def words_left(self) -> int:
+        return self.n_words - self.pos
 
     def close(self) -> None:
         self.words = np.empty(0, np.uint16)

@@ -77,7 +77,7 @@ from ._common import (
     percent_header_lines,
     resolve_sensor_size,
 )
-from .evt3 import Evt3FileTimes
+from .evt3 import Evt3Packets
 
 __all__ = [
     "PROPHESEE_FORMATS",
@@ -250,12 +250,9 @@ def iter_prophesee(
     # decode with; polarity is a Rust bool (EVT, ES) or the DAT payload checked in
     # _records. Those O(n) checks are then not repeated.
     guaranteed = FAERY_GUARANTEES if tuple(decoder.dimensions) == size else frozenset()
-    times = None
-    if version == "evt3":
-        # Times from the words with OpenEB's rule (flash_jax.readers.evt3), which can step
-        # back: faery's order guarantee no longer applies to them.
-        times = _evt3_times(path, decoder.dimensions[0])
-        guaranteed = guaranteed - {"sorted"}
+    # EVT3: faery's times are replaced by OpenEB's where they differ (flash_jax.readers.evt3);
+    # those can step back, so such packets lose the order guarantee.
+    times = _evt3_packets(path, decoder.dimensions[0]) if version == "evt3" else None
     height = decoder.dimensions[1]
     try:
         with decoder:
@@ -278,54 +275,68 @@ def iter_prophesee(
                         f"{path}: faery failed while decoding (a Rust panic: {str(err)[:200]}); "
                         "this file cannot be read with faery 0.7.1"
                     ) from None
+                trusted = guaranteed
+                if times is not None and _retime_evt3(times, packet, path):
+                    trusted = guaranteed - {"sorted"}
                 recs = _records(fmt, packet, path, height)
                 if recs is None:
                     continue
-                if times is not None:
-                    recs = (_retime_evt3(times, recs[0], path), recs[1])
-                    if not len(recs[0]):
-                        continue
-                chunk = assembler.add_records(recs[0], p=recs[1], guaranteed=guaranteed)
+                chunk = assembler.add_records(recs[0], p=recs[1], guaranteed=trusted)
                 if chunk is not None and len(chunk):
                     yield chunk
                 if assembler.past_end:
                     return
-            if times is not None and times.remaining():
+            if times is not None and times.words_left():
                 raise ValueError(
-                    f"{path}: the EVT3 words yield {times.remaining()} more CD events than "
-                    "faery decoded; the file cannot be read consistently"
+                    f"{path}: {times.words_left()} EVT3 words are left after faery's last "
+                    "packet; the file cannot be read consistently"
                 )
     finally:
         if times is not None:
             times.close()
 
 
-def _evt3_times(path, width) -> Evt3FileTimes:
-    """The OpenEB time base of an EVT3 file (faery's header rules: the body starts after
-    the ``%`` lines, a ``% t0 N`` line adds N µs)."""
+def _evt3_packets(path, width) -> Evt3Packets:
+    """The OpenEB time base of an EVT3 file, cut into faery's packets (the body starts
+    after the ``%`` lines, which must end at ``% end`` when there is one; a ``% t0 N``
+    line adds N µs, as faery does)."""
     header, _ = _header_end(path)
     with open(path, "rb") as fh:
-        head = fh.read(min(header, 1 << 16))
+        faery_end = 0
+        for line in fh:
+            if not line.startswith(b"%"):
+                break
+            faery_end += len(line)
+        fh.seek(0)
+        head = fh.read(min(faery_end, 1 << 16))
+    if faery_end != header:
+        raise ValueError(
+            f"{path}: the EVT3 data after '% end' starts with a '%' byte, which faery 0.7.1 "
+            "reads as a header line; the file cannot be read consistently"
+        )
     t0 = 0
     for line in percent_header_lines(head):
         parts = line[1:].replace(";", " ").split()
         if len(parts) > 1 and parts[0] == "t0" and parts[1].isdigit():
             t0 = int(parts[1])
-    return Evt3FileTimes(path, offset=header, width=width, t0=t0)
+    return Evt3Packets(path, offset=header, width=width, t0=t0)
 
 
-def _retime_evt3(times: Evt3FileTimes, records, path):
-    """faery's EVT3 records with ``t`` from the time base; the events before the first
-    TIME_HIGH (no defined time) are dropped."""
-    dropped, t = times.take(len(records))
-    if t is None:
-        raise ValueError(
-            f"{path}: faery decoded more CD events than the EVT3 words yield; the file "
-            "cannot be read consistently"
-        )
-    records = records[dropped:]
-    records["t"] = t
-    return records
+def _retime_evt3(times: Evt3Packets, packet: dict, path) -> bool:
+    """Give the events of one faery EVT3 packet OpenEB's times where faery's differ, in
+    place (dropping those before the first TIME_HIGH); whether any were replaced."""
+    events = packet.get("events")
+    try:
+        retimed = times.next_packet(0 if events is None else len(events))
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}; the file cannot be read consistently") from None
+    if retimed is None or events is None:
+        return False
+    dropped, t = retimed
+    events = events[dropped:]
+    events["t"] = t
+    packet["events"] = events
+    return True
 
 
 def _header_end(path) -> tuple[int, int]:
