@@ -4,6 +4,8 @@ written from Prophesee's format documentation (tests/evt3_reference.py), and the
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from evt3_reference import as_events, decode, encode, faery_times, raw_file
@@ -116,6 +118,34 @@ def test_marker_stream_of_a_camera_decodes_exactly_where_faery_is_late(tmp_path)
     assert late.min() == 0 and np.count_nonzero(late) > 100  # faery alone: late events
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_camera_stream_with_steps_back_equals_the_reference(tmp_path, seed):
+    """Many faery packets, with markers, TIME_LOW steps back followed by events, vectors,
+    a loop, and (seed 2) a TIME_HIGH step back: the reader's times are the reference's
+    wherever they come from (faery's kept or the computed ones)."""
+    rng = np.random.default_rng(seed)
+    n = 60_000
+    t = np.sort(rng.integers(16_000_000, 17_600_000, n))
+    t[rng.integers(0, n, n // 3)] = t[0]  # runs at one time, so some vectors
+    t.sort()
+    x, y, p = rng.integers(0, 600, n), rng.integers(0, 480, n), rng.integers(0, 2, n)
+    words = list(encode(t, x, y, p, markers=range(0, 4096, 11), vectors=True))
+    events_at = [i for i, w in enumerate(words) if w >> 12 == 0x2]
+    for i in sorted(rng.choice(events_at, 40, replace=False), reverse=True):
+        words[i + 1 : i + 1] = [tl(int(rng.integers(0, 4096))), addr_x(int(rng.integers(0, 640)))]
+    if seed == 2:
+        at = events_at[len(events_at) // 2]
+        words[at + 1 : at + 1] = [th(5), tl(3), addr_x(7), th(4000)]  # back, then forward
+    words = np.array(words, "<u2")
+    dropped, ref = decode(words, SIZE[0])
+    assert dropped == 0
+    path = raw_file(tmp_path / "cam.raw", words, SIZE)
+    got = load_events(path, sort=True).events
+    order = np.argsort([e[0] for e in ref], kind="stable")
+    np.testing.assert_array_equal(got, as_events(ref)[order])
+    assert len(words) > 3 * FAERY_PACKET_WORDS
+
+
 def test_vectors_at_every_column_and_across_the_right_edge(tmp_path):
     width = 64
     words = [th(1), addr_y(2)]
@@ -189,7 +219,7 @@ def test_the_faery_model_of_the_reference_is_faery(tmp_path_factory, spec):
     assert faery_alone(path)["t"].tolist() == faery_times(words, 64)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=int(os.environ.get("EVT3_EXAMPLES", 200)), deadline=None)
 @given(WORDS, st.integers(1, 9), st.sampled_from([False, True]))
 def test_packets_keep_faerys_times_only_where_they_are_openebs(
     tmp_path_factory, spec, packet_words, regular_start

@@ -157,7 +157,10 @@ class Evt3Clock:
         """
         words = np.asarray(words, np.uint16)
         kind = words >> 12
-        if self.regular and self.started and self._faery_agrees(words, kind):
+        # faery's time equals OpenEB's at the start (the model: same TIME_HIGH, loops and
+        # largest TIME_LOW of the step as the current one), and stays so over these words.
+        in_sync = self.regular and self.started and self.step_max == self.low
+        if in_sync and self._faery_agrees(words, kind):
             counts = self._quick_count(words, kind)
             if counts != n_events:
                 counts = int(self._counts(words, kind)[0].sum())
