@@ -43,8 +43,8 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
 
 def synthetic(n, size, seed=0, t0=1_600_000_000_000_000):
     rng = np.random.default_rng(seed)
-    # Camera-like density (<= 50 µs apart, up to 20 s): faery 0.7.1 misdecodes EVT3 files
-    # with gaps of ~0.1 s or more across the 24-bit time wrap (see flash_jax.readers.prophesee).
+    # Camera-like density (<= 50 µs apart, up to 20 s), as before the reader's own EVT3 time
+    # base (faery 0.7.1 alone misdecodes gaps of ~0.1 s or more across the 24-bit wrap).
     span = max(1000, min(20_000_000, 50 * n))
     t = t0 + np.sort(rng.integers(0, span, n))
     return fj.make_events(
@@ -141,11 +141,15 @@ def floor_steps(kind, t_offset=0):
     return []
 
 
-def cases(tmp: Path, n: int):
+def cases(tmp: Path, n: int, only=()):
     """(name, path, load kwargs, expected events, independent decoder, decoder name,
     floor kind, t_offset): the floor kind says which bare container step follows the
-    decoder (see floor_steps)."""
+    decoder (see floor_steps). ``only``: substrings of the format names to keep (all
+    when empty); the files of the others are not written."""
     import h5py
+
+    def want(*names):
+        return not only or any(o in name for o in only for name in names)
 
     out = []
     ev = synthetic(n, (346, 260))
@@ -160,6 +164,8 @@ def cases(tmp: Path, n: int):
     dsec = synthetic(n, (640, 480))
     offset = int(dsec["t"][0])
     for label, comp in (("dsec", None), ("dsec blosc", "blosc")):
+        if not want(label):
+            continue
         p = tmp / f"{label.replace(' ', '_')}.h5"
         kw = {}
         if comp:
@@ -204,7 +210,7 @@ def cases(tmp: Path, n: int):
         import pyarrow.parquet as pq
     except ImportError:
         pa = None
-    if pa is not None:
+    if pa is not None and want("parquet", "text (UZH seconds)"):
         pq.write_table(
             pa.table({c: ev[c] for c in "txyp"}), tmp / "ev.parquet", row_group_size=1 << 20
         )
@@ -271,7 +277,7 @@ def cases(tmp: Path, n: int):
         import aedat
     except ImportError:
         aedat = None
-    if faery is not None and aedat is not None:
+    if faery is not None and aedat is not None and want("aedat4 (faery-written)"):
         rec = np.zeros(n, faery.EVENTS_DTYPE)
         rec["t"], rec["x"], rec["y"], rec["on"] = ev["t"], ev["x"], ev["y"], ev["p"] == 1
         faery.events_stream_from_array(rec, dimensions=(346, 260)).to_file(tmp / "ev.aedat4")
@@ -291,7 +297,7 @@ def cases(tmp: Path, n: int):
                 0,
             )
         )
-    if faery is not None:
+    if faery is not None and want("prophesee evt2", "prophesee evt3", "prophesee dat", "es"):
         pev = synthetic(n, (640, 480), t0=0)
         src = np.zeros(n, faery.EVENTS_DTYPE)
         src["t"], src["x"], src["y"], src["on"] = pev["t"], pev["x"], pev["y"], pev["p"] == 1
@@ -334,7 +340,13 @@ def main(argv=None) -> None:
     p.add_argument("--events", type=int, default=2_000_000, help="events per file")
     p.add_argument("--repeats", type=int, default=3, help="timed reads per reader (best kept)")
     p.add_argument("--out", default=None, help="output folder (default results/reader_speed/)")
+    p.add_argument(
+        "--formats",
+        default="",
+        help="comma-separated substrings of the format names to run (default: all), e.g. 'evt3'",
+    )
     args = p.parse_args(argv)
+    only = tuple(f.strip() for f in args.formats.split(",") if f.strip())
     if args.events < 10 or args.repeats < 1:
         p.error(f"--events must be >= 10 and --repeats >= 1, got {args.events}, {args.repeats}")
     out_dir = Path(args.out) if args.out else RESULTS / "reader_speed"
@@ -343,7 +355,11 @@ def main(argv=None) -> None:
     rows = []
     load_start = os.getloadavg()
     try:
-        for name, path, kwargs, expected, alone, decoder, kind, t_offset in cases(tmp, args.events):
+        for name, path, kwargs, expected, alone, decoder, kind, t_offset in cases(
+            tmp, args.events, only
+        ):
+            if only and not any(o in name for o in only):
+                continue
             # One untimed call of each first (a library's first call in the process pays its
             # set-up: pyarrow's took ~15x its steady time), then decoder and load_events
             # alternate, so a burst of load hits both alike.
@@ -403,6 +419,7 @@ def main(argv=None) -> None:
         "load_average_at_end": os.getloadavg(),
         "events": args.events,
         "repeats": args.repeats,
+        "formats": list(only) or "all",
     }
     with atomic_path(out_dir / "reader_speed.json") as tmp_json:
         tmp_json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))

@@ -243,3 +243,32 @@ def test_iter_events_on_a_bag_equals_load_events(tmp_path):
     parts = list(iter_events(path, chunk_events=123))
     assert [len(p) for p in parts] == [123, 123, 123, 123, 8]
     np.testing.assert_array_equal(np.concatenate(parts), load_events(path).events)
+
+
+def test_event_packet_evt3_time_base_is_openebs_across_packets(tmp_path):
+    """Camera markers (TIME_HIGH, TIME_LOW X, TIME_LOW Y < X, no event between) inside
+    EventPacket payloads cut at arbitrary words: times as OpenEB decodes them (each
+    TIME_LOW as sent), not faery's (late by up to X - Y µs after each marker)."""
+    pytest.importorskip("faery", reason="faery (flash-jax[prophesee]) is not installed")
+    from evt3_reference import encode
+
+    ev = camera_events(30_000, seed=3)
+    words = encode(ev["t"], ev["x"], ev["y"], ev["p"], markers=range(0, 4096, 5))
+    payload = words.tobytes()
+    cuts = [2 * 7, 2 * (len(words) // 3), 2 * (len(words) // 3 + 1), 2 * (len(words) - 5)]
+    path = write_ros1(
+        tmp_path / "markers.bag",
+        "event_camera_msgs/msg/EventPacket",
+        lambda s: packets(s, payload, 640, 480, cuts),
+    )
+    out = load_events(path)
+    assert out.metadata["messages"] == len(cuts) + 1
+    np.testing.assert_array_equal(out.events, ev)
+    # faery alone on the same stream is late for events after a marker.
+    import faery
+
+    raw = tmp_path / "alone.raw"
+    raw.write_bytes(b"% evt 3.0\n% format EVT3;width=640;height=480\n% end\n" + payload)
+    with faery.evt.Decoder(str(raw), None, None) as dec:
+        alone = np.concatenate([q["events"]["t"] for q in dec if "events" in q]).astype(np.int64)
+    assert np.count_nonzero(alone != ev["t"]) > 100 and np.all(alone >= ev["t"])

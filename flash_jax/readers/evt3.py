@@ -105,6 +105,7 @@ class Evt3Clock:
         # the largest TIME_LOW of the current TIME_HIGH step (faery's time = high | this).
         self.regular = True
         self.step_max = 0
+        self._buffers = None
 
     def feed(self, words: np.ndarray) -> tuple[int, np.ndarray]:
         """Times of the events that ``words`` (uint16, in stream order) yield.
@@ -181,28 +182,92 @@ class Evt3Clock:
     def _faery_agrees(self, words, kind) -> bool:
         """Whether faery's times of these words' events are OpenEB's (module docstring);
         if so, the state is advanced past the words."""
-        tval = words[np.flatnonzero((kind == EVT_TIME_LOW) | (kind == EVT_TIME_HIGH))]
+        state = self._agreement(words, kind)
+        if state is None:
+            return False
+        self.loops, self.high, self.low = state
+        self.step_max = self.low
+        return True
+
+    def _agreement(self, words, kind, time_words=None):
+        """(loops, TIME_HIGH, TIME_LOW) after these words when faery's times of their
+        events are OpenEB's (given that they agree before them), else None."""
+        if time_words is None:
+            time_words = (kind == EVT_TIME_LOW) | (kind == EVT_TIME_HIGH)
+        tval = words[np.flatnonzero(time_words)]
         if not tval.size:
-            return True
+            return self.loops, self.high, self.low
         # Each TIME_LOW at least the previous time word when that is a TIME_LOW (the type
         # bits compare too: 0x6... < 0x8...), the first at least the step's largest so far.
         if tval[0] < ((EVT_TIME_LOW << 12) | self.step_max):
-            return False
+            return None
         if not np.all((tval[1:] >= tval[:-1]) | (tval[:-1] >= EVT_TIME_HIGH << 12)):
-            return False
+            return None
+        loops, high = self.loops, self.high
         th = tval[tval >= EVT_TIME_HIGH << 12]
         if th.size:
             th = (th & 0xFFF).astype(np.int64)
-            step = np.diff(th, prepend=self.high)
+            step = th - np.concatenate([[high], th[:-1]])
             loop = step == -0xFFF  # 4095 -> 0
             if not np.all(((step > 0) & (step < 4094)) | loop):  # repeats excluded too
-                return False
-            self.loops += int(np.count_nonzero(loop))
-            self.high = int(th[-1])
+                return None
+            loops, high = loops + int(np.count_nonzero(loop)), int(th[-1])
         last = int(tval[-1])
-        self.low = 0 if last >= EVT_TIME_HIGH << 12 else last & 0xFFF
+        return loops, high, 0 if last >= EVT_TIME_HIGH << 12 else last & 0xFFF
+
+    def agree_ahead(self, words: np.ndarray, packet_words: int):
+        """:meth:`feed_packet`'s shortcut for several packets at once: when faery's times
+        of all the events of ``words`` are OpenEB's, advance the state past them and return
+        ``(events of each packet of packet_words words when no vector is cut at the right
+        edge, column state at the start)``; else None (nothing changed). The word-sized
+        temporaries live in buffers kept between calls."""
+        if not (self.regular and self.started and self.step_max == self.low):
+            return None
+        words = np.asarray(words, np.uint16)
+        n = len(words)
+        if self._buffers is None or len(self._buffers[0]) < n:
+            self._buffers = (np.empty(n, np.uint16), np.empty(n, bool), np.empty(n, bool))
+        kind, a, b = (buf[:n] for buf in self._buffers)
+        np.right_shift(words, 12, out=kind)
+        np.equal(kind, EVT_TIME_LOW, out=a)
+        np.logical_or(a, np.equal(kind, EVT_TIME_HIGH, out=b), out=a)
+        state = self._agreement(words, kind, a)
+        if state is None:
+            return None
+        cuts = range(0, n, packet_words)
+        np.equal(kind, EVT_ADDR_X, out=a)
+        counts = [int(np.count_nonzero(a[c : c + packet_words])) for c in cuts]
+        np.equal(kind, VECT_12, out=a)
+        if np.logical_or(a, np.equal(kind, VECT_8, out=b), out=a).any():
+            bits = np.bitwise_count(
+                np.where(kind == VECT_12, words & 0xFFF, np.where(kind == VECT_8, words & 0xFF, 0))
+            )
+            counts = [
+                k + int(bits[c : c + packet_words].sum()) for k, c in zip(counts, cuts, strict=True)
+            ]
+        x_start = self.x
+        self.loops, self.high, self.low = state
         self.step_max = self.low
-        return True
+        self.x = self._x_after(words, kind)
+        return counts, x_start
+
+    def count_events(self, words: np.ndarray, x: int) -> int:
+        """The exact number of events of ``words`` from column state ``x`` (faery's rule)."""
+        words = np.asarray(words, np.uint16)
+        saved, self.x = self.x, x
+        try:
+            return int(self._counts(words, words >> 12)[0].sum())
+        finally:
+            self.x = saved
+
+    def x_after(self, words: np.ndarray, x: int) -> int:
+        """The column state after ``words`` from column state ``x``."""
+        words = np.asarray(words, np.uint16)
+        saved, self.x = self.x, x
+        try:
+            return self._x_after(words, words >> 12)
+        finally:
+            self.x = saved
 
     def _model_faery(self, tval, is_th) -> None:
         """Advance the model of faery's state (``regular``, ``step_max``) past these time
@@ -322,6 +387,9 @@ class Evt3Packets:
       packet_words: words per packet (:data:`FAERY_PACKET_WORDS`).
     """
 
+    #: packets checked at once by :meth:`Evt3Clock.agree_ahead` (fewer numpy calls)
+    batch = 16
+
     def __init__(self, path, *, offset: int, width: int, t0: int = 0, packet_words=None):
         size = os.path.getsize(path)
         self.n_words = max(0, (size - offset) // 2)
@@ -333,6 +401,10 @@ class Evt3Packets:
         self.clock = Evt3Clock(width=width, t0=t0)
         self.packet_words = int(packet_words or FAERY_PACKET_WORDS)
         self.pos = 0
+        self.ahead = []  # event counts of the next packets whose faery times are right
+        self.ahead_start = 0  # (word, column state) where those packets start
+        self.ahead_x = 0
+        self.single = 0  # packets to take one by one (after a batch that did not agree)
 
     def next_packet(self, n_events: int) -> tuple[int, np.ndarray] | None:
         """The times of the next packet's ``n_events`` events: None when faery's own are
@@ -343,10 +415,30 @@ class Evt3Packets:
         """
         if self.pos >= self.n_words:
             raise ValueError("faery decoded more packets than the EVT3 words fill")
-        stop = min(self.n_words, self.pos + self.packet_words)
-        block = self.words[self.pos : stop]
+        size = self.packet_words
+        if not self.ahead and not self.single:
+            words = self.words[self.pos : self.pos + self.batch * size]
+            found = self.clock.agree_ahead(words, size)
+            if found is None:
+                self.single = self.batch
+            else:
+                self.ahead, self.ahead_x = found[0][::-1], found[1]
+                self.ahead_start = self.pos
+        start, stop = self.pos, min(self.n_words, self.pos + size)
         self.pos = stop
-        return self.clock.feed_packet(block, n_events)
+        if self.ahead:
+            expected = self.ahead.pop()
+            if expected != n_events:  # a vector cut at the right edge: count exactly
+                x = self.clock.x_after(self.words[self.ahead_start : start], self.ahead_x)
+                expected = self.clock.count_events(self.words[start:stop], x)
+            if expected != n_events:
+                raise ValueError(
+                    f"the EVT3 words of a packet yield {expected} CD events, faery decoded "
+                    f"{n_events}"
+                )
+            return None
+        self.single -= 1
+        return self.clock.feed_packet(self.words[start:stop], n_events)
 
     def words_left(self) -> int:
         return self.n_words - self.pos

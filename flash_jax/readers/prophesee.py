@@ -1,25 +1,11 @@
 """Prophesee EVT2/EVT3 ``.raw`` and ``.dat`` files, and Event Stream ``.es``, via ``faery``.
 
-The bytes are decoded by `faery <https://github.com/aestream/faery>`_ (Rust,
-LGPL-3.0, maintained; install ``flash-jax[prophesee]``). faery was chosen
-over ``expelliarmus`` because it is maintained (expelliarmus' last release is
-from 2023), it also reads Event Stream ``.es``, and it decodes EVT3 time
-wrap-around (the 24-bit µs counter that rolls over every 16.78 s) on
-camera-rate streams, which expelliarmus 1.1.12 does not: on a 40 s EVT3 file
-written by faery (2 M events), expelliarmus returns wrong timestamps after
-the first wrap. No Prophesee decoder is written here.
+The bytes are decoded by `faery <https://github.com/aestream/faery>`_ 0.7.1
+(Rust, LGPL-3.0; install ``flash-jax[prophesee]``); why faery and not
+``expelliarmus``, and what was measured, is in
+``experiments/results/reader_speed/notes.md``.
 
-Known limit of faery 0.7.1, measured on faery-written EVT3 files with
-events every 100 µs and one silent gap: a gap of 70 ms across a wrap decodes
-exactly, gaps of 100 ms or more that straddle a wrap do not (later
-timestamps come back clamped), while such gaps away from a wrap are fine.
-Recordings with long silences (very sparse EVT3 streams) are misread by
-the decoder; the reader therefore counts the wraps of the raw time-high
-words itself (:func:`evt3_wraps_before_last_event`, one extra pass over the
-file) and raises ``ValueError`` instead of returning such a result. EVT2,
-DAT and ES are not affected.
-
-Formats and where the sensor size comes from:
+Formats, where the sensor size comes from, and the timestamps:
 
 * **EVT 2.0 / 3.0 ``.raw``** (Metavision/OpenEB cameras: Gen3, Gen4,
   IMX636): the ``% format EVT3;width=..;height=..`` or ``% geometry WxH``
@@ -29,16 +15,27 @@ Formats and where the sensor size comes from:
   ``evt_version=`` (``"evt2"`` or ``"evt3"``). Trigger words are skipped.
   EVT 2.1 (64-bit words, which IMX636 and GenX320 cameras can record) is
   refused by its header line with a ``ValueError``: faery 0.7.1 does not
-  decode it (it panics), and no other maintained decoder reads it. A panic
-  inside faery on any file also becomes a ``ValueError``.
-  Timestamps are the camera's µs since its start.
+  decode it (it panics). A panic inside faery on any file also becomes a
+  ``ValueError``. Timestamps are the camera's µs since its start (plus a
+  ``% t0`` header line's value, as faery adds it). **EVT 3.0** times follow
+  Prophesee's OpenEB decoder, not faery's: each TIME_LOW word taken as sent,
+  TIME_HIGH loops of the 24-bit counter counted by OpenEB's rule, events
+  before the first TIME_HIGH dropped (:mod:`flash_jax.readers.evt3`, which
+  also says which of faery's times are kept). Such times can step back:
+  unsorted streams raise unless ``sort=True``. x, y, polarity and the
+  number of events are faery's; the event count of every faery packet is
+  checked against the words (a mismatch is a ``ValueError``).
 * **DAT** (``% Data file containing CD events``, versions 1 and 2, event
   types ``cd`` and ``2d``): the ``% Width`` / ``% Height`` header lines,
   else ``sensor_size=``. The 4-bit payload is the polarity (must be 0/1).
 * **Event Stream ``.es``** (``Event Stream`` magic, v2): the header's
-  width and height. DVS streams are read as they are; ATIS streams keep
-  their change-detection events (exposure-measurement events are dropped);
-  generic and colour streams are refused.
+  width and height. The format counts y from the **bottom** row
+  (``sepia.hpp``: "y is 0 on the bottom"); the reader returns
+  ``height - 1 - y``, so row 0 is the top row as in every other format (as
+  faery's own ``events_stream_from_file`` does). DVS streams are read as
+  they are otherwise; ATIS streams keep their change-detection events
+  (exposure-measurement events are dropped); generic and colour streams are
+  refused.
 
 What faery 0.7.1 guarantees, and what is therefore not re-checked per event
 (tests in ``tests/test_readers_prophesee.py`` pin each point on hand-made
@@ -51,14 +48,16 @@ reader checks the file's own timestamps first (:func:`dat_first_decrease`,
 one blocked pass over a memory map) and refuses an unsorted file with a
 ``ValueError``: faery's clamped result would be silently wrong, and
 ``sort=True`` cannot recover it. A drop of more than 2**31 µs is the 32-bit
-counter rolling over (after 71.6 min), which faery decodes. EVT 2.0/3.0
-timestamps are split over time-high and per-event words, so checking them
-would mean decoding them: there faery's order is taken as it is. Polarity is
-a Rust bool (EVT, ES); the DAT payload is checked here. What remains per
-chunk is O(1): the record layout, ``t`` within int64, the order across
-chunk boundaries. The chunks are then joined by one
-byte copy. ``experiments/reader_speed.py`` measures faery alone against
-:func:`read_prophesee`.
+counter rolling over (after 71.6 min), which faery decodes. EVT 2.0
+timestamps are split over time-high and per-event words; there faery's
+order is taken as it is. EVT 3.0 packets whose times are computed here are
+checked for order like any other records. Polarity is a Rust bool (EVT,
+ES); the DAT payload is checked here. What remains per chunk is O(1): the
+record layout, ``t`` within int64, the order across chunk boundaries. The
+chunks are then joined by one byte copy. Cost: faery's decode, plus for
+EVT 3.0 one pass over the 16-bit words (O(words), temporaries of ~30 bytes
+per word of one 64 KiB packet); ``experiments/reader_speed.py`` measures
+faery alone against :func:`read_prophesee`.
 """
 
 from __future__ import annotations

@@ -16,10 +16,11 @@ package. Two message types are understood:
 * ``event_camera_msgs/EventPacket`` (the ROS / ROS2 ``metavision_driver``'s
   message) with ``encoding = "evt3"``: the ``events`` payloads are the
   camera's raw EVT 3.0 stream cut into packets. They are concatenated in
-  bag order (the decoder state carries across packets) and decoded with
-  faery's EVT3 decoder (:mod:`.prophesee`), so timestamps are the sensor's
-  µs clock (``time_base`` is undefined for evt3). Other encodings are refused
-  by name.
+  bag order (the decoder state carries across packets) and decoded as an
+  EVT 3.0 ``.raw`` file (:mod:`.prophesee`: x, y, polarity by faery, times
+  as Prophesee's OpenEB decodes them, :mod:`.evt3`), so timestamps are the
+  sensor's µs clock (``time_base`` is undefined for evt3). Other encodings
+  are refused by name.
 
 Sensor size: the ``width``/``height`` the messages declare; messages that
 declare 0x0 (some recorders do, and an empty first message often does) are
