@@ -324,8 +324,10 @@ def cases(tmp: Path, n: int, only=()):
 
         out.append(("prophesee dat", p, {}, pev, dat_alone, "faery", "packets", 0))
         p = tmp / "ev.es"
+        flipped = src.copy()  # Event Stream counts y from the bottom row
+        flipped["y"] = 479 - src["y"]
         with faery.es.Encoder(str(p), "dvs", False, (640, 480)) as enc:
-            enc.write(src)
+            enc.write(flipped)
 
         def es_alone(p=p):
             with faery.es.Decoder(str(p), 0) as dec:
