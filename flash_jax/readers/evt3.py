@@ -45,16 +45,26 @@ of the sensor: a vector mask is cut to the ``width - x`` columns left and
 ``x`` stops at ``width - 1``.
 
 Where faery's own times are already OpenEB's, they are kept
-(:meth:`Evt3Clock.feed_packet`, much cheaper than recomputing them). faery
-0.7.1 accepts a TIME_HIGH that steps forward by less than 4094 or from
-4095 to 0 (a loop), ignores any other, and keeps the largest time seen.
-So while every TIME_HIGH so far stepped like that ("regular"; OpenEB then
-counts the same loops), faery's time is the running maximum of OpenEB's,
-restarted at each new TIME_HIGH, and the two agree on a packet exactly when
-its TIME_LOW words never fall below the largest earlier TIME_LOW of their
-TIME_HIGH step (and no TIME_HIGH repeats its predecessor, kept out of this
-shortcut for simplicity). Any other packet gets the computed times, and
-after an irregular TIME_HIGH every packet does.
+(:meth:`Evt3Clock.feed_packet`, :meth:`Evt3Clock.agree_ahead`; much cheaper
+than recomputing them). faery 0.7.1 accepts a TIME_HIGH that steps forward
+by less than 4094 or from 4095 to 0 (a loop), ignores any other, and keeps
+the largest time seen. So while every TIME_HIGH so far stepped like that
+("regular"; OpenEB then counts the same loops), faery's time is the running
+maximum of OpenEB's, restarted at each new TIME_HIGH. Given that the two
+agree where a packet starts, they agree over the whole packet when its
+TIME_LOW words never fall below the largest earlier TIME_LOW of their
+TIME_HIGH step and no TIME_HIGH repeats its predecessor (a sufficient
+condition; repeats are left to the computed path for simplicity). Any other
+packet gets the computed times, and after an irregular TIME_HIGH every
+packet does. faery decodes 65536 bytes per packet
+(:data:`FAERY_PACKET_WORDS` words), so :class:`Evt3Packets` cuts the words
+the same way; the event count of every packet is checked against faery's
+either way (a mismatch is a ``ValueError``, never shifted times).
+
+Cost: O(words). The check costs one compaction of the time words and a few
+comparisons per word, run 16 packets at a time (temporaries: ~4 bytes per
+word of 512 K words, kept between calls, plus 2-8 bytes per time word); the
+computed path ~30 bytes per word of one packet and 8 bytes per event.
 """
 
 from __future__ import annotations

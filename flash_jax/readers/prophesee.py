@@ -431,7 +431,9 @@ def read_prophesee(
         header has one, required when it has none (module docstring).
       sort: sort unsorted timestamps (stable) instead of raising.
       t_range_us: optional ``(t0, t1)`` µs, keeps ``t0 <= t < t1``; decoding
-        stops at the first chunk past ``t1`` when the stream is sorted.
+        stops at the first chunk past ``t1`` when the stream is sorted (EVT
+        3.0 times can step back: one that falls below ``t1`` again after that
+        chunk is not read).
       evt_version: ``"evt2"``/``"evt3"`` for ``.raw`` headers that do not say.
 
     Returns:
@@ -440,7 +442,8 @@ def read_prophesee(
 
     Raises:
       FileNotFoundError, ValueError (unreadable header, no size and no
-      ``sensor_size``, corrupt data, unsorted, outside the sensor),
+      ``sensor_size``, corrupt data, unsorted, outside the sensor, EVT 3.0
+      words that yield another number of events than faery decoded),
       ImportError (no faery).
     """
     if evt_version is not None and not isinstance(evt_version, str):
