@@ -249,9 +249,7 @@ class Evt3Clock:
         counts = [int(np.count_nonzero(a[c : c + packet_words])) for c in cuts]
         np.equal(kind, VECT_12, out=a)
         if np.logical_or(a, np.equal(kind, VECT_8, out=b), out=a).any():
-            bits = np.bitwise_count(
-                np.where(kind == VECT_12, words & 0xFFF, np.where(kind == VECT_8, words & 0xFF, 0))
-            )
+            bits = self._vector_bits(words, kind)
             counts = [
                 k + int(bits[c : c + packet_words].sum()) for k, c in zip(counts, cuts, strict=True)
             ]
@@ -353,13 +351,15 @@ class Evt3Clock:
     def _quick_count(self, words, kind) -> int:
         """Events of these words when no vector mask is cut at the right edge."""
         n = int(np.count_nonzero(kind == EVT_ADDR_X))
-        is_vector = (kind == VECT_12) | (kind == VECT_8)
-        if is_vector.any():
-            masks = np.where(
-                kind == VECT_12, words & 0xFFF, np.where(kind == VECT_8, words & 0xFF, 0)
-            )
-            n += int(np.bitwise_count(masks).sum(dtype=np.int64))
+        if ((kind == VECT_12) | (kind == VECT_8)).any():
+            n += int(self._vector_bits(words, kind).sum(dtype=np.int64))
         return n
+
+    @staticmethod
+    def _vector_bits(words, kind):
+        """Set bits of each word's vector mask (12 for VECT_12, 8 for VECT_8, else none)."""
+        masks = (kind == VECT_12) * np.uint16(0xFFF) + (kind == VECT_8) * np.uint16(0xFF)
+        return np.bitwise_count(words & masks)
 
     def _counts(self, words, kind):
         """(events per event word (EVT_ADDR_X, VECT_12, VECT_8) of these words, in order;
