@@ -220,9 +220,9 @@ def test_the_faery_model_of_the_reference_is_faery(tmp_path_factory, spec):
 
 
 @settings(max_examples=int(os.environ.get("EVT3_EXAMPLES", 200)), deadline=None)
-@given(WORDS, st.integers(1, 9), st.sampled_from([False, True]))
+@given(WORDS, st.integers(1, 9), st.sampled_from([False, True]), st.sampled_from([1, 2, 16]))
 def test_packets_keep_faerys_times_only_where_they_are_openebs(
-    tmp_path_factory, spec, packet_words, regular_start
+    tmp_path_factory, spec, packet_words, regular_start, batch
 ):
     """Per packet the time base either says faery's times are right or gives its own;
     composed with faery's (its model), the result is the reference's in every case."""
@@ -235,13 +235,13 @@ def test_packets_keep_faerys_times_only_where_they_are_openebs(
     path = raw_file(tmp_path_factory.mktemp("pk") / "w.raw", words, (64, 16))
     offset = path.read_bytes().index(b"% end\n") + 6
     packets = Evt3Packets(path, offset=offset, width=64, packet_words=packet_words)
-    got, got_dropped, kept = [], 0, 0
+    packets.batch = batch  # packets checked at once
+    got, got_dropped = [], 0
     for start in range(0, len(words), packet_words):
         mine = [i for i, w in enumerate(at) if start <= w < start + packet_words]
         result = packets.next_packet(len(mine))
         if result is None:
             got += [faery_t[i] for i in mine]
-            kept += 1
         else:
             got_dropped += result[0]
             got += result[1].tolist()
@@ -249,6 +249,35 @@ def test_packets_keep_faerys_times_only_where_they_are_openebs(
     assert (got_dropped, got) == (dropped, [e[0] for e in ref])
     with pytest.raises(ValueError, match="more packets"):
         packets.next_packet(0)
+
+
+def test_a_regular_camera_stream_keeps_faerys_times_after_the_first_packet(tmp_path, monkeypatch):
+    """The shortcut is taken where it applies: only the first packet (before which nothing
+    is known) gets computed times on a stream without steps back; one with a marker-style
+    step back gets them for the packets from the step back until the step is over."""
+    from flash_jax.readers import evt3
+
+    rng = np.random.default_rng(6)
+    n = 40_000
+    t = np.sort(rng.integers(0, 2_000_000, n))
+    x, y, p = rng.integers(0, 640, n), rng.integers(0, 480, n), rng.integers(0, 2, n)
+    computed = []
+    real = evt3.Evt3Clock.feed
+
+    def spy(self, words):
+        computed.append(len(words))
+        return real(self, words)
+
+    monkeypatch.setattr(evt3.Evt3Clock, "feed", spy)
+    plain = raw_file(tmp_path / "plain.raw", encode(t, x, y, p), SIZE)
+    np.testing.assert_array_equal(load_events(plain).events["t"], t)
+    assert computed == [FAERY_PACKET_WORDS]
+    computed.clear()
+    words = encode(t, x, y, p, markers=[400])
+    assert words.tolist().index(th(400)) > FAERY_PACKET_WORDS  # not in the first packet
+    marked = raw_file(tmp_path / "marked.raw", words, SIZE)
+    np.testing.assert_array_equal(load_events(marked).events["t"], t)
+    assert 2 <= len(computed) <= 3  # the first packet, the marker's (and the next)
 
 
 def test_a_packet_with_another_event_count_is_refused(tmp_path):
