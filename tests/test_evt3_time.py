@@ -307,6 +307,17 @@ def test_t0_header_line_is_added_as_faery_does(tmp_path):
     assert faery_alone(path)["t"].tolist() == [1_000_000 + 4096 + 3]
 
 
+def test_data_that_faery_would_read_as_a_header_line_is_refused(tmp_path):
+    """faery's header is every leading '%' line that is valid UTF-8, also after '% end':
+    a first word 0x0A25 (bytes '%', newline) would be eaten. 0x8025 (bytes '%', 0x80: not
+    UTF-8) is not, and reads normally."""
+    ok = raw_file(tmp_path / "ok.raw", [th(0x025), tl(1), addr_x(2)], SIZE)
+    assert load_events(ok).events["t"].tolist() == [0x025 * 4096 + 1]
+    eaten = raw_file(tmp_path / "eaten.raw", [0x0A25, th(1), tl(1), addr_x(2)], SIZE)
+    with pytest.raises(ValueError, match="starts with a '%' byte, which faery 0.7.1 reads as"):
+        load_events(eaten)
+
+
 def test_event_count_disagreement_is_an_error(tmp_path, monkeypatch):
     """The times are matched to faery's events by count: a mismatch is refused, not shifted."""
     from flash_jax.readers import evt3

@@ -251,12 +251,14 @@ def iter_prophesee(
     guaranteed = FAERY_GUARANTEES if tuple(decoder.dimensions) == size else frozenset()
     # EVT3: faery's times are replaced by OpenEB's where they differ (flash_jax.readers.evt3);
     # those can step back, so such packets lose the order guarantee.
-    times = _evt3_packets(path, decoder.dimensions[0]) if version == "evt3" else None
+    times = None
     height = decoder.dimensions[1]
     try:
         with decoder:
             if fmt == "dat":
                 _check_dat_order(path)
+            if version == "evt3":
+                times = _evt3_packets(path, decoder.dimensions[0])
             while True:
                 try:
                     packet = next(decoder)
@@ -296,13 +298,17 @@ def iter_prophesee(
 
 
 def _evt3_packets(path, width) -> Evt3Packets:
-    """The OpenEB time base of an EVT3 file, cut into faery's packets (the body starts
-    after the ``%`` lines, which must end at ``% end`` when there is one; a ``% t0 N``
-    line adds N µs, as faery does)."""
+    """The OpenEB time base of an EVT3 file, cut into faery's packets (faery's body starts
+    after the leading UTF-8 lines that start with ``%``, which must end at ``% end`` when
+    there is one; a ``% t0 N`` line adds N µs, as faery does)."""
     header, _ = _header_end(path)
     with open(path, "rb") as fh:
-        faery_end = 0
+        faery_end = 0  # faery: every leading line that starts with '%' and is valid UTF-8
         for line in fh:
+            try:
+                line.decode("utf-8")
+            except UnicodeDecodeError:
+                break
             if not line.startswith(b"%"):
                 break
             faery_end += len(line)
