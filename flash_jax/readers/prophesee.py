@@ -1,25 +1,11 @@
 """Prophesee EVT2/EVT3 ``.raw`` and ``.dat`` files, and Event Stream ``.es``, via ``faery``.
 
-The bytes are decoded by `faery <https://github.com/aestream/faery>`_ (Rust,
-LGPL-3.0, maintained; install ``flash-jax[prophesee]``). faery was chosen
-over ``expelliarmus`` because it is maintained (expelliarmus' last release is
-from 2023), it also reads Event Stream ``.es``, and it decodes EVT3 time
-wrap-around (the 24-bit µs counter that rolls over every 16.78 s) on
-camera-rate streams, which expelliarmus 1.1.12 does not: on a 40 s EVT3 file
-written by faery (2 M events), expelliarmus returns wrong timestamps after
-the first wrap. No Prophesee decoder is written here.
+The bytes are decoded by `faery <https://github.com/aestream/faery>`_ 0.7.1
+(Rust, LGPL-3.0; install ``flash-jax[prophesee]``); why faery and not
+``expelliarmus``, and what was measured, is in
+``experiments/results/reader_speed/notes.md``.
 
-Known limit of faery 0.7.1, measured on faery-written EVT3 files with
-events every 100 µs and one silent gap: a gap of 70 ms across a wrap decodes
-exactly, gaps of 100 ms or more that straddle a wrap do not (later
-timestamps come back clamped), while such gaps away from a wrap are fine.
-Recordings with long silences (very sparse EVT3 streams) are misread by
-the decoder; the reader therefore counts the wraps of the raw time-high
-words itself (:func:`evt3_wraps_before_last_event`, one extra pass over the
-file) and raises ``ValueError`` instead of returning such a result. EVT2,
-DAT and ES are not affected.
-
-Formats and where the sensor size comes from:
+Formats, where the sensor size comes from, and the timestamps:
 
 * **EVT 2.0 / 3.0 ``.raw``** (Metavision/OpenEB cameras: Gen3, Gen4,
   IMX636): the ``% format EVT3;width=..;height=..`` or ``% geometry WxH``
@@ -29,16 +15,27 @@ Formats and where the sensor size comes from:
   ``evt_version=`` (``"evt2"`` or ``"evt3"``). Trigger words are skipped.
   EVT 2.1 (64-bit words, which IMX636 and GenX320 cameras can record) is
   refused by its header line with a ``ValueError``: faery 0.7.1 does not
-  decode it (it panics), and no other maintained decoder reads it. A panic
-  inside faery on any file also becomes a ``ValueError``.
-  Timestamps are the camera's µs since its start.
+  decode it (it panics). A panic inside faery on any file also becomes a
+  ``ValueError``. Timestamps are the camera's µs since its start (plus a
+  ``% t0`` header line's value, as faery adds it). **EVT 3.0** times follow
+  Prophesee's OpenEB decoder, not faery's: each TIME_LOW word taken as sent,
+  TIME_HIGH loops of the 24-bit counter counted by OpenEB's rule, events
+  before the first TIME_HIGH dropped (:mod:`flash_jax.readers.evt3`, which
+  also says which of faery's times are kept). Such times can step back:
+  unsorted streams raise unless ``sort=True``. x, y, polarity and the
+  number of events are faery's; the event count of every faery packet is
+  checked against the words (a mismatch is a ``ValueError``).
 * **DAT** (``% Data file containing CD events``, versions 1 and 2, event
   types ``cd`` and ``2d``): the ``% Width`` / ``% Height`` header lines,
   else ``sensor_size=``. The 4-bit payload is the polarity (must be 0/1).
 * **Event Stream ``.es``** (``Event Stream`` magic, v2): the header's
-  width and height. DVS streams are read as they are; ATIS streams keep
-  their change-detection events (exposure-measurement events are dropped);
-  generic and colour streams are refused.
+  width and height. The format counts y from the **bottom** row
+  (``sepia.hpp``: "y is 0 on the bottom"); the reader returns
+  ``height - 1 - y``, so row 0 is the top row as in every other format (as
+  faery's own ``events_stream_from_file`` does). DVS streams are read as
+  they are otherwise; ATIS streams keep their change-detection events
+  (exposure-measurement events are dropped); generic and colour streams are
+  refused.
 
 What faery 0.7.1 guarantees, and what is therefore not re-checked per event
 (tests in ``tests/test_readers_prophesee.py`` pin each point on hand-made
@@ -51,14 +48,16 @@ reader checks the file's own timestamps first (:func:`dat_first_decrease`,
 one blocked pass over a memory map) and refuses an unsorted file with a
 ``ValueError``: faery's clamped result would be silently wrong, and
 ``sort=True`` cannot recover it. A drop of more than 2**31 µs is the 32-bit
-counter rolling over (after 71.6 min), which faery decodes. EVT 2.0/3.0
-timestamps are split over time-high and per-event words, so checking them
-would mean decoding them: there faery's order is taken as it is. Polarity is
-a Rust bool (EVT, ES); the DAT payload is checked here. What remains per
-chunk is O(1): the record layout, ``t`` within int64, the order across
-chunk boundaries. The chunks are then joined by one
-byte copy. ``experiments/reader_speed.py`` measures faery alone against
-:func:`read_prophesee`.
+counter rolling over (after 71.6 min), which faery decodes. EVT 2.0
+timestamps are split over time-high and per-event words; there faery's
+order is taken as it is. EVT 3.0 packets whose times are computed here are
+checked for order like any other records. Polarity is a Rust bool (EVT,
+ES); the DAT payload is checked here. What remains per chunk is O(1): the
+record layout, ``t`` within int64, the order across chunk boundaries. The
+chunks are then joined by one byte copy. Cost: faery's decode, plus for
+EVT 3.0 one pass over the 16-bit words (O(words), temporaries of ~30 bytes
+per word of one 64 KiB packet); ``experiments/reader_speed.py`` measures
+faery alone against :func:`read_prophesee`.
 """
 
 from __future__ import annotations
@@ -77,11 +76,11 @@ from ._common import (
     percent_header_lines,
     resolve_sensor_size,
 )
+from .evt3 import Evt3Packets
 
 __all__ = [
     "PROPHESEE_FORMATS",
     "dat_first_decrease",
-    "evt3_wraps_before_last_event",
     "iter_prophesee",
     "read_prophesee",
 ]
@@ -189,8 +188,12 @@ def _open_decoder(faery, fmt, path, sensor_size, evt_version):
     return decoder, None
 
 
-def _records(fmt, packet, path):
-    """faery packet -> (structured records, polarity field name), or None to skip."""
+def _records(fmt, packet, path, height):
+    """faery packet -> (structured records, polarity field name), or None to skip.
+
+    Event Stream rows are flipped here (``y = height - 1 - y``): the format
+    counts y from the bottom row, flash_jax from the top.
+    """
     if fmt == "evt":
         packet = packet.get("events")
         if packet is None or len(packet) == 0:
@@ -209,8 +212,12 @@ def _records(fmt, packet, path):
         packet = packet[~packet["exposure"]]
         if len(packet) == 0:
             return None
-        return packet, "polarity"
-    return packet, "on"
+        name = "polarity"
+    else:
+        name = "on"
+    y = packet["y"]
+    np.subtract(height - 1, y, out=y)  # faery's decoder raised on y >= height: no wrap
+    return packet, name
 
 
 def iter_prophesee(
@@ -242,102 +249,99 @@ def iter_prophesee(
     # decode with; polarity is a Rust bool (EVT, ES) or the DAT payload checked in
     # _records. Those O(n) checks are then not repeated.
     guaranteed = FAERY_GUARANTEES if tuple(decoder.dimensions) == size else frozenset()
-    top = -1
-    with decoder:
-        if fmt == "dat":
-            _check_dat_order(path)
-        while True:
-            try:
-                packet = next(decoder)
-            except StopIteration:
-                break
-            except Exception as err:
-                raise ValueError(
-                    f"{path}: faery cannot decode the events ({err}): truncated or corrupt "
-                    "file, or a sensor_size smaller than the recording"
-                ) from None
-            except BaseException as err:
-                if not is_rust_panic(err):
-                    raise
-                raise ValueError(
-                    f"{path}: faery failed while decoding (a Rust panic: {str(err)[:200]}); "
-                    "this file cannot be read with faery 0.7.1"
-                ) from None
-            recs = _records(fmt, packet, path)
-            if recs is None:
-                continue
-            if sort and version == "evt3":  # chunks are sorted one by one: track the max
-                top = max(top, int(recs[0]["t"].max()))
-            chunk = assembler.add_records(recs[0], p=recs[1], guaranteed=guaranteed)
-            if chunk is not None and len(chunk):
-                yield chunk
-            if assembler.past_end:
-                return
-    if version == "evt3" and assembler.last_t is not None:
-        _check_evt3_wraps(path, top if sort else assembler.last_t)
-
-
-_WRAP = 1 << 24  # EVT3 timestamps are 24-bit µs counters
-
-
-def evt3_wraps_before_last_event(path, *, block_words: int = 1 << 18) -> int:
-    """How often the EVT3 time-high words wrap before the file's last CD event word.
-
-    An independent count from the raw 16-bit words (type ``0x8`` = TIME_HIGH,
-    12 bits; ``0x2``/``0x4``/``0x5`` = event words), read through a memory map
-    (no copy of the file) in blocks of ``block_words`` words (temporaries:
-    ~3 bytes per word of one block, per thread): the last event word is found
-    from the end, then the time-high values before it are taken out block by
-    block, over contiguous ranges of the file on the available cores
-    (:mod:`flash_jax.parallel`), and their decreases counted. The ``%`` header
-    lines are skipped.
-    """
-    block_words = check_int("block_words", block_words, minimum=1)
-    header, size = _header_end(path)
-    n_words = (size - header) // 2
-    if n_words == 0:
-        return 0
-    words = np.memmap(path, dtype="<u2", mode="r", offset=header, shape=(n_words,))
+    # EVT3: faery's times are replaced by OpenEB's where they differ (flash_jax.readers.evt3);
+    # those can step back, so such packets lose the order guarantee.
+    times = None
+    height = decoder.dimensions[1]
     try:
-        last_event = _last_event_word(words)
-        if last_event is None:
-            return 0
-        th = np.concatenate(
-            map_ranges(
-                functools.partial(_time_high_values, words, block_words),
-                last_event,
-                block=block_words,
-                min_range=4 * block_words,
-            )
-        )
-        return int(np.count_nonzero(th[1:] < th[:-1]))
+        with decoder:
+            if fmt == "dat":
+                _check_dat_order(path)
+            if version == "evt3":
+                times = _evt3_packets(path, decoder.dimensions[0])
+            while True:
+                try:
+                    packet = next(decoder)
+                except StopIteration:
+                    break
+                except Exception as err:
+                    raise ValueError(
+                        f"{path}: faery cannot decode the events ({err}): truncated or corrupt "
+                        "file, or a sensor_size smaller than the recording"
+                    ) from None
+                except BaseException as err:
+                    if not is_rust_panic(err):
+                        raise
+                    raise ValueError(
+                        f"{path}: faery failed while decoding (a Rust panic: {str(err)[:200]}); "
+                        "this file cannot be read with faery 0.7.1"
+                    ) from None
+                trusted = guaranteed
+                if times is not None and _retime_evt3(times, packet, path):
+                    trusted = guaranteed - {"sorted"}
+                recs = _records(fmt, packet, path, height)
+                if recs is None:
+                    continue
+                chunk = assembler.add_records(recs[0], p=recs[1], guaranteed=trusted)
+                if chunk is not None and len(chunk):
+                    yield chunk
+                if assembler.past_end:
+                    return
+            if times is not None and times.words_left():
+                raise ValueError(
+                    f"{path}: {times.words_left()} EVT3 words are left after faery's last "
+                    "packet; the file cannot be read consistently"
+                )
     finally:
-        del words
+        if times is not None:
+            times.close()
 
 
-def _time_high_values(words, block_words, lo, hi):
-    """The 12-bit values of the TIME_HIGH words among ``words[lo:hi]``, in order."""
-    parts = [np.empty(0, np.uint16)]
-    for start in range(lo, hi, block_words):
-        seg = words[start : min(hi, start + block_words)]
-        parts.append(seg[(seg >> 12) == 0x8] & 0xFFF)
-    return np.concatenate(parts)
+def _evt3_packets(path, width) -> Evt3Packets:
+    """The OpenEB time base of an EVT3 file, cut into faery's packets (faery's body starts
+    after the leading UTF-8 lines that start with ``%``, which must end at ``% end`` when
+    there is one; a ``% t0 N`` line adds N µs, as faery does)."""
+    header, _ = _header_end(path)
+    with open(path, "rb") as fh:
+        faery_end = 0  # faery: every leading line that starts with '%' and is valid UTF-8
+        for line in fh:
+            try:
+                line.decode("utf-8")
+            except UnicodeDecodeError:
+                break
+            if not line.startswith(b"%"):
+                break
+            faery_end += len(line)
+        fh.seek(0)
+        head = fh.read(min(faery_end, 1 << 16))
+    if faery_end != header:
+        raise ValueError(
+            f"{path}: the EVT3 data after '% end' starts with a '%' byte, which faery 0.7.1 "
+            "reads as a header line; the file cannot be read consistently"
+        )
+    t0 = 0
+    for line in percent_header_lines(head):
+        parts = line[1:].replace(";", " ").split()
+        if len(parts) > 1 and parts[0] == "t0" and parts[1].isdigit():
+            t0 = int(parts[1])
+    return Evt3Packets(path, offset=header, width=width, t0=t0)
 
 
-def _last_event_word(words):
-    """Index of the last CD event word (types 0x2, 0x4, 0x5), searched from the end in
-    growing windows (events are dense, so this reads only the tail)."""
-    n = len(words)
-    width = 1024
-    while True:
-        lo = max(0, n - width)
-        kinds = words[lo:] >> 12
-        hits = np.flatnonzero((kinds == 0x2) | (kinds == 0x4) | (kinds == 0x5))
-        if hits.size:
-            return lo + int(hits[-1])
-        if lo == 0:
-            return None
-        width *= 8
+def _retime_evt3(times: Evt3Packets, packet: dict, path) -> bool:
+    """Give the events of one faery EVT3 packet OpenEB's times where faery's differ, in
+    place (dropping those before the first TIME_HIGH); whether any were replaced."""
+    events = packet.get("events")
+    try:
+        retimed = times.next_packet(0 if events is None else len(events))
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}; the file cannot be read consistently") from None
+    if retimed is None or events is None:
+        return False
+    dropped, t = retimed
+    events = events[dropped:]
+    events["t"] = t
+    packet["events"] = events
+    return True
 
 
 def _header_end(path) -> tuple[int, int]:
@@ -420,18 +424,6 @@ def _check_dat_order(path) -> None:
         )
 
 
-def _check_evt3_wraps(path, last_t: int) -> None:
-    """Refuse faery's result when it lost EVT3 time wraps (its known 0.7.1 limit)."""
-    expected = evt3_wraps_before_last_event(path)
-    if last_t // _WRAP < expected:
-        raise ValueError(
-            f"{path}: faery decoded the EVT3 stream up to t = {last_t} µs, but its time-high "
-            f"words wrap {expected} time(s) before the last event (so t >= {expected * _WRAP} "
-            "µs): faery 0.7.1 misdecodes silences of ~0.1 s or more across a 2**24 µs wrap; "
-            "this file cannot be read exactly with it"
-        )
-
-
 def read_prophesee(
     path, *, format, sensor_size=None, sort=False, t_range_us=None, evt_version=None
 ) -> EventFile:
@@ -445,7 +437,9 @@ def read_prophesee(
         header has one, required when it has none (module docstring).
       sort: sort unsorted timestamps (stable) instead of raising.
       t_range_us: optional ``(t0, t1)`` µs, keeps ``t0 <= t < t1``; decoding
-        stops at the first chunk past ``t1`` when the stream is sorted.
+        stops at the first chunk past ``t1`` when the stream is sorted (EVT
+        3.0 times can step back: one that falls below ``t1`` again after that
+        chunk is not read).
       evt_version: ``"evt2"``/``"evt3"`` for ``.raw`` headers that do not say.
 
     Returns:
@@ -454,7 +448,8 @@ def read_prophesee(
 
     Raises:
       FileNotFoundError, ValueError (unreadable header, no size and no
-      ``sensor_size``, corrupt data, unsorted, outside the sensor),
+      ``sensor_size``, corrupt data, unsorted, outside the sensor, EVT 3.0
+      words that yield another number of events than faery decoded),
       ImportError (no faery).
     """
     if evt_version is not None and not isinstance(evt_version, str):
