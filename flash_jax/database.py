@@ -70,6 +70,11 @@ class ReferenceDatabase:
       positions: float64 ``(n, d)`` or None.
       position_kind: one of ``metres, latlon, percent, frame`` or None.
       metadata: free-form str/number facts (source, traverse name, ...).
+      ref_offset: global index of row 0: 0, or ``a`` for the rows ``[a, b)``
+        of a file read by ``load(path, refs=slice(a, b))``, whose row ``j``
+        is reference ``ref_offset + j`` of the file (the indices a search of
+        this part returns are local: add ``ref_offset``). Not saved: a
+        saved part is a database of its own rows.
     """
 
     packed: np.ndarray
@@ -79,6 +84,7 @@ class ReferenceDatabase:
     positions: np.ndarray | None = None
     position_kind: str | None = None
     metadata: dict = field(default_factory=dict)
+    ref_offset: int = 0
     _layouts: _Layouts = field(default_factory=lambda: _Layouts(), repr=False, compare=False)
 
     def __post_init__(self):
@@ -146,6 +152,10 @@ class ReferenceDatabase:
         if not isinstance(self.metadata, dict):
             raise TypeError(f"metadata must be a dict, got {type(self.metadata).__name__}")
         check_metadata(self.metadata)
+        offset = self.ref_offset
+        if isinstance(offset, bool) or not isinstance(offset, int | np.integer) or offset < 0:
+            raise ValueError(f"ref_offset must be an int >= 0, got {offset!r}")
+        object.__setattr__(self, "ref_offset", int(offset))
         object.__setattr__(self, "packed", packed)
         object.__setattr__(self, "popcounts", pops)
         object.__setattr__(self, "times_us", times)
@@ -442,14 +452,19 @@ class ReferenceDatabase:
         return write_database(self, path)
 
     @classmethod
-    def load(cls, path) -> ReferenceDatabase:
+    def load(cls, path, *, refs: slice | None = None) -> ReferenceDatabase:
         """Read a database written by :meth:`save`, every field checked before use.
+
+        ``refs=slice(a, b)`` reads only references ``[a, b)`` (a partial load,
+        e.g. one process's share of a map split over processes; the file's
+        size: :func:`flash_jax.database_file.database_size`): the result
+        holds those rows, with ``ref_offset = a``.
 
         The checks and the errors: :func:`flash_jax.database_file.read_database`;
         fields that read but do not form a valid database raise ValueError
         naming the file.
         """
-        fields = read_database(path)
+        fields = read_database(path, refs=refs)
         try:
             return cls(**fields)
         except (TypeError, ValueError) as err:

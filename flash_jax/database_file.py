@@ -22,6 +22,7 @@ __all__ = [
     "DATABASE_FORMAT",
     "DATABASE_FORMAT_VERSION",
     "check_metadata",
+    "database_size",
     "read_database",
     "write_database",
 ]
@@ -98,8 +99,17 @@ def _chunk_rows(db) -> int:
     return max(1, min(len(db), (1 << 20) // (4 * db.config.n_words)))
 
 
-def read_database(path) -> dict:
+def read_database(path, *, refs: slice | None = None) -> dict:
     """The fields of the database file at ``path``: keyword arguments of ``ReferenceDatabase``.
+
+    ``refs``: None for every reference, or ``slice(a, b)`` (``0 <= a <= b <=
+    n_frames``, step 1; None ends mean 0 and ``n_frames``) for rows ``[a,
+    b)`` only (a partial load, see :func:`check_row_range`): only those rows
+    of ``packed``, ``popcounts``, ``times_us`` and ``positions`` are read
+    (HDF5 hyperslabs; the chunks they touch are read and their Fletcher-32
+    checksums verified), the memory check counts those rows, and the result
+    has ``ref_offset = a`` (0 for a whole load), so row ``j`` is reference
+    ``a + j`` of the file.
 
     Everything is checked before it is used: attribute types and ranges,
     dataset kinds, dtypes and shapes against ``n_frames``, the memory the
@@ -118,10 +128,14 @@ def read_database(path) -> dict:
         is missing or malformed, shapes disagree with the attributes, or
         the stored popcounts do not match the frames); the message names
         the file and the field.
-      MemoryLimitError: the declared frames need more memory than the limit.
+      MemoryLimitError: the declared frames (or the rows of ``refs``) need
+        more memory than the limit.
+      TypeError: ``refs`` is not a slice.
     """
     import h5py
 
+    if refs is not None and not isinstance(refs, slice):
+        raise TypeError(f"refs must be None or a slice(start, stop), got {type(refs).__name__}")
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no reference database at {path}")
@@ -194,10 +208,11 @@ def read_database(path) -> dict:
                         f"{path}: the attributes fail their checksum ({_ATTRS_DIGEST}; "
                         "corrupt or edited file)"
                     )
+            lo, hi = (0, n) if refs is None else check_row_range(refs, n, what=str(path))
             per_frame = sum(ds.dtype.itemsize * int(np.prod(ds.shape[1:])) for ds in dsets.values())
             check_allocation(
                 f"{path}",
-                n,
+                hi - lo,
                 per_frame,
                 unit="frames",
                 advice="the file declares too many "
@@ -206,7 +221,7 @@ def read_database(path) -> dict:
             arrays = {}
             for name, ds in dsets.items():
                 try:
-                    arrays[name] = ds[...]
+                    arrays[name] = ds[...] if refs is None else ds[lo:hi]
                 except OSError as err:
                     raise ValueError(
                         f"{path}: dataset {name!r} fails its checksum or cannot be read "
@@ -224,7 +239,69 @@ def read_database(path) -> dict:
         "positions": arrays.get("positions"),
         "position_kind": kind,
         "metadata": metadata,
+        "ref_offset": lo,
     }
+
+
+# --------------------------------------------------------------------------- partial reads
+
+
+def check_row_range(refs: slice, n: int, *, what: str = "the database") -> tuple[int, int]:
+    """``(a, b)`` of ``refs = slice(a, b)`` checked against ``n`` references.
+
+    ``a``/``b`` None mean 0/``n``; plain ints with ``0 <= a <= b <= n`` and
+    step None or 1 (no negative or clipped ends: a partial load names the
+    rows it wants exactly).
+
+    Raises:
+      TypeError: non-integer ends or step.
+      ValueError: a step other than 1, ends out of order or outside ``[0, n]``.
+    """
+    ends = []
+    for name, value, default in (("start", refs.start, 0), ("stop", refs.stop, n)):
+        if value is None:
+            value = default
+        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+            raise TypeError(f"refs.{name} must be an int or None, got {value!r}")
+        ends.append(int(value))
+    if refs.step is not None and (
+        isinstance(refs.step, bool) or not isinstance(refs.step, int | np.integer) or refs.step != 1
+    ):
+        raise ValueError(f"refs must be contiguous rows (step 1), got step {refs.step!r}")
+    a, b = ends
+    if not 0 <= a <= b <= n:
+        raise ValueError(
+            f"refs = slice({a}, {b}) is not a range of rows of {what}, which holds {n:,} "
+            f"references (need 0 <= start <= stop <= {n:,})"
+        )
+    return a, b
+
+
+def database_size(path) -> int:
+    """References in the database file at ``path`` (its ``n_frames``), read from the header.
+
+    For splitting a file into partial loads before reading any rows; the
+    file's other fields are checked when rows are read (:func:`read_database`).
+
+    Raises:
+      FileNotFoundError: no such file.
+      ValueError: not a readable flash_jax database file.
+    """
+    import h5py
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no reference database at {path}")
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder, not a reference database file")
+    try:
+        with h5py.File(path, "r") as f:
+            fmt = f.attrs.get("format")
+            if not (isinstance(fmt, str) and fmt == DATABASE_FORMAT):
+                raise ValueError(f"{path} is not a flash_jax reference database (format={fmt!r})")
+            return _int_attr(path, f.attrs, "n_frames", minimum=0)
+    except OSError as err:
+        raise ValueError(f"{path} is not a readable HDF5 file (truncated or corrupt?): {err}")
 
 
 _INTEGRITY = "fletcher32"
