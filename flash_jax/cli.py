@@ -199,17 +199,20 @@ def cmd_index(args) -> int:
 
 
 def cmd_query(args) -> int:
-    from .atomic import atomic_path
+    import os
+
     from .database import ReferenceDatabase
+    from .search.distributed import ENV_COORDINATOR
 
     _check_output_file(args.out, "--out")
+    if args.processes is not None and args.processes < 1:
+        raise CliError(f"--processes must be >= 1, got {args.processes}")
+    if args.distributed or os.environ.get(ENV_COORDINATOR):
+        return _query_worker(args)
+    if args.processes is not None and args.processes > 1:
+        return _query_launch(args)
     db = ReferenceDatabase.load(args.database)
-    if args.sensor_size is not None and tuple(args.sensor_size) != db.config.sensor_size:
-        w, h = db.config.sensor_size
-        raise CliError(
-            f"--sensor-size {args.sensor_size[0]}x{args.sensor_size[1]} differs from the "
-            f"{w}x{h} sensor the database {args.database} was built from"
-        )
+    _check_query_sensor(args, db)
     ef = _load(args.events, args.sensor_size or db.config.sensor_size, args.format)
     # the events' sensor reaches the framing: another sensor is refused, never re-gridded
     idx, score, starts = db.match_events(
@@ -217,24 +220,119 @@ def cmd_query(args) -> int:
     )
     if len(idx) == 0:
         raise CliError(f"{args.events} holds no complete query window")
-    with atomic_path(args.out) as tmp, open(tmp, "w") as f:
+    positions = None if db.positions is None else db.positions[idx]
+    _write_matches(args.out, idx, score, starts, db.times_us[idx], positions)
+    print(f"matched {len(idx):,} query windows against {len(db):,} references -> {args.out}")
+    return 0
+
+
+def _check_query_sensor(args, db) -> None:
+    if args.sensor_size is not None and tuple(args.sensor_size) != db.config.sensor_size:
+        w, h = db.config.sensor_size
+        raise CliError(
+            f"--sensor-size {args.sensor_size[0]}x{args.sensor_size[1]} differs from the "
+            f"{w}x{h} sensor the database {args.database} was built from"
+        )
+
+
+def _write_matches(out, idx, score, starts, ref_times, ref_positions) -> None:
+    """The matches CSV of ``flash-vpr query``, written atomically."""
+    from .atomic import atomic_path
+
+    with atomic_path(out) as tmp, open(tmp, "w") as f:
         cols = ["query", "t_start_us", "match", "score", "ref_t_start_us"]
-        if db.positions is not None:
-            cols += [f"ref_position_{j}" for j in range(db.positions.shape[1])]
+        if ref_positions is not None:
+            cols += [f"ref_position_{j}" for j in range(ref_positions.shape[1])]
         f.write(",".join(cols) + "\n")
         for q in range(len(idx)):
-            r = int(idx[q])
             vals = [
                 str(q),
                 repr(float(starts[q])),
-                str(r),
+                str(int(idx[q])),
                 f"{float(score[q]):.6g}",
-                repr(float(db.times_us[r])),
+                repr(float(ref_times[q])),
             ]
-            if db.positions is not None:
-                vals += [repr(float(v)) for v in db.positions[r]]
+            if ref_positions is not None:
+                vals += [repr(float(v)) for v in ref_positions[q]]
             f.write(",".join(vals) + "\n")
-    print(f"matched {len(idx):,} query windows against {len(db):,} references -> {args.out}")
+
+
+def _query_launch(args) -> int:
+    """``--processes N`` on one machine: N local processes of one distributed query."""
+    from .search.distributed import launch_local
+
+    command = [sys.executable, "-m", "flash_jax.cli"] + (["--debug"] if args.debug else [])
+    command += ["query", str(args.database), str(args.events), "--out", str(args.out)]
+    command += ["--layout", args.layout, "--timeout", repr(args.timeout)]
+    command += ["--processes", str(args.processes)] + (["--no-rac"] if args.no_rac else [])
+    if args.sensor_size is not None:
+        command += ["--sensor-size", f"{args.sensor_size[0]}x{args.sensor_size[1]}"]
+    if args.format is not None:
+        command += ["--format", args.format]
+    result = launch_local(command, args.processes, capture_stdout=True)
+    if not result.ok:
+        rank = result.failed
+        if rank is None:
+            raise CliError(f"the {args.processes} query processes did not finish")
+        lines = [ln for ln in result.stderr[rank].splitlines() if ln.strip()]
+        said = [ln for ln in lines if ln.startswith("flash-vpr: error: ")]
+        why = said[-1][len("flash-vpr: error: ") :] if said else (lines[-1] if lines else "")
+        code = result.returncodes[rank]
+        raise CliError(
+            f"process {rank} of {args.processes} failed first (exit {code}), the others were "
+            f"stopped: {why or 'no message'}"
+        )
+    for line in result.stdout[0].splitlines():
+        if not line.startswith("[Gloo]"):  # the collectives' connection notices
+            print(line)
+    return 0
+
+
+def _query_worker(args) -> int:
+    """One process of a distributed query: its part of the database, every query."""
+    import os
+
+    from .search import distributed as dist
+
+    rank, n = dist.initialize(timeout_s=args.timeout)
+    try:
+        if args.processes is not None and args.processes != n:
+            raise CliError(f"--processes {args.processes} but the distributed run has {n}")
+        return _query_part(args, dist, rank, n)
+    except Exception as err:
+        if args.debug:
+            raise
+        kind = "" if isinstance(err, USER_ERRORS) else f"internal error ({type(err).__name__}) "
+        print(f"flash-vpr: error: {kind}{_one_line(err)}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(1)  # not JAX's shutdown barrier, which waits for the peers (up to --timeout)
+
+
+def _query_part(args, dist, rank: int, n: int) -> int:
+    import numpy as np
+
+    from .database import ReferenceDatabase
+    from .database_file import database_size
+
+    rows = dist.process_slice(database_size(args.database))
+    part = ReferenceDatabase.load(args.database, refs=rows)
+    _check_query_sensor(args, part)
+    ef = _load(args.events, args.sensor_size or part.config.sensor_size, args.format)
+    packed, starts = part.query_frames(ef.events, sensor_size=ef.sensor_size)
+    if len(packed) == 0:
+        raise CliError(f"{args.events} holds no complete query window")
+    layout = "hybrid" if args.layout == "auto" else args.layout
+    index = dist.DistributedIndex.from_database(part, layout=layout)
+    idx, score = index.search(packed, rac=not args.no_rac, frame_size=part.config.frame_size)
+    idx = np.asarray(idx)
+    times = index.take(part.times_us, idx)
+    positions = None if part.positions is None else index.take(part.positions, idx)
+    if rank == 0:
+        _write_matches(args.out, idx, np.asarray(score), starts, times, positions)
+        print(
+            f"matched {len(idx):,} query windows against {index.n_refs:,} references "
+            f"({n} processes) -> {args.out}"
+        )
     return 0
 
 
@@ -738,6 +836,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="search layout: the dense kernel (default), the transposed index (fast for sparse, "
         "sub-ms windows; built on the fly, ~10 s per 10^6 references) or auto (per batch); "
         "all give the same matches",
+    )
+    p.add_argument(
+        "--processes",
+        type=int,
+        default=None,
+        help="split the database over N local processes (a distributed run on this machine; "
+        "on several hosts run the command on each with JAX_COORDINATOR_ADDRESS, "
+        "JAX_NUM_PROCESSES and JAX_PROCESS_ID set); the same matches",
+    )
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join a distributed run from the environment (JAX_* variables, or SLURM / Open "
+        "MPI as jax.distributed detects them); implied when JAX_COORDINATOR_ADDRESS is set",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=60.0,
+        help="distributed runs: seconds to wait for the coordinator, and to notice a dead "
+        "process (default 60)",
     )
     event_options(p)
 

@@ -14,7 +14,6 @@ import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -86,19 +85,18 @@ def _inputs():
     return {"refs": refs, "queries": queries, "none": queries[:0]}
 
 
-# sizes per process count: even, uneven, with empty parts
+# sizes per process count: even, uneven (a part smaller than k), with empty parts; each
+# (layout, k, rac) compiles its kernels once per process, so the cases are few
 CASES = [
     {"name": "dense_top1_rac", "layout": "dense", "k": None, "rac": True, "take": True,
      "sizes": {"2": [21, 20], "3": [14, 14, 13]}},
     {"name": "dense_top3_norac_uneven", "layout": "dense", "k": 3, "rac": False,
-     "sizes": {"2": [4, 37], "3": [13, 1, 27]}},
+     "sizes": {"2": [2, 39], "3": [13, 1, 27]}},
     {"name": "transposed_top1_rac_uneven", "layout": "transposed", "k": None, "rac": True,
      "sizes": {"2": [36, 5], "3": [20, 8, 13]}},
-    {"name": "transposed_top4_rac_empty_part", "layout": "transposed", "k": 4, "rac": True,
+    {"name": "transposed_top4_norac_empty_part", "layout": "transposed", "k": 4, "rac": False,
      "sizes": {"2": [0, 41], "3": [20, 0, 21]}},
-    {"name": "dense_k_past_a_part", "layout": "dense", "k": 6, "rac": True,
-     "sizes": {"2": [2, 39], "3": [3, 35, 3]}},
-    {"name": "empty_queries", "layout": "dense", "k": 2, "rac": True, "queries": "none",
+    {"name": "empty_queries", "layout": "dense", "k": 3, "rac": False, "queries": "none",
      "sizes": {"2": [20, 21], "3": [10, 10, 21]}},
 ]  # fmt: skip
 
@@ -319,3 +317,65 @@ def test_launch_local_stops_the_others_when_one_fails():
     assert result.returncodes[0] != 0 and result.returncodes[2] != 0  # stopped, not waited for
     assert time.monotonic() - t0 < 30
 
+
+# ------------------------------------------------------------------ the command line
+
+
+def _cli_database(tmp_path):
+    """The 7-window clip of test_cli, indexed, with 2-D positions (exact float64 values)."""
+    from test_cli import EVENTS, SENSOR
+
+    from flash_jax import ReferenceDatabase
+    from flash_jax.readers import save_events
+
+    events = tmp_path / "events.h5"
+    save_events(events, EVENTS, sensor_size=SENSOR)
+    db = ReferenceDatabase.from_events(EVENTS, "0.25ms", sensor_size=SENSOR, frame_size=(16, 8))
+    n = len(db)
+    positions = np.stack([np.arange(n) * 1.1, np.arange(n) / 3.0], axis=1)
+    db = ReferenceDatabase(
+        packed=db.packed,
+        popcounts=db.popcounts,
+        times_us=db.times_us,
+        config=db.config,
+        positions=positions,
+        position_kind="metres",
+    )
+    db.save(tmp_path / "db.h5")
+    return tmp_path / "db.h5", events
+
+
+def _flash_vpr(*argv):
+    return subprocess.run(
+        [sys.executable, "-m", "flash_jax.cli", *map(str, argv)],
+        capture_output=True,
+        text=True,
+        timeout=RUN_TIMEOUT_S,
+    )
+
+
+def test_query_with_processes_writes_the_single_process_matches(tmp_path):
+    db, events = _cli_database(tmp_path)
+    one, three = tmp_path / "one.csv", tmp_path / "three.csv"
+    done = _flash_vpr("query", db, events, "--out", one)
+    assert done.returncode == 0, done.stderr
+    # 7 references over 3 processes: parts of 3, 3 and 1; winners on every part
+    done = _flash_vpr("query", db, events, "--out", three, "--processes", 3, "--timeout", 60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines() == [
+        f"matched 7 query windows against 7 references (3 processes) -> {three}"
+    ]
+    assert three.read_text() == one.read_text()  # the same CSV, byte for byte
+    matches = [int(line.split(",")[2]) for line in one.read_text().splitlines()[1:]]
+    assert set(matches) & {0, 1, 2} and set(matches) & {3, 4, 5} and 6 in matches
+
+
+def test_query_with_processes_fails_in_one_line_and_writes_nothing(tmp_path):
+    db, _ = _cli_database(tmp_path)
+    out = tmp_path / "m.csv"
+    done = _flash_vpr("query", db, tmp_path / "missing.h5", "--out", out, "--processes", 2)
+    assert done.returncode == 1
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("flash-vpr: error: process "), done.stderr
+    assert "of 2 failed first" in lines[0] and "missing.h5" in lines[0]
+    assert not out.exists()

@@ -67,7 +67,6 @@ import contextlib
 import os
 import socket
 import subprocess
-import sys
 import tempfile
 import time
 import zlib
@@ -241,11 +240,8 @@ def initialize(
         except RuntimeError as err:
             raise DistributedError(f"the JAX distributed runtime did not start: {err}") from None
         return jax.process_index(), jax.process_count()
-    missing = [
-        name
-        for name, value in ((ENV_COORDINATOR, address), (ENV_NUM_PROCESSES, n), (ENV_PROCESS_ID, rank))
-        if value is None
-    ]
+    given = ((ENV_COORDINATOR, address), (ENV_NUM_PROCESSES, n), (ENV_PROCESS_ID, rank))
+    missing = [name for name, value in given if value is None]
     if missing:
         raise ValueError(f"a distributed run needs {', '.join(missing)} as well")
     n = check_positive("num_processes", n)
@@ -620,6 +616,8 @@ class LaunchResult:
       returncodes: every process's exit status (negative: killed by that
         signal; processes stopped because another failed are included).
       stderr: every process's standard error (text).
+      stdout: every process's standard output (text; empty strings unless
+        captured).
       failed: rank of the first process seen failing (None: all succeeded).
       timed_out: the whole run passed ``timeout_s`` and was stopped.
     """
@@ -628,6 +626,7 @@ class LaunchResult:
     stderr: tuple[str, ...]
     failed: int | None
     timed_out: bool = False
+    stdout: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -641,16 +640,17 @@ def launch_local(
     env: Mapping[str, str] | None = None,
     timeout_s: float | None = None,
     grace_s: float = 5.0,
+    capture_stdout: bool = False,
 ) -> LaunchResult:
     """Run ``command`` as ``n_processes`` local processes of one distributed run.
 
     Each copy gets :data:`ENV_COORDINATOR` (``127.0.0.1`` and a free port),
     :data:`ENV_NUM_PROCESSES` and :data:`ENV_PROCESS_ID` in its environment
-    (plus ``env``), so :func:`initialize` joins them; standard output is
-    inherited, standard error captured. As soon as one process exits with
-    a non-zero status, or ``timeout_s`` passes, the others are sent SIGTERM
-    and, ``grace_s`` later, SIGKILL: the call never waits on a run that has
-    already failed.
+    (plus ``env``), so :func:`initialize` joins them; standard error is
+    captured, standard output inherited or captured (``capture_stdout``).
+    As soon as one process exits with a non-zero status, or ``timeout_s``
+    passes, the others are sent SIGTERM and, ``grace_s`` later, SIGKILL: the
+    call never waits on a run that has already failed.
 
     Args:
       command: the program and its arguments (e.g. ``[sys.executable, "job.py"]``).
@@ -672,11 +672,16 @@ def launch_local(
     start = time.monotonic()
     with contextlib.ExitStack() as stack:
         logs = [stack.enter_context(tempfile.TemporaryFile("w+")) for _ in range(n)]
+        outs = [
+            stack.enter_context(tempfile.TemporaryFile("w+")) if capture_stdout else None
+            for _ in range(n)
+        ]
         procs = []
         try:
             for rank in range(n):
                 child = {**base, ENV_PROCESS_ID: str(rank)}
-                procs.append(subprocess.Popen(command, env=child, stderr=logs[rank]))
+                out, err = outs[rank], logs[rank]
+                procs.append(subprocess.Popen(command, env=child, stdout=out, stderr=err))
             failed, timed_out = None, False
             while failed is None and any(p.poll() is None for p in procs):
                 for rank, p in enumerate(procs):
@@ -693,11 +698,20 @@ def launch_local(
         finally:
             _stop(procs, grace_s)
         codes = tuple(int(p.returncode) for p in procs)
-        texts = []
-        for log in logs:
-            log.seek(0)
-            texts.append(log.read())
-    return LaunchResult(returncodes=codes, stderr=tuple(texts), failed=failed, timed_out=timed_out)
+        texts = {}
+        for name, files in (("stderr", logs), ("stdout", outs)):
+            texts[name] = []
+            for log in files:
+                if log is not None:
+                    log.seek(0)
+                texts[name].append("" if log is None else log.read())
+    return LaunchResult(
+        returncodes=codes,
+        stderr=tuple(texts["stderr"]),
+        stdout=tuple(texts["stdout"]),
+        failed=failed,
+        timed_out=timed_out,
+    )
 
 
 def _stop(procs, grace_s: float) -> None:
@@ -711,4 +725,3 @@ def _stop(procs, grace_s: float) -> None:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
-
