@@ -559,3 +559,120 @@ def test_index_is_built_once_per_layout_and_shared(db):
     with pytest.raises(ValueError, match="layout"):
         db.index(layout="bitsliced")
     assert db.subsample(2).index(layout="dense") is not dense
+
+
+# --------------------------------------------------------------------------- partial loads
+
+
+def _multi_chunk_db(tmp_path):
+    """250 full-resolution references (2812 words): 93 rows per HDF5 chunk, 3 chunks."""
+    cfg = FrameConfig(sensor_size=(346, 260), frame_size=(346, 260), window_us=125)
+    rng = np.random.default_rng(5)
+    bits = np.zeros((250, cfg.n_words * 32), bool)
+    bits[:, : cfg.n_pixels] = rng.random((250, cfg.n_pixels)) < 0.01
+    packed = np.packbits(bits, axis=1, bitorder="little").view("<u4").astype(np.uint32)
+    db = ReferenceDatabase(
+        packed=packed,
+        popcounts=np.bitwise_count(packed).sum(axis=1),
+        times_us=np.arange(250) * 125.0 + 0.5,
+        config=cfg,
+        positions=rng.normal(size=(250, 3)),
+        position_kind="metres",
+        metadata={"source": "partial"},
+    )
+    path = db.save(tmp_path / "db.h5")
+    with h5py.File(path, "r") as f:
+        assert f["packed"].chunks[0] == 93  # the chunking the tests below rely on
+    return db, path
+
+
+@pytest.mark.parametrize(
+    "refs, rows",
+    [(slice(0, 250), (0, 250)), (slice(40, 200), (40, 200)), (slice(None, 7), (0, 7)),
+     (slice(249, None), (249, 250)), (slice(93, 93), (93, 93)), (slice(10, 11, 1), (10, 11))],
+    ids=["whole", "across-chunks", "open-start", "open-stop", "empty", "step-1"],
+)  # fmt: skip
+def test_partial_load_reads_exactly_those_rows(tmp_path, refs, rows):
+    from flash_jax.database_file import database_size
+
+    db, path = _multi_chunk_db(tmp_path)
+    a, b = rows
+    part = ReferenceDatabase.load(path, refs=refs)
+    assert database_size(path) == 250
+    assert len(part) == b - a and part.ref_offset == a
+    np.testing.assert_array_equal(part.packed, db.packed[a:b])
+    np.testing.assert_array_equal(part.popcounts, db.popcounts[a:b])
+    np.testing.assert_array_equal(part.times_us, db.times_us[a:b])
+    np.testing.assert_array_equal(part.positions, db.positions[a:b])
+    assert part.config == db.config and part.metadata == db.metadata
+    assert part.position_kind == "metres"
+    assert ReferenceDatabase.load(path).ref_offset == 0
+
+
+def test_partial_load_verifies_the_chunks_it_reads(tmp_path):
+    _, path = _multi_chunk_db(tmp_path)
+    with h5py.File(path, "r") as f:
+        third = f["packed"].id.get_chunk_info(2).byte_offset  # rows 186..249
+    data = bytearray(path.read_bytes())
+    data[third + 100] ^= 0x01
+    path.write_bytes(bytes(data))
+    # rows in the two intact chunks load (their checksums hold)...
+    assert len(ReferenceDatabase.load(path, refs=slice(0, 186))) == 186
+    # ...any row of the damaged chunk fails its checksum, as a whole load does
+    with pytest.raises(ValueError, match=r"'packed'.*checksum"):
+        ReferenceDatabase.load(path, refs=slice(180, 190))
+    with pytest.raises(ValueError, match=r"'packed'.*checksum"):
+        ReferenceDatabase.load(path)
+
+
+def test_partial_load_checks_memory_for_its_rows_only(tmp_path, monkeypatch):
+    _, path = _multi_chunk_db(tmp_path)
+    # 250 rows need ~2.8 MB; a limit of 1 MB admits 50 rows, refuses the whole file
+    monkeypatch.setenv("FLASH_JAX_MAX_BYTES", "1MB")
+    assert len(ReferenceDatabase.load(path, refs=slice(100, 150))) == 50
+    from flash_jax.limits import MemoryLimitError
+
+    with pytest.raises(MemoryLimitError, match="250 frames"):
+        ReferenceDatabase.load(path)
+    with pytest.raises(MemoryLimitError, match="200 frames"):
+        ReferenceDatabase.load(path, refs=slice(0, 200))
+
+
+@pytest.mark.parametrize(
+    "refs, error, match",
+    [
+        (slice(-5, None), ValueError, r"slice\(-5, 250\) is not a range of rows"),
+        (slice(10, 251), ValueError, "holds 250 references"),
+        (slice(20, 10), ValueError, "0 <= start <= stop"),
+        (slice(0, 10, 2), ValueError, "step 1"),
+        (slice(0.5, 10), TypeError, "refs.start must be an int"),
+        ((0, 10), TypeError, "refs must be None or a slice"),
+    ],
+)
+def test_partial_load_refuses_bad_ranges(tmp_path, refs, error, match):
+    _, path = _multi_chunk_db(tmp_path)
+    with pytest.raises(error, match=match):
+        ReferenceDatabase.load(path, refs=refs)
+
+
+def test_database_size_refuses_what_is_not_a_database(tmp_path):
+    from flash_jax.database_file import database_size
+
+    with pytest.raises(FileNotFoundError):
+        database_size(tmp_path / "missing.h5")
+    (tmp_path / "junk.h5").write_bytes(b"not hdf5")
+    with pytest.raises(ValueError, match="not a readable HDF5 file"):
+        database_size(tmp_path / "junk.h5")
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f.attrs["format"] = "something else"
+    with pytest.raises(ValueError, match="not a flash_jax reference database"):
+        database_size(tmp_path / "other.h5")
+
+
+def test_ref_offset_must_be_a_non_negative_int():
+    fields = {"packed": np.zeros((1, 1), np.uint32), "popcounts": [0], "times_us": [0.0]}
+    config = FrameConfig(frame_size=(4, 4))
+    for bad in (-1, 1.0, True):
+        with pytest.raises(ValueError, match="ref_offset must be an int >= 0"):
+            ReferenceDatabase(config=config, ref_offset=bad, **fields)
+    assert ReferenceDatabase(config=config, ref_offset=5, **fields).ref_offset == 5
