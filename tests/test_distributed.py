@@ -379,3 +379,24 @@ def test_query_with_processes_fails_in_one_line_and_writes_nothing(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("flash-vpr: error: process "), done.stderr
     assert "of 2 failed first" in lines[0] and "missing.h5" in lines[0]
     assert not out.exists()
+
+
+def test_localizer_searches_a_distributed_index():
+    import flash_jax as fj
+
+    config = fj.FrameConfig(sensor_size=(32, 24), frame_size=FRAME, window_us=1000)
+    rng = np.random.default_rng(8)
+    refs = _frames(rng, 30, 0.1)
+    n = 600
+    t = np.sort(rng.integers(0, 20_000, n))
+    ev = fj.make_events(
+        t, rng.integers(0, 32, n), rng.integers(0, 24, n), np.ones(n), sensor_size=(32, 24)
+    )
+    index = DistributedIndex.build(refs, offset=0, frame_size=FRAME)  # one process
+    loc = fj.Localizer(index, frame_config=config, top_k=2, keep_frames=True)
+    ests = [e for e in loc.push(ev[:250]) + loc.push(ev[250:]) + loc.flush() if not e.empty]
+    assert len(ests) > 10
+    frames = np.stack([e.frame for e in ests])
+    want = reference_match(frames, refs, rac=True, k=2)[0]
+    assert np.array_equal(np.array([e.indices for e in ests]), want)
+    assert len(set(want[:, 0].tolist())) > 3
