@@ -80,6 +80,7 @@ from .readers import load_events as load_events
 from .readers import save_events as save_events
 from .search import CostModel as CostModel
 from .search import DenseIndex as DenseIndex
+from .search import DistributedIndex as DistributedIndex
 from .search import HybridIndex as HybridIndex
 from .search import PreparedRefs as PreparedRefs
 from .search import ShardedIndex as ShardedIndex

@@ -27,6 +27,9 @@ Modules, top-down:
 * :mod:`~flash_jax.search.sharded`: any index split over several devices
   (:class:`ShardedIndex`; :func:`shard_refs` / :func:`sharded_match` for the
   dense layout under one ``shard_map``);
+* :mod:`~flash_jax.search.distributed`: one database split over several
+  processes and hosts, on JAX's multi-controller runtime
+  (:class:`DistributedIndex`, ``initialize``, ``process_slice``);
 * :mod:`~flash_jax.search.checks`, :mod:`~flash_jax.search.compiled`: the
   argument checks and the per-backend compilation shared by all of them.
 """
@@ -42,6 +45,7 @@ from .dense import flash_match as flash_match
 from .dense import flash_overlaps as flash_overlaps
 from .dense import flash_scores as flash_scores
 from .dense import prepare_refs as prepare_refs
+from .distributed import DistributedIndex as DistributedIndex
 from .hybrid import LAYOUTS as LAYOUTS
 from .hybrid import HybridIndex as HybridIndex
 from .sharded import ShardedIndex as ShardedIndex
@@ -57,6 +61,7 @@ __all__ = [
     "CostModel",
     "Rates",
     "DenseIndex",
+    "DistributedIndex",
     "HybridIndex",
     "PreparedRefs",
     "ShardedIndex",

@@ -376,7 +376,7 @@ class DistributedIndex:
     @classmethod
     def build(
         cls,
-        packed_local,
+        packed_refs,
         *,
         offset: int,
         frame_size=None,
@@ -386,7 +386,7 @@ class DistributedIndex:
         """Build this process's index from its rows (collective: every process calls it).
 
         Args:
-          packed_local: uint32 ``(n_p, n_words)``, references ``[offset,
+          packed_refs: uint32 ``(n_p, n_words)``, references ``[offset,
             offset + n_p)`` of the whole database (``n_p = 0`` allowed).
           offset: global index of the first row (``db.ref_offset`` of a
             partial load).
@@ -414,9 +414,9 @@ class DistributedIndex:
             raise TypeError(f"layout must be a layout name or an index class, got {layout!r}")
         if index_options is not None and not isinstance(index_options, Mapping):
             raise TypeError(f"index_options must be a dict, got {type(index_options).__name__}")
-        refs = check_packed("packed_local", packed_local)
+        refs = check_packed("packed_refs", packed_refs)
         if frame_size is not None:
-            frame_pixels(frame_size, refs.shape[1], name="packed_local")
+            frame_pixels(frame_size, refs.shape[1], name="packed_refs")
         local = None
         if refs.shape[0]:
             local = builder.build(refs, frame_size=frame_size, **dict(index_options or {}))
