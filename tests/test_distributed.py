@@ -50,6 +50,18 @@ for c in cases:
     if c.get("take"):
         times = np.arange(a, b, dtype=np.float64) * 0.1 + 1e-9
         out[c["name"] + "/take"] = index.take(times, np.asarray(idx).reshape(-1))
+# a bad argument on one process, different queries on another: every process raises
+refs, queries = data["refs"], data["queries"]
+for label, kwargs in (
+    ("bad_k", {"k": 0 if rank == 1 else 1}),
+    ("other_queries", {"k": 1, "queries": queries[::-1] if rank == 0 else queries}),
+):
+    q = kwargs.pop("queries", queries)
+    try:
+        index.search(q, **kwargs)
+        out["error/" + label] = np.array("none")
+    except ValueError as err:
+        out["error/" + label] = np.array(str(err))
 np.savez(f"{folder}/out_{rank}.npz", **out)
 """
 
@@ -139,6 +151,13 @@ def test_processes_equal_one_process(tmp_path, n_proc):
     for rac, best in ((True, [8, 33]), (False, [33, 8])):
         got = reference_match(data["queries"][2:3], data["refs"], rac=rac, k=2)[0][0]
         assert got.tolist() == best
+    for rank, out in enumerate(outs):
+        bad_k, other = str(out["error/bad_k"]), str(out["error/other_queries"])
+        if rank == 1:
+            assert "k must be a positive integer" in bad_k, bad_k
+        else:
+            assert "process(es) [1] failed" in bad_k, bad_k
+        assert "disagree on query bytes" in other, other
     for case in CASES:
         want_idx, want_score = _expected(data, case)
         name = case["name"]

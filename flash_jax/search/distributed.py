@@ -306,20 +306,49 @@ def _gather(block: np.ndarray, what: str) -> np.ndarray:
     return np.asarray(out).astype(np.int32, copy=False)
 
 
-def _agree(fields: dict[str, int], what: str) -> None:
-    """Gather ``fields`` of every process; ValueError on all of them unless all agree."""
-    names = list(fields)
-    values = np.array([int(fields[k]) for k in names], np.int64)
+def _gather_ints(values, what: str) -> np.ndarray:
+    """Non-negative ints (< 2**62) of every process: int64 ``(P, len(values))``."""
+    values = np.asarray([int(v) for v in values], np.int64)
     halves = np.stack([values >> 31, values & 0x7FFFFFFF]).astype(np.int32)
     got = _gather(halves, what)
-    every = got[:, 0].astype(np.int64) << 31 | got[:, 1].astype(np.int64)
-    for j, name in enumerate(names):
+    return got[:, 0].astype(np.int64) << 31 | got[:, 1].astype(np.int64)
+
+
+def _together(
+    what: str, error: BaseException | None, fields: dict[str, int], *, same: bool = True
+) -> np.ndarray:
+    """The step every collective starts with: the processes' argument checks and fields.
+
+    Each process checks its own arguments first and passes the ``error``
+    (None: fine) and its ``fields`` (non-negative ints; with ``same``, they
+    must be equal on every process). They are gathered, so every process
+    raises together: its own error, or, when only others failed or the
+    fields differ, a ValueError naming them (never a process left waiting in
+    a collective the others never join).
+
+    Returns:
+      The gathered fields, int64 ``(P, len(fields))``.
+    """
+    names = list(fields)
+    values = [0 if error is None else 1] + [0 if error else int(fields[k]) for k in names]
+    # (``fields`` has the same keys on every process, so the gathered shapes match)
+    every = _gather_ints(values, what)
+    if error is not None:
+        raise error
+    failed = np.flatnonzero(every[:, 0]).tolist()
+    if failed:
+        raise ValueError(
+            f"{what}: process(es) {failed} failed (their error says why); every process "
+            "must make the same call with the same arguments"
+        )
+    for j, name in enumerate(names if same else [], 1):
         if np.any(every[:, j] != every[0, j]):
             per = ", ".join(f"process {p}: {int(v)}" for p, v in enumerate(every[:, j]))
             raise ValueError(
                 f"{what}: the processes disagree on {name} ({per}); every process must make "
                 "the same call with the same arguments"
             )
+    return every[:, 1:]
 
 
 def _fingerprint(arr: np.ndarray) -> int:
@@ -403,25 +432,28 @@ class DistributedIndex:
             frame size or layout (raised on every process), an empty database.
           DistributedError: a peer was lost.
         """
-        if isinstance(layout, str):
-            if layout not in SHARD_LAYOUTS:
-                raise ValueError(f"layout must be one of {SHARD_LAYOUTS} or an index class, "
-                                 f"got {layout!r}")  # fmt: skip
-            builder = _LAYOUT_CLASSES[layout]
-        elif isinstance(layout, type) and callable(getattr(layout, "build", None)):
-            builder = layout
-        else:
-            raise TypeError(f"layout must be a layout name or an index class, got {layout!r}")
-        if index_options is not None and not isinstance(index_options, Mapping):
-            raise TypeError(f"index_options must be a dict, got {type(index_options).__name__}")
-        refs = check_packed("packed_refs", packed_refs)
-        if frame_size is not None:
-            frame_pixels(frame_size, refs.shape[1], name="packed_refs")
-        local = None
-        if refs.shape[0]:
-            local = builder.build(refs, frame_size=frame_size, **dict(index_options or {}))
-        return cls._assemble(local, int(refs.shape[0]), int(refs.shape[1]), offset, frame_size,
-                             builder.__name__)  # fmt: skip
+        local, n, words, kind, error = None, 0, 0, "none", None
+        try:  # a failure here is raised on every process, together (see _together)
+            if isinstance(layout, str):
+                if layout not in SHARD_LAYOUTS:
+                    raise ValueError(f"layout must be one of {SHARD_LAYOUTS} or an index "
+                                     f"class, got {layout!r}")  # fmt: skip
+                builder = _LAYOUT_CLASSES[layout]
+            elif isinstance(layout, type) and callable(getattr(layout, "build", None)):
+                builder = layout
+            else:
+                raise TypeError(f"layout must be a layout name or an index class, got {layout!r}")
+            if index_options is not None and not isinstance(index_options, Mapping):
+                raise TypeError(f"index_options must be a dict, got {type(index_options).__name__}")
+            refs = check_packed("packed_refs", packed_refs)
+            if frame_size is not None:
+                frame_pixels(frame_size, refs.shape[1], name="packed_refs")
+            n, words, kind = int(refs.shape[0]), int(refs.shape[1]), builder.__name__
+            if n:
+                local = builder.build(refs, frame_size=frame_size, **dict(index_options or {}))
+        except Exception as err:  # noqa: BLE001 (re-raised after the gather)
+            error = err
+        return cls._assemble(local, n, words, offset, frame_size, kind, error=error)
 
     @classmethod
     def from_index(cls, local, *, offset: int, frame_size=None) -> DistributedIndex:
@@ -436,7 +468,7 @@ class DistributedIndex:
         if frame_size is None and local is not None:
             frame_size = getattr(local, "frame_size", None)
         kind = "none" if local is None else type(local).__name__
-        return cls._assemble(local, n, words, offset, frame_size, kind)
+        return cls._assemble(local, n, words, offset, frame_size, kind, error=None)
 
     @classmethod
     def from_database(cls, part, *, layout="dense", index_options=None) -> DistributedIndex:
@@ -451,14 +483,28 @@ class DistributedIndex:
         )
 
     @classmethod
-    def _assemble(cls, local, n_local, n_words, offset, frame_size, kind) -> DistributedIndex:
-        if isinstance(offset, bool) or not isinstance(offset, int | np.integer) or offset < 0:
-            raise ValueError(f"offset must be an int >= 0, got {offset!r}")
-        w, h = (0, 0) if frame_size is None else (int(frame_size[0]), int(frame_size[1]))
-        mine = np.array([offset, n_local, n_words, w, h, zlib.crc32(kind.encode()) & 0x7FFFFFFF])
-        halves = np.stack([mine >> 31, mine & 0x7FFFFFFF]).astype(np.int32)
-        got = _gather(halves, "the parts of the database")
-        every = got[:, 0].astype(np.int64) << 31 | got[:, 1].astype(np.int64)  # (P, 6)
+    def _assemble(cls, local, n_local, n_words, offset, frame_size, kind, *, error):
+        w = h = 0
+        if error is None:
+            try:
+                if isinstance(offset, bool) or not isinstance(offset, int | np.integer):
+                    raise ValueError(f"offset must be an int >= 0, got {offset!r}")
+                if offset < 0:
+                    raise ValueError(f"offset must be an int >= 0, got {offset!r}")
+                if frame_size is not None:
+                    w, h = (check_positive("frame width", frame_size[0]),
+                            check_positive("frame height", frame_size[1]))  # fmt: skip
+            except (TypeError, ValueError) as err:
+                error = err
+        fields = {
+            "offset": 0 if error else int(offset),
+            "size": n_local,
+            "words": n_words,
+            "width": w,
+            "height": h,
+            "layout": zlib.crc32(kind.encode()) & 0x7FFFFFFF,
+        }
+        every = _together("building the parts of the database", error, fields, same=False)
         offsets, sizes = every[:, 0], every[:, 1]
         where = ", ".join(f"[{int(a)}, {int(a + b)})" for a, b in zip(offsets, sizes, strict=True))
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
@@ -488,6 +534,27 @@ class DistributedIndex:
 
     # ------------------------------------------------------------------ searching
 
+    def _start_search(self, queries, k, rac, frame_size):
+        """The checked ``(queries, k, rac)`` of a search, agreed by every process."""
+        names = ("query count", "query bytes (CRC-32)", "k", "rac")
+        error, fields = None, dict.fromkeys(names, 0)  # the same keys on every process
+        try:
+            rac = check_flag("rac", rac)
+            queries = np.asarray(check_packed("queries", queries))
+            check_same_words(queries.shape[1], self.n_words, "the index has")
+            check_frame_size(frame_size, self.frame_size)
+            size = self.frame_size if frame_size is None else frame_size
+            if size is not None:
+                n_pixels = frame_pixels(size, queries.shape[1], name="queries")
+                check_padding("queries", queries, n_pixels, size)
+            k = check_top_k(k, self.n_refs, name="k")
+            values = (queries.shape[0], _fingerprint(queries), k, int(rac))
+            fields = dict(zip(names, values, strict=True))
+        except (TypeError, ValueError) as err:
+            error = err
+        _together("a distributed search", error, fields)
+        return queries, k, rac
+
     def ranked(self, queries, *, k: int, rac: bool = True):
         """Exact global winners ``(s, m, idx)``: int64 numpy ``(n_query, k)`` (collective).
 
@@ -495,16 +562,11 @@ class DistributedIndex:
         the whole database (``idx`` global), the same on every process.
         Raises as :meth:`search`.
         """
-        rac = check_flag("rac", rac)
-        queries = np.asarray(check_packed("queries", queries))
-        check_same_words(queries.shape[1], self.n_words, "the index has")
-        kk = check_top_k(k, self.n_refs, name="k")
+        queries, kk, rac = self._start_search(queries, k, rac, None)
+        return self._ranked(queries, kk, rac)
+
+    def _ranked(self, queries, kk: int, rac: bool):
         n_query = int(queries.shape[0])
-        _agree(
-            {"query count": n_query, "query bytes (CRC-32)": _fingerprint(queries), "k": kk,
-             "rac": int(rac)},
-            "a distributed search",
-        )  # fmt: skip
         if n_query == 0:
             empty = np.zeros((0, kk), np.int64)
             return empty, empty.copy(), empty.copy()
@@ -529,7 +591,9 @@ class DistributedIndex:
     ) -> tuple[jax.Array, jax.Array]:
         """Best reference(s) of every query over the whole database (collective).
 
-        Every process passes the same queries, ``k`` and ``rac`` (checked).
+        Every process passes the same queries, ``k`` and ``rac``: their
+        checks and a fingerprint of them are gathered first, so a bad or
+        differing argument raises on every process together.
 
         Args:
           queries: uint32 ``(n_query, n_words)`` packed query frames.
@@ -545,17 +609,12 @@ class DistributedIndex:
         Raises:
           TypeError: non-uint32 queries, non-bool ``rac``, non-int ``k``.
           ValueError: bad shapes, ``k`` above the database size, another
-            frame size, padding bits set, processes that disagree.
+            frame size, padding bits set, processes that disagree (or whose
+            arguments failed these checks).
           DistributedError: a peer was lost during the search.
         """
-        queries = np.asarray(check_packed("queries", queries))
-        check_frame_size(frame_size, self.frame_size)
-        size = self.frame_size if frame_size is None else frame_size
-        n_pixels = frame_pixels(size, queries.shape[1], name="queries") if size else None
-        if n_pixels is not None:
-            check_padding("queries", queries, n_pixels, size)
-        kk = check_top_k(k, self.n_refs, name="k")
-        s, m, idx = self.ranked(queries, k=kk, rac=rac)
+        queries, kk, rac = self._start_search(queries, k, rac, frame_size)
+        s, m, idx = self._ranked(queries, kk, rac)
         q_pop = np.bitwise_count(queries).sum(axis=1, dtype=np.int64)
         score = ranking.host_scores(s, m, q_pop, rac=rac)
         shape = (queries.shape[0],) if k is None else (queries.shape[0], kk)
@@ -575,16 +634,26 @@ class DistributedIndex:
           ValueError: ``values`` with another row count, indices outside
             ``[0, n_refs)``, processes that disagree.
         """
-        values = np.asarray(values)
-        idx = np.asarray(indices, np.int64).reshape(-1)
-        if values.ndim == 0 or values.shape[0] != self.n_local:
-            raise ValueError(f"values must have this process's {self.n_local} rows, "
-                             f"got shape {values.shape}")  # fmt: skip
-        if idx.size and (idx.min() < 0 or idx.max() >= self.n_refs):
-            raise ValueError(f"indices must be in [0, {self.n_refs}), got {idx.min()}..{idx.max()}")
-        row_bytes = values.dtype.itemsize * int(np.prod(values.shape[1:], dtype=np.int64))
-        _agree({"index count": idx.size, "indices (CRC-32)": _fingerprint(idx),
-                "row bytes": row_bytes}, "a distributed take")  # fmt: skip
+        names = ("index count", "indices (CRC-32)", "row bytes")
+        error, fields = None, dict.fromkeys(names, 0)  # the same keys on every process
+        try:
+            values = np.asarray(values)
+            idx = np.asarray(indices).reshape(-1)
+            if idx.size and not np.issubdtype(idx.dtype, np.integer):
+                raise TypeError(f"indices must be integers, got dtype {idx.dtype}")
+            idx = idx.astype(np.int64)
+            if values.ndim == 0 or values.shape[0] != self.n_local:
+                raise ValueError(f"values must have this process's {self.n_local} rows, "
+                                 f"got shape {values.shape}")  # fmt: skip
+            if idx.size and (idx.min() < 0 or idx.max() >= self.n_refs):
+                raise ValueError(
+                    f"indices must be in [0, {self.n_refs}), got {idx.min()}..{idx.max()}"
+                )
+            row_bytes = values.dtype.itemsize * int(np.prod(values.shape[1:], dtype=np.int64))
+            fields = dict(zip(names, (idx.size, _fingerprint(idx), row_bytes), strict=True))
+        except (TypeError, ValueError) as err:
+            error = err
+        _together("a distributed take", error, fields)
         out = np.zeros((idx.size, *values.shape[1:]), values.dtype)
         mine = (idx >= self.offset) & (idx < self.offset + self.n_local)
         out[mine] = values[idx[mine] - self.offset]
