@@ -5,6 +5,7 @@ Commands (``flash-vpr COMMAND --help`` for each)::
     flash-vpr demo                       # synthetic two-traverse demo, all methods
     flash-vpr index EVENTS --window 0.125ms --out db.h5
     flash-vpr query db.h5 EVENTS --out matches.csv
+    flash-vpr query db.h5 EVENTS --out matches.csv --processes 2   # the map over 2 processes
     flash-vpr localize db.h5 EVENTS --window 0.125ms --speed max --out estimates.csv
     flash-vpr eval --dataset synthetic --windows 0.125ms,1ms --methods flash,sad
     flash-vpr stats EVENTS --windows 15.625us,0.125ms,1ms

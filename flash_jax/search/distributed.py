@@ -33,7 +33,7 @@ reference index, an empty query gets index 0 and score 0.
 
 Cost per query batch of ``n_q`` queries (``n_words`` words each, top ``k``):
 each process searches ``n_p`` references (about ``1/P`` of the work); the
-collectives move a 32-byte agreement header and ``12 * n_q' * k`` bytes of
+collectives move a 40-byte agreement header and ``12 * n_q' * k`` bytes of
 winners per process (``n_q'`` = ``n_q`` rounded up to a power of two), which
 every process receives from all ``P`` (an all-gather: ``12 P n_q' k`` bytes
 in per process); the merge is ``k`` rounds over ``P`` heads per query
@@ -41,10 +41,11 @@ in per process); the merge is ``k`` rounds over ``P`` heads per query
 process: its part's layout (see the layout's docstring) plus ``12 P n_q' k``
 bytes.
 
-Failures. Every collective first gathers a fingerprint of its arguments
-(query count, CRC-32 of the query bytes, ``k``, ``rac``), so processes that
-disagree get the same ValueError everywhere instead of a hang or a wrong
-answer. A collective that loses a peer raises :class:`DistributedError`.
+Failures. Every collective first gathers each process's argument checks
+and a fingerprint of its arguments (query count, CRC-32 of the query bytes,
+``k``, ``rac``), so a bad argument on one process, or processes that
+disagree, raise everywhere together instead of a hang or a wrong answer.
+A collective that loses a peer raises :class:`DistributedError`.
 Bounded waits: a process that cannot reach the coordinator raises
 :class:`DistributedError` after ``timeout_s``; a process that dies is
 noticed by the others within ``timeout_s`` (the runtime's heartbeat): either
