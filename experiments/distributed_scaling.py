@@ -23,9 +23,10 @@ processes (:func:`flash_jax.search.distributed.launch_local`). Each process:
 
 Reported per (N, P, B): the median latency of a distributed search (rank 0;
 every rank ends the call in the same all-gather), the throughput B / latency,
-the slowest rank's median local search, and ``collective share = 1 -
-local / latency``: the agreement header, the all-gather of the winners and
-the exact merge, plus any imbalance between the ranks. Per (N, P): the load
+the slowest rank's median local search (no collective), and the median
+latency of the same distributed search over a part of one reference per
+process (``collective``: the agreement header, the all-gather of the winners
+and the exact merge, with a negligible search), as a share of the latency. Per (N, P): the load
 and build times and every rank's peak memory. The answers (indices and
 float32 scores of the largest batch) of every P are compared with those of
 P = 1, bit for bit; a difference stops the script before anything is written.
@@ -90,9 +91,17 @@ def worker(config_path: str) -> None:
     index = dist.DistributedIndex.from_database(part, layout=cfg["layout"])
     jax.block_until_ready(index.search(queries[:1]))  # the layout is on its device
     build_s = time.perf_counter() - t0
+    # the same collectives around a one-reference part per process: their cost alone
+    tiny = dist.DistributedIndex.build(part.packed[:1], offset=rank, frame_size=FRAME)
     rows = []
     for batch in cfg["batches"]:
         q = queries[:batch]
+        tiny.search(q)  # compile
+        overhead = []
+        for _ in range(cfg["repeats"]):
+            t0 = time.perf_counter()
+            jax.block_until_ready(tiny.search(q))
+            overhead.append(time.perf_counter() - t0)
         idx, score = index.search(q)  # compile
         total, local = [], []
         for _ in range(cfg["repeats"]):
@@ -110,6 +119,7 @@ def worker(config_path: str) -> None:
                 "batch": batch,
                 "search_s": statistics.median(total),
                 "local_s": statistics.median(local) if local else 0.0,
+                "collective_s": statistics.median(overhead),
             }
         )
     folder = Path(cfg["folder"])
@@ -238,6 +248,7 @@ def main(argv=None) -> int:
             for j, batch in enumerate(args.batches):
                 search_s = ranks[0]["batches"][j]["search_s"]
                 local_s = max(r["batches"][j]["local_s"] for r in ranks)
+                collective_s = ranks[0]["batches"][j]["collective_s"]
                 rows.append(
                     {
                         "N": n,
@@ -246,7 +257,8 @@ def main(argv=None) -> int:
                         "latency_ms": 1e3 * search_s,
                         "queries_per_s": batch / search_s,
                         "local_ms": 1e3 * local_s,
-                        "collective_share": max(0.0, 1.0 - local_s / search_s),
+                        "collective_ms": 1e3 * collective_s,
+                        "collective_share": collective_s / search_s,
                         "load_s": max(r["load_s"] for r in ranks),
                         "build_s": max(r["build_s"] for r in ranks),
                         "peak_mib_per_process": "/".join(
@@ -278,9 +290,11 @@ def main(argv=None) -> int:
     lines += [
         "",
         "latency: one distributed search of B queries (rank 0); local: the slowest rank's "
-        "search of its own part alone; collective share = 1 - local / latency (header, "
-        "all-gather, merge, imbalance); peak: VmHWM of each process (load + build + "
-        "searches). Every P's answers equal P = 1's bit for bit (checked).",
+        "search of its own part alone (no collective); collective: the same distributed "
+        "search over a part of one reference per process (the agreement header, the "
+        "all-gather of the winners and the merge, without the search), collective share = "
+        "collective / latency; peak: VmHWM of each process (load + build + searches). "
+        "Every P's answers equal P = 1's bit for bit (checked).",
         "",
     ]
     paths = write_results(args.out, args.stem, record, "\n".join(lines))
