@@ -842,6 +842,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--processes",
         type=int,
         default=None,
+        metavar="N",
         help="split the database over N local processes (a distributed run on this machine; "
         "on several hosts run the command on each with JAX_COORDINATOR_ADDRESS, "
         "JAX_NUM_PROCESSES and JAX_PROCESS_ID set); the same matches",
@@ -856,6 +857,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--timeout",
         type=float,
         default=60.0,
+        metavar="SECONDS",
         help="distributed runs: seconds to wait for the coordinator, and to notice a dead "
         "process (default 60)",
     )
