@@ -419,3 +419,15 @@ def test_localizer_searches_a_distributed_index():
     want = reference_match(frames, refs, rac=True, k=2)[0]
     assert np.array_equal(np.array([e.indices for e in ests]), want)
     assert len(set(want[:, 0].tolist())) > 3
+
+
+def test_query_distributed_without_an_environment_says_what_to_set(tmp_path, monkeypatch):
+    db, events = _cli_database(tmp_path)
+    for name in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
+        monkeypatch.delenv(name, raising=False)
+    done = _flash_vpr("query", db, events, "--out", tmp_path / "m.csv", "--distributed")
+    assert done.returncode == 1
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no distributed environment found" in lines[0], done.stderr
+    assert "JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID" in lines[0]
+    assert not (tmp_path / "m.csv").exists()
