@@ -22,6 +22,7 @@ __all__ = [
     "DATABASE_FORMAT",
     "DATABASE_FORMAT_VERSION",
     "check_metadata",
+    "check_row_range",
     "database_size",
     "read_database",
     "write_database",
