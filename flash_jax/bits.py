@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .checks import check_size
+
 __all__ = ["n_words", "pack_frames", "popcount", "unpack_frames"]
 
 
@@ -20,27 +22,8 @@ def n_words(frame_size) -> int:
     Raises:
       TypeError / ValueError: not a pair of positive integers.
     """
-    width, height = _frame_size(frame_size)
+    width, height = check_size("frame_size", frame_size)
     return -(-(width * height) // 32)
-
-
-def _frame_size(frame_size) -> tuple[int, int]:
-    try:
-        width, height = frame_size
-        if (
-            isinstance(width, bool)
-            or isinstance(height, bool)
-            or int(width) != width
-            or int(height) != height
-        ):
-            raise TypeError
-    except (TypeError, ValueError):
-        raise TypeError(
-            f"frame_size must be a pair (width, height) of integers, got {frame_size!r}"
-        ) from None
-    if width <= 0 or height <= 0:
-        raise ValueError(f"frame_size must be positive, got {(width, height)}")
-    return int(width), int(height)
 
 
 def pack_frames(frames) -> np.ndarray:
@@ -84,7 +67,7 @@ def unpack_frames(packed, frame_size) -> np.ndarray:
         bits are set.
     """
     arr = _check_packed(packed)
-    width, height = _frame_size(frame_size)
+    width, height = check_size("frame_size", frame_size)
     words = n_words((width, height))
     if arr.shape[1] != words:
         raise ValueError(

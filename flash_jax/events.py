@@ -21,14 +21,14 @@ import math
 
 import numpy as np
 
+# check_bool and check_int are imported from here by the readers: flash_jax.checks is their home
+from .checks import check_bool, check_int, check_number, check_size, is_int
 from .parallel import run_ranges, split_ranges, worker_count
 
 __all__ = [
     "DAVIS346",
     "EVENT_DTYPE",
     "GUARANTEES",
-    "check_bool",
-    "check_int",
     "check_sensor_size",
     "events_between",
     "make_events",
@@ -46,27 +46,6 @@ EVENT_DTYPE = np.dtype([("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "i1")])
 _UINT16_MAX = np.iinfo(np.uint16).max
 _INT64_MAX = np.iinfo(np.int64).max
 _INT64_MIN = np.iinfo(np.int64).min
-
-
-def check_int(name: str, value, *, minimum=None) -> int:
-    """``value`` as a Python int, or a TypeError/ValueError naming ``name``.
-
-    Accepts Python and numpy integers only: ``True``, ``2.0``, ``2.5``,
-    ``"2"`` and NaN are refused (never truncated).
-    """
-    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
-        raise TypeError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
-    value = int(value)
-    if minimum is not None and value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
-    return value
-
-
-def check_bool(name: str, value) -> bool:
-    """``value`` as a bool, or a TypeError naming ``name`` (0/1/"yes" are refused)."""
-    if not isinstance(value, bool | np.bool_):
-        raise TypeError(f"{name} must be True or False, got {value!r} ({type(value).__name__})")
-    return bool(value)
 
 
 def check_sensor_size(sensor_size, *, name: str = "sensor_size") -> tuple[int, int]:
@@ -87,25 +66,9 @@ def check_sensor_size(sensor_size, *, name: str = "sensor_size") -> tuple[int, i
         and 0 < sensor_size[1] <= _UINT16_MAX + 1
     ):
         return sensor_size
-    if isinstance(sensor_size, str | bytes) or not hasattr(sensor_size, "__len__"):
-        raise TypeError(f"{name} must be a pair (width, height) of integers, got {sensor_size!r}")
-    try:
-        width, height = sensor_size
-    except (TypeError, ValueError):
-        raise TypeError(
-            f"{name} must be a pair (width, height) of integers, got {sensor_size!r}"
-        ) from None
-    for v in (width, height):
-        if isinstance(v, bool | np.bool_) or not isinstance(v, int | np.integer):
-            raise TypeError(
-                f"{name} must be a pair (width, height) of integers, got {sensor_size!r} "
-                f"({type(v).__name__} {v!r})"
-            )
-    width, height = int(width), int(height)
-    if not (0 < width <= _UINT16_MAX + 1 and 0 < height <= _UINT16_MAX + 1):
-        raise ValueError(
-            f"{name} must be positive and fit uint16 coordinates, got {(width, height)}"
-        )
+    width, height = check_size(name, sensor_size)
+    if not (width <= _UINT16_MAX + 1 and height <= _UINT16_MAX + 1):
+        raise ValueError(f"{name} must fit uint16 coordinates (<= 65536), got {(width, height)}")
     return width, height
 
 
@@ -607,12 +570,7 @@ def time_bound_us(name: str, bound) -> int | None:
     """
     if bound is None:
         return None
-    if isinstance(bound, bool | np.bool_) or not isinstance(
-        bound, int | np.integer | float | np.floating
-    ):
-        raise TypeError(f"{name} must be a number of microseconds or None, got {bound!r}")
-    if isinstance(bound, int | np.integer):
+    if is_int(bound):
         return int(bound)
-    if not math.isfinite(bound):
-        raise ValueError(f"{name} must be a finite number of microseconds, got {bound!r}")
-    return math.ceil(bound)
+    check_number(f"{name} (microseconds)", bound)
+    return math.ceil(bound)  # exact: of the value itself, not of a float copy

@@ -34,6 +34,7 @@ from fractions import Fraction
 import numpy as np
 
 from .bits import n_words, pack_frames
+from .checks import check_size
 from .events import DAVIS346, validate_events
 from .limits import check_allocation
 from .windows import STARTS_PEAK_BYTES, WindowGrid, as_window_us, format_window, window_grid
@@ -69,8 +70,8 @@ class FrameConfig:
     window_us: Fraction = Fraction(125, 1)
 
     def __post_init__(self):
-        sensor = _pair("sensor_size", self.sensor_size)
-        frame = _pair("frame_size", self.frame_size)
+        sensor = check_size("sensor_size", self.sensor_size)
+        frame = check_size("frame_size", self.frame_size)
         if frame[0] > sensor[0] or frame[1] > sensor[1]:
             raise ValueError(
                 f"frame_size {frame[0]}x{frame[1]} is larger than the sensor "
@@ -96,21 +97,6 @@ class FrameConfig:
             f"{self.frame_size[0]}x{self.frame_size[1]} frames from a "
             f"{self.sensor_size[0]}x{self.sensor_size[1]} sensor, {self.window_us} us windows"
         )
-
-
-def _pair(name, value) -> tuple[int, int]:
-    try:
-        a, b = value
-        if isinstance(a, bool) or isinstance(b, bool) or int(a) != a or int(b) != b:
-            raise TypeError
-        a, b = int(a), int(b)
-    except (TypeError, ValueError):
-        raise TypeError(
-            f"{name} must be a pair (width, height) of integers, got {value!r}"
-        ) from None
-    if a <= 0 or b <= 0:
-        raise ValueError(f"{name} must be positive, got {(a, b)}")
-    return a, b
 
 
 def frame_pixel_index(x, y, *, sensor_size=DAVIS346, frame_size=DEFAULT_FRAME_SIZE) -> np.ndarray:

@@ -38,6 +38,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .checks import check_bool, check_number, check_positive
+
 __all__ = [
     "EARTH_RADIUS_M",
     "GROUND_TRUTH_KINDS",
@@ -68,23 +70,10 @@ _DEFAULT_WORK = 1 << 22  # candidate (query, ref) pairs examined at once
 def _check_kind(kind, circular: bool) -> str:
     if not isinstance(kind, str) or kind not in GROUND_TRUTH_KINDS:
         raise ValueError(f"kind must be one of {GROUND_TRUTH_KINDS}, got {kind!r}")
-    if not isinstance(circular, bool | np.bool_):
-        raise TypeError(f"circular must be a bool, got {circular!r}")
+    circular = check_bool("circular", circular)
     if circular and kind != "percent":
         raise ValueError(f"circular=True is only meaningful for kind='percent', got kind={kind!r}")
     return kind
-
-
-def _check_tolerance(tolerance) -> float:
-    if isinstance(tolerance, bool | np.bool_ | str | bytes):
-        raise TypeError(f"tolerance must be a number, got {tolerance!r}")
-    try:
-        tol = float(tolerance)
-    except (TypeError, ValueError):
-        raise TypeError(f"tolerance must be a number, got {tolerance!r}") from None
-    if not np.isfinite(tol) or tol < 0:
-        raise ValueError(f"tolerance must be finite and >= 0, got {tolerance!r}")
-    return tol
 
 
 def _check_positions(name: str, positions, kind: str) -> np.ndarray:
@@ -113,13 +102,6 @@ def _check_positions(name: str, positions, kind: str) -> np.ndarray:
             "(latlon positions are (latitude, longitude))"
         )
     return arr
-
-
-def _check_work_size(work_size) -> None:
-    if isinstance(work_size, bool) or not isinstance(work_size, int | np.integer):
-        raise TypeError(f"work_size must be an int, got {work_size!r}")
-    if work_size < 1:
-        raise ValueError(f"work_size must be >= 1, got {work_size}")
 
 
 def _check_pair(query_positions, ref_positions, kind: str) -> tuple[np.ndarray, np.ndarray]:
@@ -237,7 +219,7 @@ def match_is_correct(
       TypeError: non-integer ``matched`` or non-numeric positions.
     """
     kind = _check_kind(kind, circular)
-    tol = _check_tolerance(tolerance)
+    tol = check_number("tolerance", tolerance, minimum=0)
     q, r = _check_pair(query_positions, ref_positions, kind)
     idx = np.asarray(matched)
     if idx.dtype == bool or not np.issubdtype(idx.dtype, np.integer):
@@ -302,9 +284,9 @@ def has_true_match(
       ValueError: as :func:`match_is_correct`; ``work_size < 1``.
     """
     kind = _check_kind(kind, circular)
-    tol = _check_tolerance(tolerance)
+    tol = check_number("tolerance", tolerance, minimum=0)
     q, r = _check_pair(query_positions, ref_positions, kind)
-    _check_work_size(work_size)
+    check_positive("work_size", work_size)
     if q.shape[1] == 1 and kind != "latlon":
         return _has_match_1d(q, r, tol, kind, circular)
     return _has_match_band(q, r, tol, kind, int(work_size))
@@ -420,9 +402,9 @@ def chance_recall_at_1(
       float in ``[0, 1]``.
     """
     kind = _check_kind(kind, circular)
-    tol = _check_tolerance(tolerance)
+    tol = check_number("tolerance", tolerance, minimum=0)
     q, r = _check_pair(query_positions, ref_positions, kind)
-    _check_work_size(work_size)
+    check_positive("work_size", work_size)
     n_ref = len(r)
     if q.shape[1] == 1 and kind != "latlon":
         rv = np.sort(r[:, 0])

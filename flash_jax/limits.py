@@ -19,6 +19,8 @@ from __future__ import annotations
 import os
 import re
 
+from .checks import check_int
+
 __all__ = [
     "MAX_BYTES_ENV",
     "MAX_REFERENCES",
@@ -109,12 +111,15 @@ def check_allocation(
       The total bytes (a Python int: no overflow).
 
     Raises:
+      TypeError: ``count``, ``bytes_each`` or ``fixed_bytes`` not an integer.
+      ValueError: one of them negative.
       MemoryLimitError: the total exceeds the limit; the message names the
         count, the bytes, the limit and ``advice``.
     """
-    if int(fixed_bytes) < 0:
-        raise ValueError(f"fixed_bytes must be >= 0, got {fixed_bytes}")
-    total = int(count) * int(bytes_each) + int(fixed_bytes)
+    count = check_int("count", count, minimum=0)
+    bytes_each = check_int("bytes_each", bytes_each, minimum=0)
+    fixed_bytes = check_int("fixed_bytes", fixed_bytes, minimum=0)
+    total = count * bytes_each + fixed_bytes
     limit = memory_limit_bytes()
     if total > limit:
         scratch = f" + {format_bytes(int(fixed_bytes))} scratch" if fixed_bytes else ""

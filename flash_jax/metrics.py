@@ -31,6 +31,7 @@ from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 
+from .checks import check_int, check_positive
 from .events import validate_events
 from .ground_truth import match_is_correct
 from .windows import as_window_us, window_grid
@@ -111,8 +112,7 @@ def recall_at_n(
     arr = _check_correct(correct)
     if arr.ndim == 1:
         arr = arr[:, None]
-    if isinstance(n, bool) or not isinstance(n, int | np.integer):
-        raise TypeError(f"n must be an int, got {n!r}")
+    n = check_int("n", n)
     if not 1 <= n <= arr.shape[1]:
         raise ValueError(
             f"n must be in [1, {arr.shape[1]}] for top-{arr.shape[1]} matches, got {n}"
@@ -442,8 +442,9 @@ def subsampling_study(
       ``relative_drop_vs_full`` (vs the first factor, normally 1).
 
     Raises:
-      ValueError: bad factors, or ``match_fn`` returns the wrong shape or
-        out-of-range indices.
+      TypeError: a factor that is not an integer (bools refused).
+      ValueError: no factors, a factor below 1, or ``match_fn`` returns the
+        wrong shape or out-of-range indices.
     """
     ref_arr = np.asarray(ref_positions)
     n_ref = len(ref_arr) if ref_arr.ndim else 0
@@ -451,9 +452,7 @@ def subsampling_study(
     fac = list(factors)
     if not fac:
         raise ValueError("factors is empty")
-    for f in fac:
-        if isinstance(f, bool) or not isinstance(f, int | np.integer) or f < 1:
-            raise ValueError(f"factors must be positive integers, got {fac}")
+    fac = [check_positive(f"factors[{i}]", f) for i, f in enumerate(fac)]
     rows: list[dict] = []
     for f in fac:
         idx = np.arange(0, n_ref, int(f), dtype=np.int64)

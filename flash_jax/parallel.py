@@ -20,7 +20,7 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 
-import numpy as np
+from .checks import check_int
 
 __all__ = ["map_ranges", "run_ranges", "split_ranges", "worker_count"]
 
@@ -44,16 +44,10 @@ def split_ranges(n: int, *, block: int, min_range: int, workers: int) -> list[tu
       TypeError: an argument that is not an integer (bools refused).
       ValueError: ``n < 0``, or ``block``, ``min_range`` or ``workers`` below 1.
     """
-    for name, value, minimum in (
-        ("n", n, 0),
-        ("block", block, 1),
-        ("min_range", min_range, 1),
-        ("workers", workers, 1),
-    ):
-        if isinstance(value, bool) or not isinstance(value, int | np.integer):
-            raise TypeError(f"{name} must be an integer, got {value!r}")
-        if value < minimum:
-            raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    n = check_int("n", n, minimum=0)
+    block = check_int("block", block, minimum=1)
+    min_range = check_int("min_range", min_range, minimum=1)
+    workers = check_int("workers", workers, minimum=1)
     parts = max(1, min(workers, n // min_range))
     if parts == 1:
         return [(0, n)]

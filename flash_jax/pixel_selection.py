@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .checks import check_number, check_positive
 from .distances import check_count_frames
 
 __all__ = [
@@ -87,8 +88,7 @@ class PixelSelection:
 
 def _check_n(n_pixels, frame_shape) -> int:
     h, w = frame_shape
-    if isinstance(n_pixels, bool) or not isinstance(n_pixels, int | np.integer) or n_pixels < 1:
-        raise ValueError(f"n_pixels must be a positive integer, got {n_pixels!r}")
+    n_pixels = check_positive("n_pixels", n_pixels)
     if n_pixels > h * w:
         raise ValueError(f"n_pixels={n_pixels} exceeds the {w}x{h} = {h * w} pixels of a frame")
     return int(n_pixels)
@@ -255,8 +255,7 @@ def mean_sampling_pixels(
         raise ValueError("the reference set is empty")
     h, w = (int(v) for v in refs.shape[1:])
     k = _check_n(n_pixels, (h, w))
-    if not np.isfinite(exclusion_radius) or exclusion_radius < 0:
-        raise ValueError(f"exclusion_radius must be >= 0, got {exclusion_radius!r}")
+    exclusion_radius = check_number("exclusion_radius", exclusion_radius, minimum=0)
     s1, _ = _pixel_sums(refs, clip)
     mean = s1.astype(np.float64) / refs.shape[0]
     weights = mean.copy()

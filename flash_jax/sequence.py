@@ -35,6 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .checks import check_positive
+
 __all__ = [
     "DEFAULT_VELOCITIES",
     "sequence_match",
@@ -52,10 +54,8 @@ def velocity_offsets(length: int, velocities: Sequence, *, step: int = 1) -> np.
     Velocities are read exactly (``Fraction(str(v))`` for floats), so 0.5 x 3
     is 1.5 -> 2, not a float's 1.4999.
     """
-    if isinstance(length, bool) or not isinstance(length, int | np.integer) or length < 1:
-        raise ValueError(f"sequence length must be a positive integer, got {length!r}")
-    if isinstance(step, bool) or not isinstance(step, int | np.integer) or step < 1:
-        raise ValueError(f"step must be a positive integer, got {step!r}")
+    length = check_positive("sequence length", length)
+    step = check_positive("step", step)
     vs = [Fraction(str(v)) if isinstance(v, float) else Fraction(v) for v in velocities]
     if not vs or any(v < 0 for v in vs):
         raise ValueError(f"velocities must be a non-empty list of numbers >= 0, got {velocities}")

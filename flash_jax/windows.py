@@ -24,6 +24,7 @@ from numbers import Rational
 
 import numpy as np
 
+from .checks import check_number, is_int
 from .limits import check_allocation
 
 __all__ = ["WindowGrid", "as_window_us", "format_window", "whole_us", "window_grid"]
@@ -223,14 +224,14 @@ def whole_us(name, value, *, exclusive_end: bool = False) -> int:
 
     An exclusive end may be ``2**63`` (one past the largest int64 timestamp).
     """
-    if isinstance(value, bool) or not isinstance(value, int | np.integer | float | np.floating):
-        raise TypeError(f"{name} must be an integer number of microseconds, got {value!r}")
-    if isinstance(value, float | np.floating):
-        if not np.isfinite(value):
-            raise ValueError(f"{name} must be a finite number of microseconds, got {value}")
-        if not float(value).is_integer():
+    if is_int(value):
+        result = int(value)  # exact for integers: no float round trip
+    elif isinstance(value, float | np.floating):
+        if not check_number(name, value).is_integer():
             raise ValueError(f"{name} must be a whole number of microseconds, got {value}")
-    result = int(value)  # exact for integers: no float round trip
+        result = int(value)
+    else:
+        raise TypeError(f"{name} must be an integer number of microseconds, got {value!r}")
     if not -_INT64_LIMIT <= result < _INT64_LIMIT + exclusive_end:
         raise ValueError(f"{name} = {result} us does not fit int64 timestamps")
     return result

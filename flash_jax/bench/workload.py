@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import check_int
 from ..frames import DEFAULT_FRAME_SIZE
 
 WIDTH, HEIGHT = DEFAULT_FRAME_SIZE
@@ -82,10 +83,9 @@ def generate_frames(n: int, density: int, *, seed: int = 0, stream: int = 0, sta
       ``(packed, counts)``: uint32 ``(n, 175)`` (bit order of
       :mod:`flash_jax.bits`) and int32 ``(n,)`` active pixels per frame.
     """
-    if n < 0 or start < 0:
-        raise ValueError(f"n and start must be >= 0, got n={n}, start={start}")
-    if not 1 <= density <= N_PIXELS // 2:
-        raise ValueError(f"density must be in [1, {N_PIXELS // 2}], got {density}")
+    n = check_int("n", n, minimum=0)
+    start = check_int("start", start, minimum=0)
+    density = check_int("density", density, minimum=1, maximum=N_PIXELS // 2)
     packed = np.empty((n, N_WORDS), np.uint32)
     counts = np.empty(n, np.int32)
     first, stop = start // GEN_ROWS, -(-(start + n) // GEN_ROWS)

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import check_number
+
 __all__ = ["GpsTrack", "haversine_m", "nmea_checksum", "parse_nmea", "read_nmea"]
 
 EARTH_RADIUS_M = 6_371_008.8
@@ -160,8 +162,7 @@ def parse_nmea(lines, *, min_move_m: float = 1.0, errors: str = "raise", source=
     """
     if errors not in ("raise", "skip"):
         raise ValueError(f"errors must be 'raise' or 'skip', got {errors!r}")
-    if not min_move_m >= 0:
-        raise ValueError(f"min_move_m must be >= 0, got {min_move_m}")
+    check_number("min_move_m", min_move_m, minimum=0)
     counts = {"fixes": 0, "merged": 0, "not_moved": 0, "skipped": 0, "no_fix": 0, "bad": 0}
     times: list[int] = []
     lats: list[float] = []

@@ -16,6 +16,7 @@ from collections.abc import Iterable, Iterator
 
 import numpy as np
 
+from ..checks import check_number
 from ..events import EVENT_DTYPE, make_events, validate_events
 from ..windows import as_window_us
 
@@ -79,15 +80,12 @@ def paced_packets(
       Non-empty :data:`flash_jax.EVENT_DTYPE` arrays in time order.
 
     Raises:
-      ValueError: ``speed`` not positive, a chunk out of order.
+      TypeError: ``speed`` not a number or None.
+      ValueError: ``speed`` not positive and finite, a chunk out of order.
     """
     packet = as_window_us(packet_us)
-    if speed is not None and (
-        isinstance(speed, bool) or not isinstance(speed, int | float) or not speed > 0
-    ):
-        raise ValueError(f"speed must be a positive number or None, got {speed!r}")
-    if speed is not None and not math.isfinite(speed):
-        raise ValueError(f"speed must be finite (None = as fast as possible), got {speed!r}")
+    if speed is not None:
+        speed = check_number("speed", speed, positive=True)
     carry = np.empty(0, EVENT_DTYPE)
     t0 = wall0 = None
     chunks = iter(chunks)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..events import check_bool, check_int
+from ..checks import check_bool, check_int, check_positive, is_int
 
 MAX_PIXELS = 1 << 17  # the exact 2-limb comparison of ranking.compare holds up to here
 
@@ -28,11 +28,8 @@ def next_pow2(n: int) -> int:
     return 1 << max(0, int(n - 1).bit_length())
 
 
-def _is_int(value) -> bool:
-    return not isinstance(value, bool | np.bool_) and isinstance(value, int | np.integer)
-
-
-# the flag and integer rules of the whole package (bools and floats refused, never truncated)
+# the flag and integer rules of the whole package live in flash_jax.checks; the search
+# engine's names for them stay: check_flag is check_bool, check_positive is imported above
 check_flag = check_bool
 
 
@@ -45,18 +42,10 @@ def check_chunk(ref_chunk, *, minimum: int = 1, name: str = "ref_chunk") -> int:
     return value
 
 
-def check_positive(name: str, value) -> int:
-    """``value`` as an int, or ValueError naming ``name`` unless it is an integer >= 1."""
-    value = check_int(name, value)
-    if value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return value
-
-
 def check_top_k(top_k, n_refs: int, *, name: str = "top_k") -> int:
     """``top_k`` (None = 1) as an int, or ValueError unless ``1 <= top_k <= n_refs``."""
     k = 1 if top_k is None else top_k
-    if not _is_int(k):
+    if not is_int(k):
         raise TypeError(f"{name} must be a positive integer or None, got {top_k!r}")
     if k < 1:
         raise ValueError(f"{name} must be a positive integer or None, got {top_k!r}")

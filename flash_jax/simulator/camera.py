@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..checks import check_number
 from .presets import SimPreset
 from .world import Route
 
@@ -41,10 +42,8 @@ class Illumination:
     contrast: float = 1.0
 
     def __post_init__(self):
-        if not (self.gain > 0 and np.isfinite(self.gain)):
-            raise ValueError(f"illumination gain must be positive, got {self.gain}")
-        if not (self.contrast > 0 and np.isfinite(self.contrast)):
-            raise ValueError(f"illumination contrast must be positive, got {self.contrast}")
+        check_number("illumination gain", self.gain, positive=True)
+        check_number("illumination contrast", self.contrast, positive=True)
 
     @classmethod
     def coerce(cls, value) -> Illumination:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from ..checks import check_number, check_size
+
 __all__ = ["PRESETS", "SIMULATOR_VERSION", "SimPreset", "get_preset"]
 
 #: Bumped whenever a change alters the events produced for given parameters;
@@ -83,7 +85,7 @@ class SimPreset:
     landmark_spacing_m: float = 5.0
 
     def __post_init__(self):
-        w, h = (int(v) for v in self.sensor_size)
+        w, h = check_size("sensor_size", self.sensor_size)
         object.__setattr__(self, "sensor_size", (w, h))
         if w < 2 or h < 2:
             raise ValueError(f"sensor_size must be at least 2x2, got {self.sensor_size}")
@@ -96,8 +98,7 @@ class SimPreset:
             "log_eps",
         )
         for name in positive:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+            check_number(name, getattr(self, name), positive=True)
         non_negative = (
             "speed_mps",
             "threshold_sigma",
@@ -111,12 +112,10 @@ class SimPreset:
             "repeat_fraction",
         )
         for name in non_negative:
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+            check_number(name, getattr(self, name), minimum=0)
         if self.repeat_fraction > 0.9:
             raise ValueError(f"repeat_fraction must be <= 0.9, got {self.repeat_fraction}")
-        if not self.landmark_spacing_m > 0:
-            raise ValueError(f"landmark_spacing_m must be positive, got {self.landmark_spacing_m}")
+        check_number("landmark_spacing_m", self.landmark_spacing_m, positive=True)
 
     @property
     def texel_m(self) -> float:

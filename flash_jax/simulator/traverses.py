@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_path
+from ..checks import check_number, is_int
 from ..events import make_events
 from ..traverse import Positions, Traverse
 from .camera import Illumination, log_texture, make_trajectory, render_view
@@ -109,7 +110,7 @@ def _resolve_route(route, preset) -> Route:
                 "with the same preset"
             )
         return route
-    if isinstance(route, int | np.integer) and not isinstance(route, bool):
+    if is_int(route):
         return make_route(int(route), preset="indoor" if preset is None else preset)
     raise TypeError(f"route must be a Route or an integer seed, got {type(route).__name__}")
 
@@ -177,11 +178,8 @@ def simulate_traverse(
     """
     route = _resolve_route(route, preset)
     cfg = route.preset
-    duration_s = float(duration_s)
-    if not (duration_s > 0 and np.isfinite(duration_s)):
-        raise ValueError(f"duration_s must be positive, got {duration_s}")
-    if not noise_scale >= 0:
-        raise ValueError(f"noise_scale must be >= 0, got {noise_scale}")
+    duration_s = check_number("duration_s", duration_s, positive=True)
+    check_number("noise_scale", noise_scale, minimum=0)
     illum = Illumination.coerce(illumination)
     spec = {
         "simulator_version": SIMULATOR_VERSION,

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..checks import check_int, check_number
 from .presets import SimPreset, get_preset
 
 __all__ = ["Route", "make_route"]
@@ -116,10 +117,10 @@ def make_route(
       ValueError: non-positive length, or a texture above 64 M texels.
     """
     cfg = get_preset(preset)
-    seed = int(seed)
-    length_m = float(cfg.route_length_m if length_m is None else length_m)
-    if not length_m > 0:
-        raise ValueError(f"length_m must be positive, got {length_m}")
+    seed = check_int("seed", seed)
+    length_m = check_number(
+        "length_m", cfg.route_length_m if length_m is None else length_m, positive=True
+    )
     width, height = cfg.sensor_size
     jitter_px = np.deg2rad(cfg.jitter_deg) * cfg.focal_px
     margin = int(np.ceil(3.0 * jitter_px)) + 4
