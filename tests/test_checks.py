@@ -121,7 +121,8 @@ def test_sizes_are_pairs_of_positive_ints(value):
     "value", [(86.0, 65), (86, True), "86x65", 86, (86,), (86, 65, 1), None, iter((8, 6))], ids=str
 )
 def test_sizes_refuse_floats_bools_and_other_shapes(value):
-    with pytest.raises(TypeError, match=r"^frame_size must be a pair \(width, height\) of integers"):
+    pair = r"^frame_size must be a pair \(width, height\) of integers"
+    with pytest.raises(TypeError, match=pair):
         check_size("frame_size", value)
 
 
