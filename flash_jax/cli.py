@@ -25,11 +25,14 @@ import argparse
 import sys
 from pathlib import Path
 
-#: Windows of ``flash-vpr demo`` (and the ``eval`` default). The default pair is 60 s
-#: (chance Recall@1 < 2 %): at 0.125 ms its count-frame database would take 2.7 GB and
-#: the full-pixel baselines minutes per window on 2 cores, so the demo starts at 1 ms
-#: (``flash-vpr eval --windows 0.125ms,...`` for sub-ms windows).
+#: Windows of every method in ``flash-vpr demo`` (and the ``eval`` default). The default
+#: pair is 60 s (chance Recall@1 < 2 %): at 0.125 ms its count-frame database would take
+#: 2.7 GB (480,000 windows of 86x65 uint8 counts), so the count baselines start at 1 ms.
 DEMO_WINDOWS = ("1ms", "2ms", "10ms")
+#: The sub-ms windows of ``flash-vpr demo``, for :data:`DEMO_SUBMS_METHODS` only: their
+#: packed database is 32x smaller than counts (175 uint32 words = 700 B per 86x65 frame).
+DEMO_SUBMS_WINDOWS = ("0.125ms", "0.25ms", "0.5ms")
+DEMO_SUBMS_METHODS = ("flash", "flash-norac")
 PAPER_WINDOWS = ("15.625us", "31.25us", "62.5us", "0.125ms", "0.25ms", "0.5ms", "0.75ms", "1ms")
 
 
@@ -424,7 +427,44 @@ _TABLE = (
 )
 
 
-def _run_evaluation(args, windows, methods, out: Path) -> int:
+def _merge_runs(parts):
+    """One :class:`~flash_jax.evaluation.PairsResult` of several runs on the same pairs.
+
+    Every run evaluated other (method, window) combinations; rows are ordered
+    by pair, then window (stably: a window's methods keep their order).
+    """
+    from dataclasses import fields
+
+    from .evaluation import EvaluationResult, PairsResult, aggregate_pairs
+
+    first = parts[0]
+    merged = []
+    for per_pair in zip(*(p.results for p in parts), strict=True):
+        res = EvaluationResult()
+        for part in per_pair:
+            for f in fields(res):
+                mine, theirs = getattr(res, f.name), getattr(part, f.name)
+                mine.extend(theirs) if isinstance(mine, list) else mine.update(theirs)
+        res.rows.sort(key=lambda r: float(r["window_us"]))
+        merged.append(res)
+    order = {label: i for i, label in enumerate(dict.fromkeys(r["pair"] for r in first.rows))}
+    rows = sorted(
+        (r for p in parts for r in p.rows),
+        key=lambda r: (order[r["pair"]], float(r["window_us"])),
+    )
+    return PairsResult(first.pairs, merged, rows, aggregate_pairs(rows))
+
+
+def _run_evaluation(
+    args, runs, out: Path, *, note: str | None = None, figure_note: str | None = None
+) -> int:
+    """Evaluate ``runs``, ``[(windows, methods, lead_in_ms), ...]``, print and write one report.
+
+    ``lead_in_ms`` None = the TCM column's 1 ms horizon. ``note`` is printed
+    under the table, ``figure_note`` added to the recall figure's title. The TCM and
+    precision-recall figures are drawn at the smallest window that every
+    method ran at, the similarity figure at the smallest window of all.
+    """
     _check_output_folder(out, "--out")  # before minutes of simulation and search
     import numpy as np
     from tqdm import tqdm
@@ -447,25 +487,30 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
         )
     if args.sequence_length is not None and args.sequence_length < 2:
         raise CliError(f"--sequence-length must be >= 2, got {args.sequence_length}")
-    bar = tqdm(total=len(pairs) * len(windows) * len(methods), unit="run", desc="evaluating")
+    total = sum(len(pairs) * len(windows) * len(methods) for windows, methods, _ in runs)
+    bar = tqdm(total=total, unit="run", desc="evaluating")
 
     def progress(label):
         bar.set_postfix_str(label)
         bar.update()
 
     try:
-        result = evaluate_pairs(
-            pairs,
-            windows=windows,
-            methods=methods,
-            tolerance=tol,
-            query_subset=subset,
-            lead_in_ms=_TCM_PLOT_MS,
-            sequence_length=args.sequence_length,
-            progress=progress,
-        )
+        parts = [
+            evaluate_pairs(
+                pairs,
+                windows=windows,
+                methods=methods,
+                tolerance=tol,
+                query_subset=subset,
+                lead_in_ms=lead_in_ms,
+                sequence_length=args.sequence_length,
+                progress=progress,
+            )
+            for windows, methods, lead_in_ms in runs
+        ]
     finally:
         bar.close()
+    result = parts[0] if len(parts) == 1 else _merge_runs(parts)
     for (ref, qry), res in zip(pairs, result.results, strict=True):
         print(
             f"\nreference {ref.name}: {len(ref.events):,} events; query {qry.name}: "
@@ -477,6 +522,8 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
             "chance Recall@1 (a uniformly random reference): "
             + ", ".join(f"{c:.4f} at {w:g} ms" for w, c in chance.items())
         )
+        if note:
+            print(note)
     out.mkdir(parents=True, exist_ok=True)  # only once there is something to write
     written = ["results.csv", "results.json"]
     save_table(result.rows, out / "results.csv")
@@ -496,15 +543,23 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
         {"method": r["method"], "window_ms": r["window_ms"], "recall@1": r["mean_recall@1"]}
         for r in result.summary
     ]
+    title = (
+        f"Recall@1 vs window ({names})"
+        if len(pairs) == 1
+        else f"Recall@1 vs window, mean of {len(pairs)} pairs"
+    )
     plot_recall_vs_window(
         plot_rows,
         path=out / "recall_vs_window.png",
-        title=f"Recall@1 vs window ({names})"
-        if len(pairs) == 1
-        else f"Recall@1 vs window, mean of {len(pairs)} pairs",
+        title=title if not figure_note else f"{title}\n{figure_note}",
     )
     first = result.results[0]
-    w0 = min(float(r["window_us"]) for r in first.rows)
+    by_window: dict[float, set] = {}
+    for r in first.rows:
+        by_window.setdefault(float(r["window_us"]), set()).add(r["method"])
+    every = set().union(*by_window.values())
+    w_sim = min(by_window)
+    w0 = min((w for w, m in by_window.items() if m == every), default=w_sim)
     step = next(r["query_step"] for r in first.rows if r["window_us"] == w0)
     taus = np.arange(tcm_horizon_windows(w0 * step, horizon_ms=_TCM_PLOT_MS) + 1)
     curves = {
@@ -531,7 +586,7 @@ def _run_evaluation(args, windows, methods, out: Path) -> int:
         title=f"Precision-recall at {w0 / 1000:g} ms "
         f"({result.pairs[0][0]} vs {result.pairs[0][1]})",
     )
-    _similarity_figure(pairs[0], first, w0, tol, out / "similarity.png")
+    _similarity_figure(pairs[0], first, w_sim, tol, out / "similarity.png")
     written += ["pr_curves.png", "similarity.png"]
     print(f"wrote {', '.join(written)} to {out}/")
     return 0
@@ -542,33 +597,56 @@ _SIMILARITY_REFS, _SIMILARITY_QUERIES = 1500, 300
 
 
 def _similarity_figure(pair, result, window_us: float, tol: float, path: Path) -> None:
-    """Flash (RAC) scores of the evaluated queries against every k-th reference."""
+    """Flash (RAC) scores of the evaluated queries against every k-th reference.
+
+    Marks each query's answer (Flash's best match over the whole database
+    when ``flash`` was evaluated at this window, else the brightest drawn
+    column) and its true match (the drawn reference closest in position).
+    """
     import numpy as np
 
     from .frames import packed_frames
-    from .ground_truth import match_is_correct
+    from .ground_truth import distance, match_is_correct
     from .plots import plot_similarity_matrix
     from .search import flash_scores
     from .windows import window_grid
 
     ref, qry = pair
     n_ref = window_grid(ref.events["t"], window_us).n_windows
-    cols = np.arange(0, n_ref, max(1, -(-n_ref // _SIMILARITY_REFS)))
+    step = max(1, -(-n_ref // _SIMILARITY_REFS))
+    cols = np.arange(0, n_ref, step)
     rows = result.query_windows[window_us][:_SIMILARITY_QUERIES]
     common = dict(sensor_size=ref.sensor_size)
     r_f, r_t = packed_frames(ref.events, window_us, windows=cols, **common)
     q_f, q_t = packed_frames(qry.events, window_us, windows=rows, **common)
-    scores = flash_scores(q_f, r_f)
+    scores = np.asarray(flash_scores(q_f, r_f))
     q_pos, r_pos = qry.positions.at(q_t), ref.positions.at(r_t)
+    kind = ref.positions.kind
     every = np.broadcast_to(np.arange(len(cols)), scores.shape)
-    gt = match_is_correct(q_pos, r_pos, every, tolerance=tol, kind=ref.positions.kind)
+    gt = match_is_correct(q_pos, r_pos, every, tolerance=tol, kind=kind)
+    n_q = len(rows)
+    d = distance(
+        np.repeat(q_pos, len(cols), axis=0),
+        np.tile(r_pos, (n_q,) + (1,) * (r_pos.ndim - 1)),
+        kind=kind,
+    )
+    closest = cols[np.argmin(d.reshape(n_q, len(cols)), axis=1)]
+    searched = result.matches.get(("flash", float(window_us)))
+    if searched is not None:
+        best = np.asarray(searched).reshape(len(result.query_windows[window_us]), -1)[:n_q, 0]
+        label = "Flash's best match"
+    else:
+        best, label = cols[np.argmax(scores, axis=1)], "brightest drawn reference"
     plot_similarity_matrix(
         scores,
         true_match=gt,
         ref_index=cols,
+        best_match=best,
+        closest_ref=closest,
+        best_label=label,
         path=path,
-        title=f"Flash S_w at {window_us / 1000:g} ms (red: edge of the true matches, "
-        f"tolerance {tol:g}); reference step {cols[1] - cols[0] if len(cols) > 1 else 1}",
+        title=f"Flash S_w (RAC), {window_us / 1000:g} ms windows, tolerance {tol:g} ({kind})\n"
+        f"{n_q} queries x {len(cols):,} references (step {step} of {n_ref:,})",
     )
 
 
@@ -584,11 +662,15 @@ def cmd_demo(args) -> int:
     from .methods import METHODS
 
     methods = ["flash", "flash-norac", "zoom", "sad"] if args.quick else list(METHODS)
-    return _run_evaluation(args, windows, methods, Path(args.out))
+    subms = list(DEMO_SUBMS_METHODS)
+    runs = [(list(DEMO_SUBMS_WINDOWS), subms, None), (windows, methods, _TCM_PLOT_MS)]
+    note = f"sub-ms windows: {', '.join(subms)} only; the count baselines start at 1 ms"
+    short = "sub-ms: Flash only; the count baselines from 1 ms"
+    return _run_evaluation(args, runs, Path(args.out), note=note, figure_note=short)
 
 
 def cmd_eval(args) -> int:
-    return _run_evaluation(args, args.windows, args.methods, Path(args.out))
+    return _run_evaluation(args, [(args.windows, args.methods, _TCM_PLOT_MS)], Path(args.out))
 
 
 def cmd_bench(args) -> int:

@@ -139,9 +139,10 @@ _BLOCK = 1 << 14
 
 #: Events per numpy call when a pass runs in several threads: they contend
 #: for the GIL between numpy calls, so they gain most with long calls
-#: (``experiments/reader_threads.py``, ``experiments/results/reader_speed/notes.md``).
+#: (measured in ``experiments/results/reader_speed/notes.md``).
 _THREAD_BLOCK = 4 * _BLOCK
-#: Shortest range of events worth its own thread (~0.1 ms to start one).
+#: Shortest range of events worth its own thread (shorter ones cost more to start
+#: than they save).
 _MIN_RANGE = 2 * _THREAD_BLOCK
 
 

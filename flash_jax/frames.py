@@ -20,10 +20,9 @@ Conventions:
   ``$FLASH_JAX_MAX_BYTES``) with a :class:`~flash_jax.limits.MemoryLimitError`
   naming the windows and bytes, before allocating anything.
 
-Measured with ``experiments/frame_building.py`` on the 2-core development
-machine (10^7 random DAVIS346 events, median of 3): at 1 ms windows 0.70 s
-(binary), 0.97 s (count), 0.60 s (packed); at 0.125 ms 1.14 s, 1.19 s and
-0.87 s.
+Cost: a builder makes one pass over the events of the windows it builds and
+writes its output once (packed: ``ceil(H * W / 32)`` uint32 words per frame);
+measured timings are in ``experiments/results/frame_building/notes.md``.
 """
 
 from __future__ import annotations

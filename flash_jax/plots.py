@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
 from .atomic import atomic_path
@@ -120,6 +121,9 @@ def plot_recall_vs_window(
 ) -> Figure:
     """Recall vs window size, one line per method, log x axis (the paper's figure).
 
+    A method drawn over fewer windows than another (e.g. the count baselines
+    from 1 ms only) has a shorter line; every window drawn has a labelled tick.
+
     Args:
       rows: tidy table (list of dicts with ``method``, ``window_ms`` and
         ``metric``).
@@ -141,13 +145,14 @@ def plot_recall_vs_window(
         y = 100.0 * np.array([float(r[metric]) for r in group])
         ax.plot(x, y, marker=_MARKERS[i % len(_MARKERS)], ms=4, lw=1.4, label=method)
     ax.set_xscale("log")
+    ax.set_xticks(sorted({float(r["window_ms"]) for r in rows}))  # a tick per window drawn
     ax.xaxis.set_major_formatter(FuncFormatter(_ms_label))
     ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("window size (ms, log scale)")
     ax.set_ylabel(f"{metric.replace('recall', 'Recall')} (%)")
     ax.set_ylim(bottom=0)
     if title:
-        ax.set_title(title)
+        ax.set_title(title, fontsize="medium")
     _style_axes(ax, legend=True)
     return _finish(fig, path, dpi)
 
@@ -287,20 +292,38 @@ def plot_pr_curves(
     return _finish(fig, path, dpi)
 
 
+def _check_marks(name: str, marks, n_query: int) -> np.ndarray | None:
+    """``marks`` (None, or one reference index per query) as int64 ``(n_query,)``."""
+    if marks is None:
+        return None
+    arr = np.asarray(marks)
+    if not np.issubdtype(arr.dtype, np.integer) or arr.shape != (n_query,):
+        raise ValueError(
+            f"{name} must hold one integer reference index per query ({n_query},), "
+            f"got dtype {arr.dtype} shape {arr.shape}"
+        )
+    return arr.astype(np.int64)
+
+
 def plot_similarity_matrix(
     scores,
     *,
     true_match=None,
     higher_is_better: bool = True,
     ref_index=None,
+    best_match=None,
+    closest_ref=None,
+    best_label: str = "best match",
     path=None,
     title: str | None = None,
     dpi: int = 150,
 ) -> Figure:
-    """A query x reference score matrix as an image, with the ground-truth band outlined.
+    """A query x reference score matrix as an image, with the ground truth and the answers marked.
 
-    For small matrices only (e.g. a few hundred queries against every k-th
-    reference): the search itself never builds one.
+    Rows are queries (``scores[query, ref]``), columns references; bright =
+    similar. For small matrices only (e.g. a few hundred queries against
+    every k-th reference): the search itself never builds one. A legend
+    under the axes names every mark.
 
     Args:
       scores: float ``(n_query, n_ref)``; similarities (``higher_is_better``)
@@ -308,14 +331,25 @@ def plot_similarity_matrix(
       true_match: optional bool ``(n_query, n_ref)``, the ground truth (the
         pairs within tolerance), outlined in red.
       higher_is_better: the scores' orientation.
-      ref_index: optional int ``(n_ref,)``: the columns' indices in the full
-        database (x axis labels), default ``0 .. n_ref - 1``.
+      ref_index: optional int ``(n_ref,)``, increasing: the columns' indices
+        in the full database (the x axis), default ``0 .. n_ref - 1``.
+      best_match: optional int ``(n_query,)``: each query's answer, a
+        database index (x axis units; it need not be a drawn column, e.g.
+        the search's best match over the whole database); a white dot.
+      closest_ref: optional int ``(n_query,)``: each query's true match, the
+        reference closest in position (database index); a red ring.
+      best_label: the legend's name of ``best_match``.
       path: optional PNG destination.
-      title: optional title.
+      title: optional title (``"\\n"`` breaks lines; keep each line short:
+        the figure is 6.4 inches wide).
       dpi: PNG resolution.
 
     Returns:
       The Figure.
+
+    Raises:
+      ValueError: an empty or non-2-D ``scores``, or a ``true_match``,
+        ``ref_index``, ``best_match`` or ``closest_ref`` of the wrong shape.
     """
     s = np.asarray(scores, dtype=np.float64)
     if s.ndim != 2 or not s.size:
@@ -324,10 +358,13 @@ def plot_similarity_matrix(
     cols = np.arange(s.shape[1]) if ref_index is None else np.asarray(ref_index)
     if cols.shape != (s.shape[1],):
         raise ValueError(f"ref_index must have {s.shape[1]} entries, got {cols.shape}")
-    fig = _new_figure((6.4, 4.8))
+    best = _check_marks("best_match", best_match, s.shape[0])
+    closest = _check_marks("closest_ref", closest_ref, s.shape[0])
+    fig = _new_figure((6.4, 5.4))
     ax = fig.add_subplot()
     extent = (float(cols[0]) - 0.5, float(cols[-1]) + 0.5, s.shape[0] - 0.5, -0.5)
     im = ax.imshow(img, aspect="auto", interpolation="nearest", cmap="viridis", extent=extent)
+    handles = []
     if true_match is not None:
         gt = np.asarray(true_match, dtype=bool)
         if gt.shape != s.shape:
@@ -336,11 +373,41 @@ def plot_similarity_matrix(
             xs = np.linspace(extent[0], extent[1], s.shape[1])
             ys = np.arange(s.shape[0])
             ax.contour(xs, ys, gt.astype(float), levels=[0.5], colors="red", linewidths=0.8)
+            handles.append(Line2D([], [], color="red", lw=0.8, label="true-match band"))
+    rows = np.arange(s.shape[0])
+    if closest is not None:
+        handles.append(
+            ax.scatter(
+                closest,
+                rows,
+                s=22,
+                facecolors="none",
+                edgecolors="red",
+                linewidths=0.9,
+                label="true match (closest)",
+            )
+        )
+    if best is not None:
+        handles.append(
+            ax.scatter(
+                best, rows, s=7, c="white", edgecolors="black", linewidths=0.3, label=best_label
+            )
+        )
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
     fig.colorbar(im, ax=ax, label="score" if higher_is_better else "-distance")
-    ax.set_xlabel("reference window")
+    ax.set_xlabel("reference window (database index)")
     ax.set_ylabel("query (evaluated, traverse order)")
+    if handles:
+        fig.legend(
+            handles=handles,
+            loc="outside lower center",
+            ncols=len(handles),
+            fontsize="small",
+            frameon=False,
+        )
     if title:
-        ax.set_title(title)
+        ax.set_title(title, fontsize="medium")
     return _finish(fig, path, dpi)
 
 

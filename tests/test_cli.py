@@ -218,6 +218,33 @@ def test_eval_on_synthetic_writes_table_and_plots(tmp_path, sim_cache, capsys, m
         assert float(printed_row[2]) == pytest.approx(r["recall@1"], abs=5e-4)
 
 
+def test_demo_shows_flash_at_sub_ms_windows(tmp_path, sim_cache, capsys, monkeypatch):
+    # the headline: Flash with and without RAC at 0.125, 0.25 and 0.5 ms; the count
+    # baselines only from 1 ms (their count frames would not fit at sub-ms on a 60 s pair)
+    monkeypatch.setitem(evaluation.evaluate.__kwdefaults__, "frame_size", FRAME)
+    out = tmp_path / "demo"
+    argv = ["demo", "--quick", "--duration", "1", "--margin", "0", "--blocks", "2"]
+    argv += ["--block-size", "3", "--cache", str(sim_cache), "--out", str(out)]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    rows = json.loads((out / "results.json").read_text())
+    got = [(r["method"], r["window_ms"]) for r in rows]
+    sub_ms = [(m, w) for w in (0.125, 0.25, 0.5) for m in ("flash", "flash-norac")]
+    rest = [(m, w) for w in (1.0, 2.0) for m in ("flash", "flash-norac", "zoom", "sad")]
+    assert got == sub_ms + rest  # ordered by window, the methods in their order
+    ref = load_traverse("synthetic", "indoor-ref", root=sim_cache, duration_s=1.0)
+    span = int(ref.events["t"][-1]) + 1 - int(ref.events["t"][0])
+    for r in rows:
+        assert np.isfinite(r["recall@1"]) and 0 <= r["recall@1"] <= r["recall@5"] <= 1
+        assert r["n_query"] == 6 and r["n_ref"] == span // round(r["window_us"])
+    # the printed table has the same rows, and says why the baselines start at 1 ms
+    table = [line.split() for line in printed.splitlines() if line.startswith(("flash", "zoom"))]
+    assert [(t[0], float(t[1])) for t in table] == [g for g in got if g[0] != "sad"]
+    assert "the count baselines start at 1 ms" in printed
+    for png in ("recall_vs_window.png", "tcm_cdf.png", "pr_curves.png", "similarity.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_eval_failure_writes_nothing(tmp_path, sim_cache, capsys):
     out = tmp_path / "out"
     argv = ["eval", "--dataset", "qcr", "--out", str(out)]

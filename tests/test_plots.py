@@ -185,3 +185,40 @@ def test_pr_curves_and_similarity_matrix(tmp_path):
         plot_similarity_matrix(scores, true_match=gt[:2])
     with pytest.raises(ValueError, match="non-empty"):
         plot_pr_curves({})
+
+
+def test_similarity_matrix_marks_best_and_true_matches(tmp_path):
+    from flash_jax.plots import plot_similarity_matrix
+
+    scores = np.array([[0.0, 5.0, 1.0], [2.0, 0.0, 3.0]])
+    cols = [0, 10, 20]
+    fig = plot_similarity_matrix(
+        scores,
+        true_match=np.array([[False, True, False], [False, False, True]]),
+        ref_index=cols,
+        best_match=np.array([10, 17]),  # 17: a database index between the drawn columns
+        closest_ref=np.array([10, 20]),
+        best_label="Flash's best match",
+        # the demo's title at its longest (a 60 s traverse at 0.125 ms)
+        title="Flash S_w (RAC), 0.125 ms windows, tolerance 0.5 (metres)\n"
+        "100 queries x 1,500 references (step 320 of 479,995)",
+        path=tmp_path / "sim.png",
+    )
+    _check_png(tmp_path / "sim.png")
+    ax = fig.axes[0]
+    # the marks sit at (database index, query row): one per query, in x-axis units
+    offsets = {c.get_label(): c.get_offsets().tolist() for c in ax.collections if c.get_label()}
+    assert offsets["Flash's best match"] == [[10.0, 0.0], [17.0, 1.0]]
+    assert offsets["true match (closest)"] == [[10.0, 0.0], [20.0, 1.0]]
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert labels == ["true-match band", "true match (closest)", "Flash's best match"]
+    # the legend and the two-line title lie inside the figure (nothing cut off at the edges)
+    fig.canvas.draw()
+    width = fig.bbox.width
+    for artist in (fig.legends[0], ax.title):
+        box = artist.get_window_extent()
+        assert 0 <= box.x0 and box.x1 <= width, (artist, box, width)
+    with pytest.raises(ValueError, match="best_match must hold one integer"):
+        plot_similarity_matrix(scores, best_match=[1, 2, 3])
+    with pytest.raises(ValueError, match="closest_ref must hold one integer"):
+        plot_similarity_matrix(scores, closest_ref=np.array([0.5, 1.0]))

@@ -13,21 +13,20 @@ tables; the library modules do not.
 Every figure is measured in one process, on the same data, after every peer has
 been checked to return the expected indices. Run it with
 
-    python experiments/throughput.py            # default grid, < 10 min on 2 cores
-    python experiments/throughput.py --quick    # N = 10^4, 10^5; B = 1, 64; ~1 min
-    python experiments/throughput.py --full     # adds N = 5.8 x 10^6 (streamed)
-    flash-vpr bench --quick                     # the same, through the CLI
+    flash-vpr bench            # the default grid
+    flash-vpr bench --quick    # N = 10^4, 10^5; B = 1, 64
+    flash-vpr bench --full     # adds N = 5.8 x 10^6 (streamed)
 
-and, on a GPU machine (no code change: the backend is JAX's default; numpy and
+(in a source checkout ``python experiments/throughput.py`` takes the same
+options) and, on a GPU machine (no code change: the backend is JAX's default; numpy and
 FAISS stay on the host CPU and skip sizes that would exceed their time budget):
 
     pip install -U "jax[cuda12]" faiss-cpu psutil
-    python experiments/throughput.py --full --batches 1,64,1024,4096 \
-        --out experiments/results/throughput_gpu
+    flash-vpr bench --full --batches 1,64,1024,4096 --out results/throughput_gpu
 
 Grid: N x B x density, except that combinations with ``N B > --heavy`` (5e6)
 run at the primary density 170 only (the dense kernels' work does not depend on
-the density; this keeps the default run under 10 minutes), and numpy / matmul
+the density, so the other densities would add time and no information), and numpy / matmul
 combinations estimated (linearly from smaller ones) above ``--budget`` = 60 s,
 FAISS above ``--faiss-budget`` = 300 s, are skipped with a note.
 

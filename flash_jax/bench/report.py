@@ -61,7 +61,13 @@ def scaling(rows: list[dict]) -> list[dict]:
 
 
 def targets(rows: list[dict], db_read_s: dict[int, float]) -> list[dict]:
-    """Issue 7 section 2 targets at N = 10^5 and 10^6 (per density where measured)."""
+    """The throughput targets at N = 10^5 and 10^6, one row per density measured.
+
+    Targets (Flash with RAC): at B = 1024 at least 2.5x FAISS's throughput;
+    at B = 1 no slower than FAISS and within 2x of a streaming read of the
+    database (``db_read_s``: N -> seconds). Each row: ``target``, ``n_ref``,
+    ``density``, ``value`` (the ratio) and ``met``.
+    """
     by_key = {(r["method"], r["n_ref"], r["batch"], r["density"]): r for r in rows}
     out = []
     for (m, n, b, d), r in sorted(by_key.items()):
@@ -171,7 +177,7 @@ def markdown(report: dict) -> str:
             f"| {_fmt(r['db_fits_l3'])} | {_fmt(r.get('x_faiss'), '.2f')} "
             f"| {_fmt(r.get('x_numpy'), '.2f')} |"
         )
-    lines += ["", "## Targets (issue 7, section 2)", ""]
+    lines += ["", "## Targets", ""]
     if report["targets"]:
         lines += ["| target | N | density | value | met |", "|---|---:|---:|---:|---|"]
         for t in report["targets"]:

@@ -40,8 +40,8 @@ published, so the percent of each place is a choice (``place_percent=``,
   evenly spaced assumption 0, 10, ..., 100; use it for a table of your own
   with measured percents).
 
-``experiments/qcr_place_percent.py`` measures how much Recall@1 moves
-between these choices on QCR-like synthetic traverses.
+How much Recall@1 moves between these choices on QCR-like synthetic
+traverses: ``experiments/results/qcr_place_percent/qcr_place_percent.csv``.
 """
 
 from __future__ import annotations

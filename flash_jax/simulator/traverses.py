@@ -10,25 +10,12 @@ different route, optionally cached as the project's HDF5 event files.
 Ground truth is exact: ``Positions(kind="metres")`` sampled at every render
 step, values ``(k, 1)`` = route position of the view centre in metres.
 
-Measured event statistics (``experiments/simulator_rates.py``, simulator
-version 1, route seed 0, the ``indoor-ref`` (5 s) and ``outdoor-ref`` (4 s)
-traverses; mean events / mean active 86x65 pixels per window) against the
-paper's event statistics table. Generation took 3.7 s (indoor, 5 s) and
-5.1 s (outdoor, 4 s) on 2 CPU cores. The ``query`` traverses have fewer
-events (the stop, half the light): ~110 events/ms indoor.
-
-========= =============== =============== =============== ===============
-window ms indoor ev/act   QCR ev/act      outdoor ev/act  Brisbane ev/act
-========= =============== =============== =============== ===============
-0.0156    3.47 / 3.46     3.50 / 3.48     12.92 / 12.79   12.65 / 12.44
-0.0312    6.94 / 6.90     7.08 / 7.01     25.84 / 25.32   25.31 / 24.65
-0.0625    13.88 / 13.73   14.16 / 13.87   51.69 / 49.63   50.62 / 48.45
-0.1250    27.76 / 27.18   28.32 / 27.18   103.38 / 95.44  100.66 / 89.01
-0.2500    55.52 / 53.26   56.64 / 52.34   206.76 / 177.25 202.48 / 163.38
-0.5000    111.04 / 102.51 113.29 / 97.74  413.51 / 310.66 404.95 / 291.48
-0.7500    166.56 / 148.33 169.93 / 137.80 620.27 / 416.39 607.43 / 399.66
-1.0000    222.08 / 191.20 226.58 / 173.58 827.02 / 503.98 809.90 / 493.01
-========= =============== =============== =============== ===============
+Event rates: the ``indoor`` and ``outdoor`` presets are tuned towards the
+paper's event statistics of QCR-Event-VPR and Brisbane-Event-VPR
+(:data:`PAPER_EVENT_STATISTICS`: mean events and mean active 86x65 pixels per
+window); :func:`measure_rates` measures a traverse's. The ``query`` traverses
+have fewer events than ``ref`` (the stop, half the light). Measured rates and
+generation times: ``experiments/results/simulator_rates/notes.md``.
 """
 
 from __future__ import annotations
