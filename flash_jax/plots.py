@@ -236,7 +236,7 @@ def plot_tcm_cdf(
     ax.set_xlabel(f"time between correct matches (ms; window {window_ms:g} ms)")
     ax.set_ylabel("CDF, fraction of all queries (%)")
     if title:
-        ax.set_title(title)
+        ax.set_title(title, fontsize="medium")
     _style_axes(ax, legend=True)
     return _finish(fig, path, dpi)
 
@@ -287,7 +287,7 @@ def plot_pr_curves(
     ax.set_xlabel("recall (% of all queries)")
     ax.set_ylabel("precision (%)")
     if title:
-        ax.set_title(title)
+        ax.set_title(title, fontsize="medium")
     _style_axes(ax, legend=True)
     return _finish(fig, path, dpi)
 

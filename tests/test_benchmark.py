@@ -117,9 +117,11 @@ def test_main_writes_json_markdown_png(tmp_path, capsys):
     # blocks of one shape (few compilations); 1200 frames are streamed as 2 x 600
     argv = ["--quick", "--sizes", "600,1200", "--batches", "1,8", "--repeats", "1",
             "--block", "600", "--bandwidth-bytes", "4e6", "--check-queries", "1",
-            "--memory-sizes", "3000", "--out", str(out)]  # fmt: skip
+            "--memory-sizes", "3000", "--peak-words-per-s", "2.5e10",
+            "--out", str(out)]  # fmt: skip
     assert bm.main(argv) == 0
     report = json.loads((out / "throughput.json").read_text())
+    assert report["peak_words_per_s"] == 2.5e10  # the user's figure; none is built in
     for key in ("environment", "bandwidth", "cache", "workload", "methods", "results",
                 "scaling", "targets", "skipped", "notes", "db_read_s"):  # fmt: skip
         assert key in report

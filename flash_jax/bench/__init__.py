@@ -87,7 +87,8 @@ the scaling exponent of time with ``N`` (least squares in log-log, 1 = linear).
 
 Output (``--out``, default ``results/throughput/``), written atomically:
 ``throughput.json`` (keys: ``environment``, ``bandwidth``, ``cache``,
-``workload``, ``methods``, ``results``, ``scaling``, ``targets``, ``skipped``,
+``workload``, ``methods``, ``results``, ``scaling``, ``peak_words_per_s`` (the
+``--peak-words-per-s`` given, or null), ``targets``, ``skipped``,
 ``notes``), ``throughput.md`` (the same as tables) and ``throughput.png``
 (roofline and scaling with N).
 """

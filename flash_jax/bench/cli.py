@@ -84,6 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--memory-sizes", type=_int_list, default=None,
                    help="N at which to measure each layout's build peak RSS, in a child "
                    "process (default 1e6; 1e5 with --quick; 0 = skip)")  # fmt: skip
+    p.add_argument("--peak-words-per-s", type=float, default=None,
+                   help="this machine's peak uint32 AND+popcount+add words per second (e.g. "
+                   "from the CPU's vector width and clock), drawn on the roofline; "
+                   "default: no peak line (none is assumed)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help=hidden)
     return p
 
@@ -214,6 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "db_read_s": {int(k): v for k, v in db_read_s.items()},
         "memory": memory,
         "scaling": scaling(rows),
+        "peak_words_per_s": args.peak_words_per_s,
         "targets": targets(rows, db_read_s),
         "skipped": cfg.skipped,
         "notes": cfg.notes

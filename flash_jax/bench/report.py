@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..atomic import atomic_path
-from .workload import N_WORDS, OPS_PER_WORD, PEAK_WORDS_PER_S_ESTIMATE, PRIMARY_DENSITY
+from .workload import N_WORDS, OPS_PER_WORD, PRIMARY_DENSITY
 
 # --------------------------------------------------------------------------- summaries
 
@@ -246,9 +246,9 @@ def plot(report: dict, path: Path) -> None:
     xs = [r["int_ops_per_db_byte"] for r in rows] or [1.0]
     x = np.geomspace(min(xs) / 2, max(xs) * 2, 50)
     roof.loglog(x, bw * x, "k--", lw=1, label=f"memory roof {bw / 1e9:.1f} GB/s (measured)")
-    if report["environment"]["backend"] == "cpu":
-        peak = PEAK_WORDS_PER_S_ESTIMATE * OPS_PER_WORD
-        roof.axhline(peak, color="gray", ls=":", lw=1, label="vpopcntd peak (estimate)")
+    peak = report.get("peak_words_per_s")  # the user's figure for this machine, if given
+    if peak:
+        roof.axhline(peak * OPS_PER_WORD, color="gray", ls=":", lw=1, label="peak (given)")
     for r in rows:
         if r["density"] != PRIMARY_DENSITY and any(q["density"] == PRIMARY_DENSITY for q in rows):
             continue

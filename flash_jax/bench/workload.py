@@ -29,9 +29,6 @@ METHODS = {
 }
 GEN_ROWS = 8192  # frames per generator block (the sequence is independent of N)
 KEY_SHIFT = 13  # exact RAC key floor(S * 2**26 / M) needs n_pixels <= 2**13
-# vpopcntd peak of the 2-core development CPU, an estimate (not measured here): the
-# roofline plot's dotted line only
-PEAK_WORDS_PER_S_ESTIMATE = 78e9
 
 
 class DisagreementError(AssertionError):
