@@ -116,8 +116,10 @@ def write_dat(path, ev):
 def write_es(path, ev):
     faery = _faery()
     path = path.with_suffix(".es")
+    stored = _faery_events(ev)
+    stored["y"] = SIZE[1] - 1 - stored["y"]  # Event Stream counts rows from the bottom
     with faery.es.Encoder(str(path), "dvs", False, SIZE) as enc:
-        enc.write(_faery_events(ev))
+        enc.write(stored)
     return path, {}
 
 

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..atomic import atomic_path
-from .workload import N_WORDS, OPS_PER_WORD, PEAK_WORDS_PER_S_ESTIMATE, PRIMARY_DENSITY
+from .workload import N_WORDS, OPS_PER_WORD, PRIMARY_DENSITY
 
 # --------------------------------------------------------------------------- summaries
 
@@ -61,7 +61,13 @@ def scaling(rows: list[dict]) -> list[dict]:
 
 
 def targets(rows: list[dict], db_read_s: dict[int, float]) -> list[dict]:
-    """Issue 7 section 2 targets at N = 10^5 and 10^6 (per density where measured)."""
+    """The throughput targets at N = 10^5 and 10^6, one row per density measured.
+
+    Targets (Flash with RAC): at B = 1024 at least 2.5x FAISS's throughput;
+    at B = 1 no slower than FAISS and within 2x of a streaming read of the
+    database (``db_read_s``: N -> seconds). Each row: ``target``, ``n_ref``,
+    ``density``, ``value`` (the ratio) and ``met``.
+    """
     by_key = {(r["method"], r["n_ref"], r["batch"], r["density"]): r for r in rows}
     out = []
     for (m, n, b, d), r in sorted(by_key.items()):
@@ -171,7 +177,7 @@ def markdown(report: dict) -> str:
             f"| {_fmt(r['db_fits_l3'])} | {_fmt(r.get('x_faiss'), '.2f')} "
             f"| {_fmt(r.get('x_numpy'), '.2f')} |"
         )
-    lines += ["", "## Targets (issue 7, section 2)", ""]
+    lines += ["", "## Targets", ""]
     if report["targets"]:
         lines += ["| target | N | density | value | met |", "|---|---:|---:|---:|---|"]
         for t in report["targets"]:
@@ -240,9 +246,9 @@ def plot(report: dict, path: Path) -> None:
     xs = [r["int_ops_per_db_byte"] for r in rows] or [1.0]
     x = np.geomspace(min(xs) / 2, max(xs) * 2, 50)
     roof.loglog(x, bw * x, "k--", lw=1, label=f"memory roof {bw / 1e9:.1f} GB/s (measured)")
-    if report["environment"]["backend"] == "cpu":
-        peak = PEAK_WORDS_PER_S_ESTIMATE * OPS_PER_WORD
-        roof.axhline(peak, color="gray", ls=":", lw=1, label="vpopcntd peak (estimate)")
+    peak = report.get("peak_words_per_s")  # the user's figure for this machine, if given
+    if peak:
+        roof.axhline(peak * OPS_PER_WORD, color="gray", ls=":", lw=1, label="peak (given)")
     for r in rows:
         if r["density"] != PRIMARY_DENSITY and any(q["density"] == PRIMARY_DENSITY for q in rows):
             continue
