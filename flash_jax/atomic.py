@@ -17,6 +17,11 @@ while a garbage-collection callback runs, where the exception is printed as
 :func:`check_interrupted` (called by :func:`atomic_path` before it renames
 the temporary file into place) raises it again, so an interrupted command
 never replaces its previous output.
+
+:func:`atomic_hdf5` is the one way the package writes an HDF5 file: an
+:func:`atomic_path` whose HDF5 I/O cannot fail inside HDF5 and whose writes
+cannot be interrupted half-way, so a full disk or a Ctrl-C during a save
+leaves no HDF5 object behind to crash the process later.
 """
 
 from __future__ import annotations
@@ -30,7 +35,14 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["Interrupted", "atomic_path", "check_interrupted", "interrupt_guard"]
+__all__ = [
+    "Interrupted",
+    "atomic_hdf5",
+    "atomic_path",
+    "check_interrupted",
+    "interrupt_guard",
+    "interrupted_signal",
+]
 
 _TMP_TAG = "flash_jax"
 _pending_signal: int | None = None
@@ -95,11 +107,12 @@ def atomic_path(path) -> Iterator[Path]:
       ValueError: ``path`` is empty or names a folder.
       FileNotFoundError: the destination folder does not exist.
 
+    HDF5 files are written with :func:`atomic_hdf5`, which builds on this.
+
     Example::
 
-        with atomic_path("db.h5") as tmp:
-            with h5py.File(tmp, "w") as f:
-                ...
+        with atomic_path("table.csv") as tmp:
+            tmp.write_text(text)
     """
     raw = os.fspath(path)
     if not str(raw).strip():
@@ -151,6 +164,12 @@ def interrupt_guard(signals=(signal.SIGINT, signal.SIGTERM)) -> Iterator[None]:
     where it lands; a second one of the same kind gets Python's default
     handling (a second Ctrl-C stops at once). The previous handlers are
     restored on exit. Outside the main thread this is a no-op.
+
+    A previous handler with a ``received_signals`` list hands its signals
+    over: the first one is recorded as if it had arrived under the guard
+    (raised by the first :func:`check_interrupted`). ``flash-vpr``'s
+    launcher (``flash_vpr.py``) records signals that way while it imports
+    flash_jax, before any guard can exist.
     """
     global _pending_signal
     if threading.current_thread() is not threading.main_thread():
@@ -170,9 +189,212 @@ def interrupt_guard(signals=(signal.SIGINT, signal.SIGTERM)) -> Iterator[None]:
     _pending_signal = None
     for s in signals:
         signal.signal(s, handler)
+    for h in previous.values():  # installed first, then read: none falls between the two
+        received = getattr(h, "received_signals", None) or ()
+        if received and _pending_signal is None:
+            _pending_signal = received[0]
     try:
         yield
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
         _pending_signal = None
+
+
+# --------------------------------------------------------------------------- HDF5 files
+
+#: Bytes written after a failed write that :class:`_WriteSink` keeps in memory, so that
+#: HDF5 reads back what it wrote while it closes the doomed file; beyond, writes are dropped.
+_SINK_MEMORY = 64 << 20
+
+
+class _WriteSink:
+    """The file under h5py's ``fileobj`` driver while a new HDF5 file is written.
+
+    No call ever fails. HDF5 cannot recover from a write that fails while it
+    closes an object (a dataset releasing its chunk cache when its Python
+    object is collected, the file flushing its metadata): the identifier
+    stays registered over a half-freed object, h5py prints "Exception
+    ignored in ObjectID.__dealloc__" and a later garbage collection or the
+    interpreter's exit crashes (exit 139). So the first ``OSError`` (ENOSPC,
+    EFBIG, EIO, ...) is kept in :attr:`failure`; later writes go to memory
+    (up to :data:`_SINK_MEMORY` bytes, then they are dropped) so that HDF5
+    reads back what it wrote; every object closes normally, and
+    :func:`atomic_hdf5` raises the kept error after the file is closed.
+    Writes go straight to the descriptor (``os.pwrite``), no buffering.
+    """
+
+    def __init__(self, path):
+        self._fd = os.open(path, os.O_RDWR | getattr(os, "O_CLOEXEC", 0))
+        self._pos = 0
+        self._eof = 0
+        self._memory: list[tuple[int, bytes]] = []
+        self._kept = 0
+        self.failure: OSError | None = None
+
+    # the methods h5py's driver calls: seek, tell, readinto, write, truncate, flush (and
+    # read, by which h5py recognises a file object)
+    def read(self, size: int = -1) -> bytes:
+        buffer = bytearray(max(0, self._eof - self._pos) if size < 0 else size)
+        self.readinto(buffer)
+        return bytes(buffer)
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        base = (0, self._pos, self._eof)[whence]
+        self._pos = base + offset
+        return self._pos
+
+    def tell(self) -> int:
+        return self._pos
+
+    def readinto(self, buffer) -> int:
+        view = memoryview(buffer).cast("B")
+        pos, n = self._pos, len(view)
+        done = 0
+        if self.failure is None or pos < self._eof:
+            try:
+                while done < n:
+                    got = os.preadv(self._fd, [view[done:]], pos + done)
+                    if got == 0:
+                        break
+                    done += got
+            except OSError as err:
+                self._fail(err)
+        view[done:] = bytes(n - done)
+        for start, data in self._memory:  # in write order: later writes win
+            lo, hi = max(start, pos), min(start + len(data), pos + n)
+            if lo < hi:
+                view[lo - pos : hi - pos] = data[lo - start : hi - start]
+        self._pos = pos + n
+        return n
+
+    def write(self, buffer) -> int:
+        view = memoryview(buffer).cast("B")
+        pos, n = self._pos, len(view)
+        done = 0
+        if self.failure is None:
+            try:
+                while done < n:
+                    done += os.pwrite(self._fd, view[done:], pos + done)
+            except OSError as err:
+                self._fail(err)
+        if done < n and self._kept + n - done <= _SINK_MEMORY:
+            self._memory.append((pos + done, bytes(view[done:])))
+            self._kept += n - done
+        self._pos = pos + n
+        self._eof = max(self._eof, self._pos)
+        return n
+
+    def truncate(self, size: int | None = None) -> int:
+        size = self._pos if size is None else size
+        if self.failure is None:
+            try:
+                os.ftruncate(self._fd, size)
+            except OSError as err:
+                self._fail(err)
+        self._eof = size
+        return size
+
+    def flush(self) -> None:
+        pass  # nothing is buffered; atomic_path syncs the finished file
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            fd, self._fd = self._fd, -1
+            os.close(fd)
+        self._memory = []
+
+    def _fail(self, err: OSError) -> None:
+        if self.failure is None:
+            self.failure = err
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM that Python would raise as an exception until the block ends.
+
+    In the main thread, a signal whose handler is a Python function (Python's
+    default SIGINT handler, :func:`interrupt_guard`'s) is recorded instead of
+    raised, and given to that handler when the block ends; a second one
+    while held kills the process at once with the signal's default action (a
+    second Ctrl-C stops at once; the temporary file it leaves is removed by
+    the next write of the same destination). Signals whose handler is
+    ``SIG_DFL`` or ``SIG_IGN`` keep it. Elsewhere a no-op (Python runs signal
+    handlers in the main thread only).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: h for s, h in previous.items() if callable(h)}
+    held: list[int] = []
+
+    def hold(signum, frame):
+        if held:
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+        held.append(signum)
+
+    for s in previous:
+        signal.signal(s, hold)
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        if held:
+            previous[held[0]](held[0], None)
+
+
+@contextlib.contextmanager
+def atomic_hdf5(path, **file_options):
+    """Write a new HDF5 file at ``path`` atomically: yields the open ``h5py.File``.
+
+    :func:`atomic_path` (a temporary file renamed into place when the block
+    succeeds), with two guarantees for HDF5:
+
+    * **a failed write leaves nothing behind.** HDF5 does its I/O through a
+      file object that never reports a failure to it (:class:`_WriteSink`);
+      the first ``OSError`` (a full disk: ENOSPC; a file-size limit: EFBIG;
+      EIO) is raised when the block ends, after the file and every object in
+      it are closed, and the temporary file is removed. The previous file at
+      ``path`` is untouched, and the process can go on (save elsewhere, load,
+      search): no HDF5 object of the failed file is left to flush later;
+    * **a signal cannot stop HDF5 half-way.** SIGINT/SIGTERM handled by
+      Python are held while the block runs and raised when it ends (before
+      the rename, so nothing is committed); a second one kills the process at
+      once.
+
+    The work done after a failed write goes on to the end of the block (to
+    memory or nowhere), so the block costs what a successful write would.
+
+    Args:
+      path: the destination file.
+      file_options: passed to ``h5py.File`` (e.g. ``libver``); the driver
+        is h5py's ``fileobj`` driver.
+
+    Raises:
+      OSError: the write failed (``errno`` as the system gave it; the
+        message names ``path``).
+      ValueError / FileNotFoundError: as :func:`atomic_path`.
+
+    Example::
+
+        with atomic_hdf5("db.h5", libver=("v108", "latest")) as f:
+            f.create_dataset("x", data=x)
+    """
+    import h5py
+
+    with atomic_path(path) as tmp, _signals_held():
+        sink = _WriteSink(tmp)
+        try:
+            f = h5py.File(sink, "w", **file_options)
+            try:
+                yield f
+            finally:
+                f.close()  # every object of the file, and the file
+        finally:
+            sink.close()
+        if sink.failure is not None:
+            err = sink.failure
+            raise OSError(err.errno, err.strerror, str(path)) from err

@@ -874,7 +874,7 @@ def run_command(func, args) -> int:
     * anything else: one line naming the exception type and ``--debug``, exit 1;
     * ``args.debug``: re-raise instead (the traceback).
     """
-    from .atomic import Interrupted, interrupt_guard, interrupted_signal
+    from .atomic import Interrupted, check_interrupted, interrupt_guard, interrupted_signal
 
     def interrupted(signum) -> int:
         print("flash-vpr: interrupted", file=sys.stderr)
@@ -882,6 +882,7 @@ def run_command(func, args) -> int:
 
     with interrupt_guard():
         try:
+            check_interrupted()  # a signal the launcher received before the guard existed
             rc = int(func(args) or 0)
         except KeyboardInterrupt as err:
             signum = err.signum if isinstance(err, Interrupted) else interrupted_signal()

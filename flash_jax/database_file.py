@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_path
+from .atomic import atomic_hdf5
 from .frames import FrameConfig
 from .limits import check_allocation
 
@@ -53,43 +53,45 @@ def write_database(db, path) -> Path:
     The checksums' cost on reading is measured in
     ``experiments/results/integrity_cost/integrity_cost.md``.
 
+    A failed write (a full disk, a file-size limit) raises ``OSError`` and
+    leaves the previous file at ``path`` and the process intact: no HDF5
+    object of the failed file outlives the call (:func:`flash_jax.atomic.atomic_hdf5`).
+
     Raises:
       ValueError: a metadata value that would not read back exactly (see
         :func:`check_metadata`), an empty path or a folder.
       FileNotFoundError: the destination folder does not exist.
+      OSError: the file could not be written (``errno`` as the system gave it).
     """
-    import h5py
-
     check_metadata(db.metadata)
-    with atomic_path(path) as tmp:  # the raw path: Path("") would read as "."
-        with h5py.File(tmp, "w", libver=("v108", "latest")) as f:
-            f.attrs["format"] = DATABASE_FORMAT
-            f.attrs["format_version"] = DATABASE_FORMAT_VERSION
-            c = db.config
-            f.attrs["sensor_width"], f.attrs["sensor_height"] = c.sensor_size
-            f.attrs["frame_width"], f.attrs["frame_height"] = c.frame_size
-            f.attrs["window_us_numerator"] = c.window_us.numerator
-            f.attrs["window_us_denominator"] = c.window_us.denominator
-            f.attrs["n_frames"] = len(db)
-            f.attrs["integrity"] = _INTEGRITY
-            for key, value in db.metadata.items():
-                f.attrs[f"meta_{key}"] = _attr_value(value)
-            rows = _chunk_rows(db)
-            arrays = [("packed", db.packed), ("popcounts", db.popcounts)]
-            arrays += [("times_us", db.times_us)]
-            if db.positions is not None:
-                arrays.append(("positions", db.positions))
-            for name, data in arrays:
-                f.create_dataset(
-                    name,
-                    data=data,
-                    chunks=(rows, *data.shape[1:]),
-                    maxshape=(None, *data.shape[1:]),
-                    fletcher32=True,
-                )
-            if db.positions is not None:
-                f["positions"].attrs["kind"] = db.position_kind
-            f.attrs[_ATTRS_DIGEST] = _attrs_digest(f)
+    with atomic_hdf5(path, libver=("v108", "latest")) as f:
+        f.attrs["format"] = DATABASE_FORMAT
+        f.attrs["format_version"] = DATABASE_FORMAT_VERSION
+        c = db.config
+        f.attrs["sensor_width"], f.attrs["sensor_height"] = c.sensor_size
+        f.attrs["frame_width"], f.attrs["frame_height"] = c.frame_size
+        f.attrs["window_us_numerator"] = c.window_us.numerator
+        f.attrs["window_us_denominator"] = c.window_us.denominator
+        f.attrs["n_frames"] = len(db)
+        f.attrs["integrity"] = _INTEGRITY
+        for key, value in db.metadata.items():
+            f.attrs[f"meta_{key}"] = _attr_value(value)
+        rows = _chunk_rows(db)
+        arrays = [("packed", db.packed), ("popcounts", db.popcounts)]
+        arrays += [("times_us", db.times_us)]
+        if db.positions is not None:
+            arrays.append(("positions", db.positions))
+        for name, data in arrays:
+            f.create_dataset(
+                name,
+                data=data,
+                chunks=(rows, *data.shape[1:]),
+                maxshape=(None, *data.shape[1:]),
+                fletcher32=True,
+            )
+        if db.positions is not None:
+            f["positions"].attrs["kind"] = db.position_kind
+        f.attrs[_ATTRS_DIGEST] = _attrs_digest(f)
     return Path(path)
 
 

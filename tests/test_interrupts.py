@@ -135,8 +135,9 @@ def test_interrupts_at_every_point_stop_with_130_and_keep_the_output(tmp_path, e
     assert sorted(os.listdir(tmp_path)) == sorted(f"{p.replace(':', '-')}.h5" for p in POINTS)
     lines = proc.stderr.splitlines()
     assert lines.count("flash-vpr: interrupted") == len(POINTS)
-    # the swallowed ones really were swallowed where they landed
-    assert proc.stderr.count("Exception ignored in: <function SignalInDel.__del__") == 3
+    # the one sent in the framing really was swallowed where it landed; those sent in the
+    # HDF5 write were held (atomic_hdf5: no exception is raised there) and raised after it
+    assert proc.stderr.count("Exception ignored in: <function SignalInDel.__del__") == 1
 
 
 def test_the_hooks_alone_change_nothing(tmp_path, events_file):

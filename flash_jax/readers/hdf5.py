@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import atomic_path
+from ..atomic import atomic_hdf5
 from ..events import check_bool, check_sensor_size, events_between, validate_events
 from ._common import (
     ChunkAssembler,
@@ -65,7 +65,9 @@ def save_events(path, events, *, sensor_size, attrs=None, compression=None) -> P
 
     The file is written to a temporary file in the destination folder and
     moved into place with :func:`os.replace`, so a reader never sees a
-    half-written file and an interrupted write leaves the old file intact.
+    half-written file and an interrupted or failed write (a full disk)
+    leaves the old file intact and no HDF5 object behind
+    (:func:`flash_jax.atomic.atomic_hdf5`).
 
     Args:
       path: destination file (conventionally ``*.h5``).
@@ -82,8 +84,9 @@ def save_events(path, events, *, sensor_size, attrs=None, compression=None) -> P
 
     Raises:
       ValueError / TypeError: invalid events, sensor size or attrs.
+      OSError: the file could not be written (a full disk: ENOSPC).
     """
-    h5py = _import_h5py()
+    _import_h5py()  # the compression filters
 
     width, height = check_sensor_size(sensor_size)
     events = validate_events(events, sensor_size=(width, height))
@@ -92,23 +95,22 @@ def save_events(path, events, *, sensor_size, attrs=None, compression=None) -> P
     if clash:
         raise ValueError(f"attrs may not use the reserved names {clash}")
     path = Path(os.fspath(path))
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = FORMAT_NAME
-            f.attrs["format_version"] = FORMAT_VERSION
-            f.attrs["sensor_width"] = width
-            f.attrs["sensor_height"] = height
-            for key, value in attrs.items():
-                f.attrs[key] = value
-            group = f.create_group("events")
-            chunks = (min(max(len(events), 1), 1 << 20),)
-            for name in ("t", "x", "y", "p"):
-                group.create_dataset(
-                    name,
-                    data=np.ascontiguousarray(events[name]),
-                    chunks=chunks if len(events) else None,
-                    compression=compression if len(events) else None,
-                )
+    with atomic_hdf5(path) as f:
+        f.attrs["format"] = FORMAT_NAME
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["sensor_width"] = width
+        f.attrs["sensor_height"] = height
+        for key, value in attrs.items():
+            f.attrs[key] = value
+        group = f.create_group("events")
+        chunks = (min(max(len(events), 1), 1 << 20),)
+        for name in ("t", "x", "y", "p"):
+            group.create_dataset(
+                name,
+                data=np.ascontiguousarray(events[name]),
+                chunks=chunks if len(events) else None,
+                compression=compression if len(events) else None,
+            )
     return path
 
 
