@@ -1,5 +1,6 @@
 """ReferenceDatabase: building, subsampling, querying, HDF5 round trip and bad files."""
 
+import errno
 import os
 import sys
 from fractions import Fraction
@@ -559,3 +560,131 @@ def test_index_is_built_once_per_layout_and_shared(db):
     with pytest.raises(ValueError, match="layout"):
         db.index(layout="bitsliced")
     assert db.subsample(2).index(layout="dense") is not dense
+
+
+# --------------------------------------------------------------------------- a full disk
+
+FULL_DISK_CHILD = r"""
+import errno, gc, json, os, resource, signal, sys
+import numpy as np
+from flash_jax import FrameConfig, ReferenceDatabase, make_events, pack_frames, save_events
+from flash_jax import load_events
+
+writer, limit, folder, elsewhere = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4]
+rng = np.random.default_rng(0)
+n = 3000
+frames = rng.random((n, 65, 86)) < 0.2
+config = FrameConfig(sensor_size=(86, 65), frame_size=(86, 65), window_us=10)
+big = ReferenceDatabase(packed=pack_frames(frames), popcounts=frames.reshape(n, -1).sum(1),
+                        times_us=np.arange(n) * 10.0, config=config)
+small = ReferenceDatabase(packed=big.packed[:40], popcounts=big.popcounts[:40],
+                          times_us=big.times_us[:40], config=config)
+m = 400_000
+events = make_events(np.arange(m), rng.integers(0, 86, m), rng.integers(0, 65, m),
+                     rng.integers(0, 2, m), sensor_size=(86, 65))
+
+def save(obj, path):
+    if writer == "database":
+        obj.save(path)
+    else:
+        save_events(path, events if obj is big else events[:1000], sensor_size=(86, 65))
+
+dest = os.path.join(folder, "out.h5")
+save(small, dest)  # the previous output
+before = open(dest, "rb").read()
+if limit != "none":
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit: EFBIG
+    resource.setrlimit(resource.RLIMIT_FSIZE, (int(limit), resource.RLIM_INFINITY))
+try:
+    save(big, dest)
+    failure = None
+except OSError as err:
+    failure = [err.errno, str(err)]
+gc.collect()
+intact = open(dest, "rb").read() == before
+left = sorted(os.listdir(folder))
+# the same process goes on (the limit still in place): saves elsewhere, loads, searches
+other = os.path.join(elsewhere, "other.h5")
+save(small, other)
+if writer == "database":
+    loaded = ReferenceDatabase.load(other)
+    idx, score = loaded.match(big.packed[:12])
+    result = np.asarray(idx).tolist()
+    same = bool(np.array_equal(loaded.packed, small.packed))
+else:
+    result = load_events(other).events["t"][-3:].tolist()
+    same = bool(np.array_equal(load_events(other).events, events[:1000]))
+gc.collect()
+print(json.dumps({"failure": failure, "intact": intact, "left": left, "result": result,
+                  "same": same}), flush=True)
+"""
+
+
+def _mount_tmpfs(folder: Path, size: str) -> None:
+    import subprocess
+
+    folder.mkdir()
+    try:
+        proc = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+    except (OSError, subprocess.TimeoutExpired) as err:
+        pytest.skip(f"cannot mount a small tmpfs here ({err}); the file-size limit variant runs")
+    if proc.returncode != 0:
+        pytest.skip(
+            f"cannot mount a small tmpfs here ({proc.stderr.strip() or proc.returncode}: "
+            "needs root); the file-size limit variant runs"
+        )
+
+
+@pytest.mark.parametrize("writer", ["database", "events"])
+@pytest.mark.parametrize("disk", ["file-size-limit", "tmpfs-1MiB"])
+def test_a_failed_save_on_a_full_disk_leaves_the_process_working(tmp_path, writer, disk):
+    # before atomic_hdf5, h5py flushed the failed file's datasets at the next collection and
+    # the process segfaulted (exit 139) after a correct OSError
+    import json
+    import subprocess
+
+    from reference import reference_top1
+
+    folder, elsewhere = tmp_path / "full", tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    if disk == "tmpfs-1MiB":
+        _mount_tmpfs(folder, "1m")
+        limit = "none"
+    else:
+        folder.mkdir()
+        limit = str(300_000)  # bytes per file: the previous output fits, the new one does not
+    try:
+        env = dict(os.environ, JAX_PLATFORMS="cpu")
+        env["PYTHONPATH"] = os.pathsep.join(
+            [str(Path(__file__).resolve().parent.parent), env.get("PYTHONPATH", "")]
+        )
+        proc = subprocess.run(
+            [sys.executable, "-c", FULL_DISK_CHILD, writer, limit, str(folder), str(elsewhere)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+        )
+    finally:
+        if disk == "tmpfs-1MiB":
+            subprocess.run(["umount", str(folder)], check=False, timeout=30)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Exception ignored" not in proc.stderr and "Traceback" not in proc.stderr
+    out = json.loads(proc.stdout.splitlines()[-1])
+    code = {"file-size-limit": errno.EFBIG, "tmpfs-1MiB": errno.ENOSPC}[disk]
+    assert out["failure"][0] == code and "out.h5" in out["failure"][1]
+    assert out["intact"] and out["left"] == ["out.h5"]  # the previous file, no temporary
+    assert out["same"]
+    if writer == "database":  # an independent reference for the search of the reloaded file
+        rng = np.random.default_rng(0)
+        frames = rng.random((3000, 65, 86)) < 0.2
+        packed = pack_frames(frames)
+        want, _ = reference_top1(packed[:12], packed[:40], rac=True)
+        assert out["result"] == want.tolist()
+    else:
+        assert out["result"] == [997, 998, 999]
