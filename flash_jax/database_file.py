@@ -9,6 +9,7 @@ field is checked on reading, before anything is allocated or trusted.
 
 from __future__ import annotations
 
+import contextlib
 from fractions import Fraction
 from pathlib import Path
 
@@ -43,6 +44,10 @@ def write_database(db, path) -> Path:
                frame_width, frame_height, window_us_numerator,
                window_us_denominator, n_frames, integrity, meta_<key>...
 
+    String attributes are fixed-length UTF-8, stored in the attribute
+    messages (not HDF5's global heap, which has no checksum); files with
+    variable-length strings (written before) read the same.
+
     Integrity: every dataset carries HDF5's Fletcher-32 checksum filter
     (verified on every read of a chunk), the attributes a SHA-256 digest
     (``attributes_sha256``, over every other attribute, string values
@@ -65,7 +70,7 @@ def write_database(db, path) -> Path:
     """
     check_metadata(db.metadata)
     with atomic_hdf5(path, libver=("v108", "latest")) as f:
-        f.attrs["format"] = DATABASE_FORMAT
+        _set_attr(f, "format", DATABASE_FORMAT)
         f.attrs["format_version"] = DATABASE_FORMAT_VERSION
         c = db.config
         f.attrs["sensor_width"], f.attrs["sensor_height"] = c.sensor_size
@@ -73,9 +78,9 @@ def write_database(db, path) -> Path:
         f.attrs["window_us_numerator"] = c.window_us.numerator
         f.attrs["window_us_denominator"] = c.window_us.denominator
         f.attrs["n_frames"] = len(db)
-        f.attrs["integrity"] = _INTEGRITY
+        _set_attr(f, "integrity", _INTEGRITY)
         for key, value in db.metadata.items():
-            f.attrs[f"meta_{key}"] = _attr_value(value)
+            _set_attr(f, f"meta_{key}", _attr_value(value))
         rows = _chunk_rows(db)
         arrays = [("packed", db.packed), ("popcounts", db.popcounts)]
         arrays += [("times_us", db.times_us)]
@@ -90,9 +95,40 @@ def write_database(db, path) -> Path:
                 fletcher32=True,
             )
         if db.positions is not None:
-            f["positions"].attrs["kind"] = db.position_kind
-        f.attrs[_ATTRS_DIGEST] = _attrs_digest(f)
+            _set_attr(f["positions"], "kind", db.position_kind)
+        _set_attr(f, _ATTRS_DIGEST, _attrs_digest(f))
     return Path(path)
+
+
+def _set_attr(owner, name: str, value) -> None:
+    """``owner.attrs[name] = value``, a ``str`` as fixed-length UTF-8 stored in the attribute.
+
+    h5py stores a ``str`` as a variable-length string, whose bytes live in
+    the file's global heap, which has no checksum (a damaged heap can make
+    HDF5 loop while reading it); a fixed-length string lives in the
+    attribute message, inside the checksummed object header. NUL
+    characters are refused before (:func:`check_metadata`); they are the
+    padding of fixed-length strings.
+    """
+    import h5py
+
+    if isinstance(value, str):
+        data = value.encode("utf-8")
+        owner.attrs.create(
+            name, np.bytes_(data), dtype=h5py.string_dtype("utf-8", max(1, len(data)))
+        )
+    else:
+        owner.attrs[name] = value
+
+
+def _text(value):
+    """An attribute value as read, with a string (stored inline: bytes) as ``str``."""
+    if isinstance(value, bytes):
+        try:
+            return value.decode("utf-8")
+        except UnicodeDecodeError:
+            return value
+    return value
 
 
 def _chunk_rows(db) -> int:
@@ -121,103 +157,26 @@ def read_database(path) -> dict:
         the stored popcounts do not match the frames); the message names
         the file and the field.
       MemoryLimitError: the declared frames need more memory than the limit.
-    """
-    import h5py
 
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no reference database at {path}")
-    if path.is_dir():
-        raise ValueError(f"{path} is a folder, not a reference database file")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as err:
-        raise ValueError(f"{path} is not a readable HDF5 file (truncated or corrupt?): {err}")
-    try:
-        with f:
-            a = f.attrs
-            fmt = a.get("format")
-            if not (isinstance(fmt, str) and fmt == DATABASE_FORMAT):
-                raise ValueError(f"{path} is not a flash_jax reference database (format={fmt!r})")
-            version = _int_attr(path, a, "format_version")
-            if version != DATABASE_FORMAT_VERSION:
-                raise ValueError(
-                    f"{path} has database format version {version}; this flash_jax reads "
-                    f"version {DATABASE_FORMAT_VERSION}"
-                )
-            ints = {
-                k: _int_attr(path, a, k, minimum=1)
-                for k in (
-                    "sensor_width",
-                    "sensor_height",
-                    "frame_width",
-                    "frame_height",
-                    "window_us_numerator",
-                    "window_us_denominator",
-                )
-            }
-            try:
-                config = FrameConfig(
-                    sensor_size=(ints["sensor_width"], ints["sensor_height"]),
-                    frame_size=(ints["frame_width"], ints["frame_height"]),
-                    window_us=Fraction(ints["window_us_numerator"], ints["window_us_denominator"]),
-                )
-            except (TypeError, ValueError) as err:
-                raise ValueError(f"{path}: bad frame configuration: {err}") from None
-            n = _int_attr(path, a, "n_frames", minimum=0)
-            integrity = a.get("integrity")
-            if integrity is not None and not (
-                isinstance(integrity, str) and integrity == _INTEGRITY
-            ):
-                raise ValueError(f"{path}: unknown integrity scheme {integrity!r}")
-            dsets = {
-                "packed": _dataset(path, f, "packed", (n, config.n_words), np.uint32),
-                "popcounts": _dataset(path, f, "popcounts", (n,), np.integer),
-                "times_us": _dataset(path, f, "times_us", (n,), np.floating),
-            }
-            if "positions" in f:
-                ds = _dataset(path, f, "positions", (n, None), np.floating)
-                dsets["positions"] = ds
-                kind = ds.attrs.get("kind")
-                if not isinstance(kind, str):
-                    raise ValueError(f"{path}: positions attribute 'kind' = {kind!r}")
-            else:
-                kind = None
-            metadata = {}
-            for k, v in a.items():
-                if k.startswith("meta_"):
-                    metadata[k[5:]] = _read_meta(path, k, v)
-            if integrity is not None:
-                unchecked = [k for k, ds in dsets.items() if not ds.fletcher32]
-                if unchecked:
-                    raise ValueError(f"{path}: datasets {unchecked} lack their checksums")
-                if a.get(_ATTRS_DIGEST) != _attrs_digest(f):
-                    raise ValueError(
-                        f"{path}: the attributes fail their checksum ({_ATTRS_DIGEST}; "
-                        "corrupt or edited file)"
-                    )
-            per_frame = sum(ds.dtype.itemsize * int(np.prod(ds.shape[1:])) for ds in dsets.values())
-            check_allocation(
-                f"{path}",
-                n,
-                per_frame,
-                unit="frames",
-                advice="the file declares too many "
-                "frames for this machine (a crafted or corrupt file?)",
-            )
-            arrays = {}
-            for name, ds in dsets.items():
-                try:
-                    arrays[name] = ds[...]
-                except OSError as err:
-                    raise ValueError(
-                        f"{path}: dataset {name!r} fails its checksum or cannot be read "
-                        f"(corrupt file): {err}"
-                    ) from None
-    except (OSError, KeyError) as err:
-        raise ValueError(
-            f"{path} is truncated or corrupt (checksum or read failure): {err}"
-        ) from None
+    Whatever h5py raises on a damaged file (``OSError``, ``KeyError``,
+    ``RuntimeError``, ``TypeError`` from inside its object model) becomes the
+    ValueError, as does an attribute whose name is not text. A damaged
+    *global heap* -- where HDF5 keeps variable-length strings, the way files
+    saved before string attributes were stored inline (and files of other
+    writers) hold them; it has no checksum -- can make HDF5 itself loop
+    while it reads the string; files saved now keep every string inside the
+    checksummed object headers, and the damaged-file fuzz
+    (``experiments/database_fuzz.py``) finds no hang on them.
+    """
+    path = _database_file(path)
+    with _reading(path) as f:
+        # the attributes, then their checks, then the datasets' layout, then the data
+        attrs = _attributes(path, f)
+        config, n, integrity, metadata = _check_attributes(path, attrs)
+        dsets, kind = _open_datasets(path, f, n, config)
+        if integrity is not None:
+            _check_integrity(path, f, attrs, dsets)
+        arrays = _read_datasets(path, dsets, n)
     return {
         "packed": arrays["packed"],
         "popcounts": arrays["popcounts"],
@@ -227,6 +186,137 @@ def read_database(path) -> dict:
         "position_kind": kind,
         "metadata": metadata,
     }
+
+
+def _database_file(path) -> Path:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no reference database at {path}")
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder, not a reference database file")
+    return path
+
+
+#: What h5py raises from inside its object model on a damaged file (besides OSError).
+_DAMAGE = (OSError, KeyError, RuntimeError, TypeError, IndexError, OverflowError, AttributeError)
+
+
+@contextlib.contextmanager
+def _reading(path: Path):
+    """The file open for reading; h5py's exceptions on damage become a ValueError naming it."""
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except _DAMAGE as err:
+        raise ValueError(
+            f"{path} is not a readable HDF5 file (truncated or corrupt?): {err}"
+        ) from None
+    try:
+        with f:
+            yield f
+    except _DAMAGE as err:
+        raise ValueError(
+            f"{path} is truncated or corrupt (checksum or read failure: "
+            f"{type(err).__name__}: {err})"
+        ) from None
+
+
+def _attributes(path, owner) -> dict:
+    """Every attribute of ``owner`` (name -> value, strings as ``str``); names must be text."""
+    values = {}
+    for name in owner.attrs.keys():
+        if not isinstance(name, str):
+            raise ValueError(f"{path}: attribute name {name!r} is not text (corrupt file)")
+        values[name] = _text(owner.attrs[name])
+    return values
+
+
+def _check_attributes(path, a: dict):
+    """``(config, n_frames, integrity, metadata)`` from the root attributes, each checked."""
+    fmt = a.get("format")
+    if not (isinstance(fmt, str) and fmt == DATABASE_FORMAT):
+        raise ValueError(f"{path} is not a flash_jax reference database (format={fmt!r})")
+    version = _int_attr(path, a, "format_version")
+    if version != DATABASE_FORMAT_VERSION:
+        raise ValueError(
+            f"{path} has database format version {version}; this flash_jax reads "
+            f"version {DATABASE_FORMAT_VERSION}"
+        )
+    ints = {k: _int_attr(path, a, k, minimum=1) for k in _CONFIG_ATTRS}
+    try:
+        config = FrameConfig(
+            sensor_size=(ints["sensor_width"], ints["sensor_height"]),
+            frame_size=(ints["frame_width"], ints["frame_height"]),
+            window_us=Fraction(ints["window_us_numerator"], ints["window_us_denominator"]),
+        )
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path}: bad frame configuration: {err}") from None
+    n = _int_attr(path, a, "n_frames", minimum=0)
+    integrity = a.get("integrity")
+    if integrity is not None and not (isinstance(integrity, str) and integrity == _INTEGRITY):
+        raise ValueError(f"{path}: unknown integrity scheme {integrity!r}")
+    metadata = {k[5:]: _read_meta(path, k, v) for k, v in a.items() if k.startswith("meta_")}
+    return config, n, integrity, metadata
+
+
+_CONFIG_ATTRS = (
+    "sensor_width",
+    "sensor_height",
+    "frame_width",
+    "frame_height",
+    "window_us_numerator",
+    "window_us_denominator",
+)
+
+
+def _open_datasets(path, f, n: int, config):
+    """The datasets (kinds, dtypes, shapes checked) and the positions' ``kind`` (or None)."""
+    dsets = {
+        "packed": _dataset(path, f, "packed", (n, config.n_words), np.uint32),
+        "popcounts": _dataset(path, f, "popcounts", (n,), np.integer),
+        "times_us": _dataset(path, f, "times_us", (n,), np.floating),
+    }
+    kind = None
+    if "positions" in f:
+        dsets["positions"] = _dataset(path, f, "positions", (n, None), np.floating)
+        kind = _attributes(path, dsets["positions"]).get("kind")
+        if not isinstance(kind, str):
+            raise ValueError(f"{path}: positions attribute 'kind' = {kind!r}")
+    return dsets, kind
+
+
+def _check_integrity(path, f, attrs: dict, dsets: dict) -> None:
+    """Every dataset carries its checksum filter; the attributes match their digest."""
+    unchecked = [k for k, ds in dsets.items() if not ds.fletcher32]
+    if unchecked:
+        raise ValueError(f"{path}: datasets {unchecked} lack their checksums")
+    if attrs.get(_ATTRS_DIGEST) != _attrs_digest(f):
+        raise ValueError(
+            f"{path}: the attributes fail their checksum ({_ATTRS_DIGEST}; corrupt or edited file)"
+        )
+
+
+def _read_datasets(path, dsets: dict, n: int) -> dict:
+    """The arrays, after the memory they need is checked against the limit."""
+    per_frame = sum(ds.dtype.itemsize * int(np.prod(ds.shape[1:])) for ds in dsets.values())
+    check_allocation(
+        f"{path}",
+        n,
+        per_frame,
+        unit="frames",
+        advice="the file declares too many frames for this machine (a crafted or corrupt file?)",
+    )
+    arrays = {}
+    for name, ds in dsets.items():
+        try:
+            arrays[name] = ds[...]
+        except _DAMAGE as err:
+            raise ValueError(
+                f"{path}: dataset {name!r} fails its checksum or cannot be read "
+                f"(corrupt file): {err}"
+            ) from None
+    return arrays
 
 
 _INTEGRITY = "fletcher32"
@@ -242,7 +332,7 @@ def _attrs_digest(f) -> str:
         for name in sorted(owner.attrs.keys()):
             if owner is f and name == _ATTRS_DIGEST:
                 continue
-            value = owner.attrs[name]
+            value = _text(owner.attrs[name])  # inline (bytes) or heap (str) strings alike
             value = value.tolist() if hasattr(value, "tolist") else value
             h.update(f"{owner.name}\0{name}\0{type(value).__name__}\0{value!r}\0".encode())
     return h.hexdigest()
