@@ -688,3 +688,52 @@ def test_a_failed_save_on_a_full_disk_leaves_the_process_working(tmp_path, write
         assert out["result"] == want.tolist()
     else:
         assert out["result"] == [997, 998, 999]
+
+
+# --------------------------------------------------------------------------- damaged files
+
+
+def test_an_attribute_name_that_is_not_text_is_a_value_error(tmp_path):
+    # a damaged name reads back as bytes: `startswith` raised TypeError before
+    path = _small_db().save(tmp_path / "db.h5")
+    with h5py.File(path, "r+") as f:
+        f.attrs[b"meta_\xff\xfe"] = 1
+    with pytest.raises(ValueError, match=r"db.h5: attribute name b'meta_\\xff\\xfe' is not text"):
+        ReferenceDatabase.load(path)
+
+
+def test_h5py_errors_inside_a_damaged_old_file_are_value_errors(tmp_path):
+    # the layout before checksums: damage around the dataset names (the root group's link
+    # storage) made h5py raise RuntimeError ('bad heap free list'), which escaped
+    path = tmp_path / "old.h5"
+    _write_v1_without_checksums(path, _small_db())
+    data = path.read_bytes()
+    outcomes = set()
+    for name in (b"packed", b"popcounts", b"times_us"):
+        i = data.find(name)
+        for j in range(i, i + 64):
+            bad = bytearray(data)
+            bad[j] ^= 0xFF
+            path.write_bytes(bytes(bad))
+            try:
+                ReferenceDatabase.load(path)
+                outcomes.add("loaded")
+            except ValueError as err:
+                assert "old.h5" in str(err)
+                outcomes.add("ValueError")
+    assert "ValueError" in outcomes
+
+
+def test_strings_are_stored_inline_and_old_heap_strings_still_load(tmp_path):
+    db = _small_db(metadata={"source": "a recording"})
+    path = db.save(tmp_path / "db.h5")
+    assert b"GCOL" not in path.read_bytes()  # no global heap: every string is checksummed
+    with h5py.File(path, "r+") as f:  # as files saved before: variable-length strings
+        for key in ("format", "integrity", "meta_source", "attributes_sha256"):
+            value = f.attrs[key].decode()
+            del f.attrs[key]
+            f.attrs[key] = value
+    assert b"GCOL" in path.read_bytes()
+    loaded = ReferenceDatabase.load(path)  # the digest covers both forms alike
+    assert loaded.metadata == {"source": "a recording"}
+    np.testing.assert_array_equal(loaded.packed, db.packed)
