@@ -11,7 +11,9 @@ whose :func:`flash_jax.atomic.interrupt_guard` takes the recorded signal
 over (the handler's ``received_signals``), so the command stops before any
 work with exit code 130 / 143 and the one line ``flash-vpr: interrupted``.
 A second signal while flash_jax is imported kills the process at once with
-the signal's default action.
+the signal's default action. A signal that arrives before Python runs this
+module (interpreter start-up, some tens of milliseconds) gets the system's
+or Python's default handling.
 
 The ``flash-vpr`` console script runs :func:`main`; ``python -m flash_vpr``
 too.
@@ -40,16 +42,13 @@ class _Recorder:
 def main(argv=None) -> int:
     """Run ``flash-vpr`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
     recorder = _Recorder()
-    previous = {}
     for s in (signal.SIGINT, signal.SIGTERM):
-        previous[s] = signal.signal(s, recorder)
-    try:
-        from flash_jax.cli import main as cli_main
+        signal.signal(s, recorder)
+    from flash_jax.cli import main as cli_main
 
-        return cli_main(argv)
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+    # the recorder stays installed after the command: a signal once its work is committed
+    # (while the process exits) is recorded and ignored, not a KeyboardInterrupt traceback
+    return cli_main(argv)
 
 
 if __name__ == "__main__":

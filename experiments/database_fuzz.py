@@ -37,6 +37,8 @@ Usage::
 
     python experiments/database_fuzz.py [--trials 100] [--seconds 5] [--seed 0] [--out DIR]
 
+The committed runs and what they found: ``experiments/results/database_fuzz/notes.md``.
+
 Writes ``results/database_fuzz/database_fuzz.{json,md}`` (atomically).
 """
 

@@ -16,7 +16,10 @@ written atomically, so a failed command leaves nothing half-written; output
 paths are checked before any work starts. Ctrl-C (SIGINT) and SIGTERM stop
 every command with exit code 130 / 143 and leave a previous output file
 untouched, even when Python delivers the signal inside a garbage-collection
-callback (see :func:`flash_jax.atomic.interrupt_guard`).
+callback (see :func:`flash_jax.atomic.interrupt_guard`) or while flash_jax is
+imported: the ``flash-vpr`` console script is the launcher ``flash_vpr.main``,
+which records signals before it imports this module and hands them to the
+guard.
 """
 
 from __future__ import annotations
@@ -869,7 +872,8 @@ def run_command(func, args) -> int:
     * SIGINT / SIGTERM: exit 130 / 143 with ``flash-vpr: interrupted``; the
       signal is recorded, so one that Python swallowed in a callback still
       stops the command at its next safe point (at the latest before an
-      output file is replaced) and still gives the exit code;
+      output file is replaced) and still gives the exit code; one the
+      launcher recorded before the guard existed stops it before any work;
     * :data:`USER_ERRORS`: one line ``flash-vpr: error: ...``, exit 1;
     * anything else: one line naming the exception type and ``--debug``, exit 1;
     * ``args.debug``: re-raise instead (the traceback).
