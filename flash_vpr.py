@@ -12,8 +12,9 @@ over (the handler's ``received_signals``), so the command stops before any
 work with exit code 130 / 143 and the one line ``flash-vpr: interrupted``.
 A second signal while flash_jax is imported kills the process at once with
 the signal's default action. A signal that arrives before Python runs this
-module (interpreter start-up, some tens of milliseconds) gets the system's
-or Python's default handling.
+module (interpreter start-up, some tens of milliseconds) or once the command
+has returned and Python tears down (the output is then committed and
+reported) gets the system's or Python's default handling.
 
 The ``flash-vpr`` console script runs :func:`main`; ``python -m flash_vpr``
 too.

@@ -208,6 +208,24 @@ def interrupt_guard(signals=(signal.SIGINT, signal.SIGTERM)) -> Iterator[None]:
 _SINK_MEMORY = 64 << 20
 
 
+def _pwrite(fd: int, data, offset: int) -> int:
+    """``os.pwrite``; on systems without it (Windows) a seek and a write (one writer)."""
+    if hasattr(os, "pwrite"):
+        return os.pwrite(fd, data, offset)
+    os.lseek(fd, offset, os.SEEK_SET)
+    return os.write(fd, data)
+
+
+def _pread_into(fd: int, view, offset: int) -> int:
+    """Read into ``view`` at ``offset``; the bytes read (0 at the end of the file)."""
+    if hasattr(os, "preadv"):
+        return os.preadv(fd, [view], offset)
+    os.lseek(fd, offset, os.SEEK_SET)
+    data = os.read(fd, len(view))
+    view[: len(data)] = data
+    return len(data)
+
+
 class _WriteSink:
     """The file under h5py's ``fileobj`` driver while a new HDF5 file is written.
 
@@ -225,7 +243,8 @@ class _WriteSink:
     """
 
     def __init__(self, path):
-        self._fd = os.open(path, os.O_RDWR | getattr(os, "O_CLOEXEC", 0))
+        flags = os.O_RDWR | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+        self._fd = os.open(path, flags)
         self._pos = 0
         self._eof = 0
         self._memory: list[tuple[int, bytes]] = []
@@ -254,7 +273,7 @@ class _WriteSink:
         if self.failure is None or pos < self._eof:
             try:
                 while done < n:
-                    got = os.preadv(self._fd, [view[done:]], pos + done)
+                    got = _pread_into(self._fd, view[done:], pos + done)
                     if got == 0:
                         break
                     done += got
@@ -275,7 +294,7 @@ class _WriteSink:
         if self.failure is None:
             try:
                 while done < n:
-                    done += os.pwrite(self._fd, view[done:], pos + done)
+                    done += _pwrite(self._fd, view[done:], pos + done)
             except OSError as err:
                 self._fail(err)
         if done < n and self._kept + n - done <= _SINK_MEMORY:

@@ -248,7 +248,10 @@ def test_twenty_sigints_at_random_times_are_never_lost(tmp_path, events_file):
         for _, proc, out in runs:
             stdout, stderr = proc.communicate(timeout=120)
             after_commit = out.read_bytes() == complete
-            assert proc.returncode == 130 or (proc.returncode == 0 and "indexed" in stdout), stderr
+            # 130; or the signal came once the work was committed and reported: exit 0 (the
+            # launcher's recorder ignores it), or -2 while Python tears down (default action)
+            finished = "indexed" in stdout and after_commit
+            assert proc.returncode == 130 or (proc.returncode in (0, -2) and finished), stderr
             if proc.returncode == 130:
                 assert stderr == "flash-vpr: interrupted\n"  # one line, no traceback
             assert out.read_bytes() == b"previous" or after_commit  # never half-written
