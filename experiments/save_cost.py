@@ -5,9 +5,8 @@ that never reports a failed write, so a full disk cannot leave HDF5 objects
 behind. This script saves one random database of ``--n-refs`` 86x65
 references with ``ReferenceDatabase.save`` (the sink) and writes the same
 layout with h5py's default ``sec2`` driver straight to a temporary path (the
-way ``save`` wrote before), alternating, and reports the p50 of ``--runs``
-each and their ratio. Both go to the page cache of the output folder;
-neither syncs.
+way ``save`` wrote before, inside ``atomic_path``, whose fsync both pay),
+alternating, and reports the p50 of ``--runs`` each and their ratio.
 
     python experiments/save_cost.py [--n-refs 200000] [--runs 5] [--out DIR]
 
@@ -28,11 +27,14 @@ import h5py
 import integrity_cost
 import numpy as np
 
+from flash_jax.atomic import atomic_path
+
 
 def _plain_write(db, path: Path) -> None:
-    """The layout of ``save`` (checksums, chunks) through the sec2 driver, no sink."""
+    """The layout of ``save`` (checksums, chunks) through the sec2 driver, in an
+    :func:`~flash_jax.atomic.atomic_path` (its fsync included) as ``save`` wrote before."""
     rows = max(1, min(len(db), (1 << 20) // (4 * db.config.n_words)))
-    with h5py.File(path, "w", libver=("v108", "latest")) as f:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w", libver=("v108", "latest")) as f:
         f.attrs["n_frames"] = len(db)
         for name, data in (("packed", db.packed), ("popcounts", db.popcounts)):
             f.create_dataset(
@@ -85,8 +87,8 @@ def main(argv=None) -> int:
             "|---|---:|",
             *(f"| {r['write']} | {r['p50_s']:.3f} |" for r in rows),
             "",
-            f"Ratio sink / plain: {ratio:.2f}x (the sink's `save` also checks the metadata and "
-            "computes the attribute digest, and `atomic_path` fsyncs; the plain write does not).",
+            f"Ratio sink / plain: {ratio:.2f}x (both in `atomic_path`, fsync included; `save` "
+            "also checks the metadata and computes the attribute digest).",
             "",
         ]
     )
