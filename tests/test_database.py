@@ -737,3 +737,17 @@ def test_strings_are_stored_inline_and_old_heap_strings_still_load(tmp_path):
     loaded = ReferenceDatabase.load(path)  # the digest covers both forms alike
     assert loaded.metadata == {"source": "a recording"}
     np.testing.assert_array_equal(loaded.packed, db.packed)
+
+
+def test_save_cost_script_runs(tmp_path):
+    import json
+
+    import save_cost  # experiments/ is on sys.path (above)
+
+    assert save_cost.main(["--n-refs", "50", "--runs", "1", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "save_cost.json").read_text())
+    assert [r["write"] for r in report["rows"]] == [
+        "save (atomic_hdf5 sink)",
+        "plain h5py write (sec2)",
+    ]
+    assert all(r["p50_s"] > 0 for r in report["rows"]) and report["meta"]["file_bytes"] > 50 * 700
