@@ -190,46 +190,22 @@ def test_an_external_signal_during_the_write_keeps_the_output(tmp_path, events_f
     assert os.listdir(out_dir) == ["write-sleep.h5"]  # the temporary file is gone
 
 
-def _caught_signals(pid: int) -> int:
-    """The mask of signals process ``pid`` has a handler for (Linux /proc)."""
-    with open(f"/proc/{pid}/status") as fh:
-        for line in fh:
-            if line.startswith("SigCgt:"):
-                return int(line.split()[1], 16)
-    return 0
-
-
-def _start_index(events_file: Path, out: Path):
-    cmd = [sys.executable, "-m", "flash_vpr", "index", str(events_file), "--window", "1ms"]
-    cmd += ["--frame-size", "16x8", "--out", str(out)]
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()
-    )
-    t0 = time.monotonic()
-    # the launcher's handler is in place once SIGTERM is caught (Python itself catches only
-    # SIGINT): from then on no signal may be lost
-    while time.monotonic() - t0 < 60 and proc.poll() is None:
-        try:
-            if _caught_signals(proc.pid) >> (signal.SIGTERM - 1) & 1:
-                break
-        except OSError:
-            break
-        time.sleep(0.002)
-    return proc, time.monotonic()
-
-
 @pytest.mark.slow
 @pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="reads /proc (Linux)")
 def test_twenty_sigints_at_random_times_are_never_lost(tmp_path, events_file):
     # before the launcher, a Ctrl-C while flash_jax was imported landed in JAX's gc callback
     # ('Exception ignored in _xla_gc_callback') and the command ran on: exit 0, output replaced.
-    # Two commands at a time (each pays JAX's import): ~30 s on 2 quiet cores.
+    # Two commands at a time (each pays JAX's import): ~30 s on 2 quiet cores, minutes on a
+    # loaded machine. The longer version: experiments/interrupt_fuzz.py.
     import random
+
+    sys.path.insert(0, str(REPO / "experiments"))
+    import interrupt_fuzz
 
     outs = [tmp_path / "a" / "db.h5", tmp_path / "b" / "db.h5"]
     for out in outs:
         out.parent.mkdir()
-    proc, ready = _start_index(events_file, outs[0])  # one run to its end: how long after ready
+    proc, ready = interrupt_fuzz.start(events_file, outs[0])  # one run to its end
     stdout, stderr = proc.communicate(timeout=120)
     span = time.monotonic() - ready
     assert proc.returncode == 0, stderr
@@ -240,23 +216,15 @@ def test_twenty_sigints_at_random_times_are_never_lost(tmp_path, events_file):
         runs = []
         for out in outs:
             out.write_bytes(b"previous")
-            proc, ready = _start_index(events_file, out)
+            proc, ready = interrupt_fuzz.start(events_file, out)
             runs.append((ready + rng.uniform(0, span), proc, out))
         for when, proc, _ in sorted(runs, key=lambda r: r[0]):
             time.sleep(max(0.0, when - time.monotonic()))
             proc.send_signal(signal.SIGINT)
         for _, proc, out in runs:
             stdout, stderr = proc.communicate(timeout=120)
-            after_commit = out.read_bytes() == complete
-            # 130; or the signal came once the work was committed and reported: exit 0 (the
-            # launcher's recorder ignores it), or -2 while Python tears down (default action)
-            finished = "indexed" in stdout and after_commit
-            assert proc.returncode == 130 or (proc.returncode in (0, -2) and finished), stderr
-            if proc.returncode == 130:
-                assert stderr == "flash-vpr: interrupted\n"  # one line, no traceback
-            assert out.read_bytes() == b"previous" or after_commit  # never half-written
-            assert os.listdir(out.parent) == ["db.h5"]  # no temporary file left
-            outcomes.append((proc.returncode, after_commit))
-    assert len(outcomes) == 20
-    # most signals land while the command works (before its commit): stopped, output kept
-    assert sum(o == (130, False) for o in outcomes) >= 10, outcomes
+            outcomes.append(interrupt_fuzz.classify(proc.returncode, stdout, stderr, out, complete))
+    # every run: stopped (130, the one line, the previous output, no temporary file) or the
+    # signal came once the work was committed (the complete new output)
+    assert set(outcomes) <= {"stopped", "after commit"}, outcomes
+    assert outcomes.count("stopped") >= 10, outcomes  # most land while the command works
