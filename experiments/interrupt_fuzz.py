@@ -11,9 +11,12 @@ uninterrupted run. Each run is classified:
   previous output untouched, no temporary file;
 * ``after commit``: the signal came once the new database was committed
   (exit 130 with the one line, exit 0 with the command's report, or -2 while
-  Python tears down), the output is the complete new database;
-* anything else -- another exit code, more stderr, a half-written or lost
-  output, a temporary file left: a lost or mishandled interrupt, listed.
+  Python tears down, with nothing on stderr), the output is the complete
+  new database;
+* anything else -- another exit code, more stderr (an "Exception ignored
+  ... KeyboardInterrupt" with exit 0 is a lost interrupt: the command ran on
+  and replaced its output), a half-written output, a temporary file left: a
+  lost or mishandled interrupt, listed.
 
     python experiments/interrupt_fuzz.py [--runs 100] [--seed 0] [--module M] [--out DIR]
 
@@ -88,7 +91,7 @@ def classify(rc: int, stdout: str, stderr: str, out: Path, complete: bytes) -> s
     finished = data == complete and clean
     if finished and (
         (rc == 130 and stderr == "flash-vpr: interrupted\n")
-        or (rc in (0, -2) and "indexed" in stdout)
+        or (rc in (0, -2) and "indexed" in stdout and not stderr)
     ):
         return "after commit"
     state = "previous" if data == b"previous" else "new" if data == complete else "other"
