@@ -16,6 +16,11 @@ Conventions (stated once, used everywhere):
 * ties always go to the lowest reference index.
 """
 
+# first: Ctrl-C while JAX is imported is held, not lost (see flash_jax.import_signals)
+from . import import_signals
+
+_held = import_signals.hold_signals()
+
 from importlib.metadata import PackageNotFoundError, version
 
 from .bits import n_words as n_words
@@ -108,3 +113,6 @@ try:
     __version__ = version("flash-jax")
 except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
+
+import_signals.release_signals(_held)
+del _held

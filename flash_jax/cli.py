@@ -17,7 +17,9 @@ written atomically, so a failed command leaves nothing half-written; output
 paths are checked before any work starts. Ctrl-C (SIGINT) and SIGTERM stop
 every command with exit code 130 / 143 and leave a previous output file
 untouched, even when Python delivers the signal inside a garbage-collection
-callback (see :func:`flash_jax.atomic.interrupt_guard`).
+callback (see :func:`flash_jax.atomic.interrupt_guard`) or while flash_jax is
+imported: :mod:`flash_jax.import_signals` records signals from the first
+line of the package's import, and in this command hands them to the guard.
 """
 
 from __future__ import annotations
@@ -1073,12 +1075,13 @@ def run_command(func, args) -> int:
     * SIGINT / SIGTERM: exit 130 / 143 with ``flash-vpr: interrupted``; the
       signal is recorded, so one that Python swallowed in a callback still
       stops the command at its next safe point (at the latest before an
-      output file is replaced) and still gives the exit code;
+      output file is replaced) and still gives the exit code; one the
+      import of flash_jax held before the guard existed stops it before any work;
     * :data:`USER_ERRORS`: one line ``flash-vpr: error: ...``, exit 1;
     * anything else: one line naming the exception type and ``--debug``, exit 1;
     * ``args.debug``: re-raise instead (the traceback).
     """
-    from .atomic import Interrupted, interrupt_guard, interrupted_signal
+    from .atomic import Interrupted, check_interrupted, interrupt_guard, interrupted_signal
 
     def interrupted(signum) -> int:
         print("flash-vpr: interrupted", file=sys.stderr)
@@ -1086,6 +1089,7 @@ def run_command(func, args) -> int:
 
     with interrupt_guard():
         try:
+            check_interrupted()  # a signal held while flash_jax was imported
             rc = int(func(args) or 0)
         except KeyboardInterrupt as err:
             signum = err.signum if isinstance(err, Interrupted) else interrupted_signal()

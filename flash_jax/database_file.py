@@ -9,12 +9,13 @@ field is checked on reading, before anything is allocated or trusted.
 
 from __future__ import annotations
 
+import contextlib
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_path
+from .atomic import atomic_hdf5
 from .frames import FrameConfig
 from .limits import check_allocation
 
@@ -45,6 +46,10 @@ def write_database(db, path) -> Path:
                frame_width, frame_height, window_us_numerator,
                window_us_denominator, n_frames, integrity, meta_<key>...
 
+    String attributes are fixed-length UTF-8, stored in the attribute
+    messages (not HDF5's global heap, which has no checksum); files with
+    variable-length strings (written before) read the same.
+
     Integrity: every dataset carries HDF5's Fletcher-32 checksum filter
     (verified on every read of a chunk), the attributes a SHA-256 digest
     (``attributes_sha256``, over every other attribute, string values
@@ -55,44 +60,77 @@ def write_database(db, path) -> Path:
     The checksums' cost on reading is measured in
     ``experiments/results/integrity_cost/integrity_cost.md``.
 
+    A failed write (a full disk, a file-size limit) raises ``OSError`` and
+    leaves the previous file at ``path`` and the process intact: no HDF5
+    object of the failed file outlives the call (:func:`flash_jax.atomic.atomic_hdf5`).
+
     Raises:
       ValueError: a metadata value that would not read back exactly (see
         :func:`check_metadata`), an empty path or a folder.
       FileNotFoundError: the destination folder does not exist.
+      OSError: the file could not be written (``errno`` as the system gave it).
+    """
+    check_metadata(db.metadata)
+    with atomic_hdf5(path, libver=("v108", "latest")) as f:
+        _set_attr(f, "format", DATABASE_FORMAT)
+        f.attrs["format_version"] = DATABASE_FORMAT_VERSION
+        c = db.config
+        f.attrs["sensor_width"], f.attrs["sensor_height"] = c.sensor_size
+        f.attrs["frame_width"], f.attrs["frame_height"] = c.frame_size
+        f.attrs["window_us_numerator"] = c.window_us.numerator
+        f.attrs["window_us_denominator"] = c.window_us.denominator
+        f.attrs["n_frames"] = len(db)
+        _set_attr(f, "integrity", _INTEGRITY)
+        for key, value in db.metadata.items():
+            _set_attr(f, f"meta_{key}", _attr_value(value))
+        rows = _chunk_rows(db)
+        arrays = [("packed", db.packed), ("popcounts", db.popcounts)]
+        arrays += [("times_us", db.times_us)]
+        if db.positions is not None:
+            arrays.append(("positions", db.positions))
+        for name, data in arrays:
+            f.create_dataset(
+                name,
+                data=data,
+                chunks=(rows, *data.shape[1:]),
+                maxshape=(None, *data.shape[1:]),
+                fletcher32=True,
+            )
+        if db.positions is not None:
+            _set_attr(f["positions"], "kind", db.position_kind)
+        _set_attr(f, _ATTRS_DIGEST, _attrs_digest(f))
+    return Path(path)
+
+
+def _set_attr(owner, name: str, value) -> None:
+    """``owner.attrs[name] = value``, a ``str`` as fixed-length UTF-8 stored in the attribute.
+
+    h5py stores a ``str`` as a variable-length string, whose bytes live in
+    the file's global heap, which has no checksum (a damaged heap can make
+    HDF5 loop while reading it); a fixed-length string lives in the
+    attribute message, inside the checksummed object header. NUL
+    characters are refused before (:func:`check_metadata`); they are the
+    padding of fixed-length strings.
     """
     import h5py
 
-    check_metadata(db.metadata)
-    with atomic_path(path) as tmp:  # the raw path: Path("") would read as "."
-        with h5py.File(tmp, "w", libver=("v108", "latest")) as f:
-            f.attrs["format"] = DATABASE_FORMAT
-            f.attrs["format_version"] = DATABASE_FORMAT_VERSION
-            c = db.config
-            f.attrs["sensor_width"], f.attrs["sensor_height"] = c.sensor_size
-            f.attrs["frame_width"], f.attrs["frame_height"] = c.frame_size
-            f.attrs["window_us_numerator"] = c.window_us.numerator
-            f.attrs["window_us_denominator"] = c.window_us.denominator
-            f.attrs["n_frames"] = len(db)
-            f.attrs["integrity"] = _INTEGRITY
-            for key, value in db.metadata.items():
-                f.attrs[f"meta_{key}"] = _attr_value(value)
-            rows = _chunk_rows(db)
-            arrays = [("packed", db.packed), ("popcounts", db.popcounts)]
-            arrays += [("times_us", db.times_us)]
-            if db.positions is not None:
-                arrays.append(("positions", db.positions))
-            for name, data in arrays:
-                f.create_dataset(
-                    name,
-                    data=data,
-                    chunks=(rows, *data.shape[1:]),
-                    maxshape=(None, *data.shape[1:]),
-                    fletcher32=True,
-                )
-            if db.positions is not None:
-                f["positions"].attrs["kind"] = db.position_kind
-            f.attrs[_ATTRS_DIGEST] = _attrs_digest(f)
-    return Path(path)
+    if isinstance(value, str):
+        data = value.encode("utf-8")
+        owner.attrs.create(
+            name, np.bytes_(data), dtype=h5py.string_dtype("utf-8", max(1, len(data)))
+        )
+    else:
+        owner.attrs[name] = value
+
+
+def _text(value):
+    """An attribute value as read, with a string (stored inline: bytes) as ``str``."""
+    if isinstance(value, bytes):
+        try:
+            return value.decode("utf-8")
+        except UnicodeDecodeError:
+            return value
+    return value
 
 
 def _chunk_rows(db) -> int:
@@ -132,106 +170,31 @@ def read_database(path, *, refs: slice | None = None) -> dict:
       MemoryLimitError: the declared frames (or the rows of ``refs``) need
         more memory than the limit.
       TypeError: ``refs`` is not a slice.
-    """
-    import h5py
 
+    Whatever h5py raises on a damaged file (``OSError``, ``KeyError``,
+    ``RuntimeError``, ``TypeError`` from inside its object model) becomes the
+    ValueError, as does an attribute whose name is not text. A damaged
+    *global heap* -- where HDF5 keeps variable-length strings, the way files
+    saved before string attributes were stored inline (and files of other
+    writers) hold them; it has no checksum -- can make HDF5 itself loop
+    while it reads the string; files saved now keep every string inside the
+    checksummed object headers, and the damaged-file fuzz
+    (``experiments/database_fuzz.py``) finds no hang on them.
+    """
     if refs is not None and not isinstance(refs, slice):
         raise TypeError(f"refs must be None or a slice(start, stop), got {type(refs).__name__}")
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no reference database at {path}")
-    if path.is_dir():
-        raise ValueError(f"{path} is a folder, not a reference database file")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as err:
-        raise ValueError(f"{path} is not a readable HDF5 file (truncated or corrupt?): {err}")
-    try:
-        with f:
-            a = f.attrs
-            fmt = a.get("format")
-            if not (isinstance(fmt, str) and fmt == DATABASE_FORMAT):
-                raise ValueError(f"{path} is not a flash_jax reference database (format={fmt!r})")
-            version = _int_attr(path, a, "format_version")
-            if version != DATABASE_FORMAT_VERSION:
-                raise ValueError(
-                    f"{path} has database format version {version}; this flash_jax reads "
-                    f"version {DATABASE_FORMAT_VERSION}"
-                )
-            ints = {
-                k: _int_attr(path, a, k, minimum=1)
-                for k in (
-                    "sensor_width",
-                    "sensor_height",
-                    "frame_width",
-                    "frame_height",
-                    "window_us_numerator",
-                    "window_us_denominator",
-                )
-            }
-            try:
-                config = FrameConfig(
-                    sensor_size=(ints["sensor_width"], ints["sensor_height"]),
-                    frame_size=(ints["frame_width"], ints["frame_height"]),
-                    window_us=Fraction(ints["window_us_numerator"], ints["window_us_denominator"]),
-                )
-            except (TypeError, ValueError) as err:
-                raise ValueError(f"{path}: bad frame configuration: {err}") from None
-            n = _int_attr(path, a, "n_frames", minimum=0)
-            integrity = a.get("integrity")
-            if integrity is not None and not (
-                isinstance(integrity, str) and integrity == _INTEGRITY
-            ):
-                raise ValueError(f"{path}: unknown integrity scheme {integrity!r}")
-            dsets = {
-                "packed": _dataset(path, f, "packed", (n, config.n_words), np.uint32),
-                "popcounts": _dataset(path, f, "popcounts", (n,), np.integer),
-                "times_us": _dataset(path, f, "times_us", (n,), np.floating),
-            }
-            if "positions" in f:
-                ds = _dataset(path, f, "positions", (n, None), np.floating)
-                dsets["positions"] = ds
-                kind = ds.attrs.get("kind")
-                if not isinstance(kind, str):
-                    raise ValueError(f"{path}: positions attribute 'kind' = {kind!r}")
-            else:
-                kind = None
-            metadata = {}
-            for k, v in a.items():
-                if k.startswith("meta_"):
-                    metadata[k[5:]] = _read_meta(path, k, v)
-            if integrity is not None:
-                unchecked = [k for k, ds in dsets.items() if not ds.fletcher32]
-                if unchecked:
-                    raise ValueError(f"{path}: datasets {unchecked} lack their checksums")
-                if a.get(_ATTRS_DIGEST) != _attrs_digest(f):
-                    raise ValueError(
-                        f"{path}: the attributes fail their checksum ({_ATTRS_DIGEST}; "
-                        "corrupt or edited file)"
-                    )
-            lo, hi = (0, n) if refs is None else check_row_range(refs, n, what=str(path))
-            per_frame = sum(ds.dtype.itemsize * int(np.prod(ds.shape[1:])) for ds in dsets.values())
-            check_allocation(
-                f"{path}",
-                hi - lo,
-                per_frame,
-                unit="frames",
-                advice="the file declares too many "
-                "frames for this machine (a crafted or corrupt file?)",
-            )
-            arrays = {}
-            for name, ds in dsets.items():
-                try:
-                    arrays[name] = ds[...] if refs is None else ds[lo:hi]
-                except OSError as err:
-                    raise ValueError(
-                        f"{path}: dataset {name!r} fails its checksum or cannot be read "
-                        f"(corrupt file): {err}"
-                    ) from None
-    except (OSError, KeyError) as err:
-        raise ValueError(
-            f"{path} is truncated or corrupt (checksum or read failure): {err}"
-        ) from None
+    if refs is not None:  # the ends' types and order before the file is opened
+        check_row_range(refs, _MAX_ROWS)
+    path = _database_file(path)
+    with _reading(path) as f:
+        # the attributes, then their checks, then the datasets' layout, then the data
+        attrs = _attributes(path, f)
+        config, n, integrity, metadata = _check_attributes(path, attrs)
+        dsets, kind = _open_datasets(path, f, n, config)
+        if integrity is not None:
+            _check_integrity(path, f, attrs, dsets)
+        lo, hi = (0, n) if refs is None else check_row_range(refs, n, what=str(path))
+        arrays = _read_datasets(path, dsets, lo, hi)
     return {
         "packed": arrays["packed"],
         "popcounts": arrays["popcounts"],
@@ -278,6 +241,18 @@ def check_row_range(refs: slice, n: int, *, what: str = "the database") -> tuple
     return a, b
 
 
+def _database_file(path) -> Path:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no reference database at {path}")
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder, not a reference database file")
+    return path
+
+
+_MAX_ROWS = 2**63 - 1  # any row count: the range check against the file's count comes later
+
+
 def database_size(path) -> int:
     """References in the database file at ``path`` (its ``n_frames``), read from the header.
 
@@ -288,21 +263,139 @@ def database_size(path) -> int:
       FileNotFoundError: no such file.
       ValueError: not a readable flash_jax database file.
     """
+    path = _database_file(path)
+    with _reading(path) as f:
+        attrs = _attributes(path, f)
+        fmt = attrs.get("format")
+        if not (isinstance(fmt, str) and fmt == DATABASE_FORMAT):
+            raise ValueError(f"{path} is not a flash_jax reference database (format={fmt!r})")
+        return _int_attr(path, attrs, "n_frames", minimum=0)
+
+
+#: What h5py raises from inside its object model on a damaged file (besides OSError).
+_DAMAGE = (OSError, KeyError, RuntimeError, TypeError, IndexError, OverflowError, AttributeError)
+
+
+@contextlib.contextmanager
+def _reading(path: Path):
+    """The file open for reading; h5py's exceptions on damage become a ValueError naming it."""
     import h5py
 
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no reference database at {path}")
-    if path.is_dir():
-        raise ValueError(f"{path} is a folder, not a reference database file")
     try:
-        with h5py.File(path, "r") as f:
-            fmt = f.attrs.get("format")
-            if not (isinstance(fmt, str) and fmt == DATABASE_FORMAT):
-                raise ValueError(f"{path} is not a flash_jax reference database (format={fmt!r})")
-            return _int_attr(path, f.attrs, "n_frames", minimum=0)
-    except OSError as err:
-        raise ValueError(f"{path} is not a readable HDF5 file (truncated or corrupt?): {err}")
+        f = h5py.File(path, "r")
+    except _DAMAGE as err:
+        raise ValueError(
+            f"{path} is not a readable HDF5 file (truncated or corrupt?): {err}"
+        ) from None
+    try:
+        with f:
+            yield f
+    except _DAMAGE as err:
+        raise ValueError(
+            f"{path} is truncated or corrupt (checksum or read failure: "
+            f"{type(err).__name__}: {err})"
+        ) from None
+
+
+def _attributes(path, owner) -> dict:
+    """Every attribute of ``owner`` (name -> value, strings as ``str``); names must be text."""
+    values = {}
+    for name in owner.attrs.keys():
+        if not isinstance(name, str):
+            raise ValueError(f"{path}: attribute name {name!r} is not text (corrupt file)")
+        values[name] = _text(owner.attrs[name])
+    return values
+
+
+def _check_attributes(path, a: dict):
+    """``(config, n_frames, integrity, metadata)`` from the root attributes, each checked."""
+    fmt = a.get("format")
+    if not (isinstance(fmt, str) and fmt == DATABASE_FORMAT):
+        raise ValueError(f"{path} is not a flash_jax reference database (format={fmt!r})")
+    version = _int_attr(path, a, "format_version")
+    if version != DATABASE_FORMAT_VERSION:
+        raise ValueError(
+            f"{path} has database format version {version}; this flash_jax reads "
+            f"version {DATABASE_FORMAT_VERSION}"
+        )
+    ints = {k: _int_attr(path, a, k, minimum=1) for k in _CONFIG_ATTRS}
+    try:
+        config = FrameConfig(
+            sensor_size=(ints["sensor_width"], ints["sensor_height"]),
+            frame_size=(ints["frame_width"], ints["frame_height"]),
+            window_us=Fraction(ints["window_us_numerator"], ints["window_us_denominator"]),
+        )
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path}: bad frame configuration: {err}") from None
+    n = _int_attr(path, a, "n_frames", minimum=0)
+    integrity = a.get("integrity")
+    if integrity is not None and not (isinstance(integrity, str) and integrity == _INTEGRITY):
+        raise ValueError(f"{path}: unknown integrity scheme {integrity!r}")
+    metadata = {k[5:]: _read_meta(path, k, v) for k, v in a.items() if k.startswith("meta_")}
+    return config, n, integrity, metadata
+
+
+_CONFIG_ATTRS = (
+    "sensor_width",
+    "sensor_height",
+    "frame_width",
+    "frame_height",
+    "window_us_numerator",
+    "window_us_denominator",
+)
+
+
+def _open_datasets(path, f, n: int, config):
+    """The datasets (kinds, dtypes, shapes checked) and the positions' ``kind`` (or None)."""
+    dsets = {
+        "packed": _dataset(path, f, "packed", (n, config.n_words), np.uint32),
+        "popcounts": _dataset(path, f, "popcounts", (n,), np.integer),
+        "times_us": _dataset(path, f, "times_us", (n,), np.floating),
+    }
+    kind = None
+    if "positions" in f:
+        dsets["positions"] = _dataset(path, f, "positions", (n, None), np.floating)
+        kind = _attributes(path, dsets["positions"]).get("kind")
+        if not isinstance(kind, str):
+            raise ValueError(f"{path}: positions attribute 'kind' = {kind!r}")
+    return dsets, kind
+
+
+def _check_integrity(path, f, attrs: dict, dsets: dict) -> None:
+    """Every dataset carries its checksum filter; the attributes match their digest."""
+    unchecked = [k for k, ds in dsets.items() if not ds.fletcher32]
+    if unchecked:
+        raise ValueError(f"{path}: datasets {unchecked} lack their checksums")
+    if attrs.get(_ATTRS_DIGEST) != _attrs_digest(f):
+        raise ValueError(
+            f"{path}: the attributes fail their checksum ({_ATTRS_DIGEST}; corrupt or edited file)"
+        )
+
+
+def _read_datasets(path, dsets: dict, lo: int, hi: int) -> dict:
+    """Rows ``[lo, hi)`` of every dataset, after their memory is checked against the limit.
+
+    A partial read is a hyperslab: only the chunks holding those rows are
+    read, and so checksum-verified.
+    """
+    per_frame = sum(ds.dtype.itemsize * int(np.prod(ds.shape[1:])) for ds in dsets.values())
+    check_allocation(
+        f"{path}",
+        hi - lo,
+        per_frame,
+        unit="frames",
+        advice="the file declares too many frames for this machine (a crafted or corrupt file?)",
+    )
+    arrays = {}
+    for name, ds in dsets.items():
+        try:
+            arrays[name] = ds[lo:hi]
+        except _DAMAGE as err:
+            raise ValueError(
+                f"{path}: dataset {name!r} fails its checksum or cannot be read "
+                f"(corrupt file): {err}"
+            ) from None
+    return arrays
 
 
 _INTEGRITY = "fletcher32"
@@ -318,7 +411,7 @@ def _attrs_digest(f) -> str:
         for name in sorted(owner.attrs.keys()):
             if owner is f and name == _ATTRS_DIGEST:
                 continue
-            value = owner.attrs[name]
+            value = _text(owner.attrs[name])  # inline (bytes) or heap (str) strings alike
             value = value.tolist() if hasattr(value, "tolist") else value
             h.update(f"{owner.name}\0{name}\0{type(value).__name__}\0{value!r}\0".encode())
     return h.hexdigest()

@@ -1,5 +1,6 @@
 """ReferenceDatabase: building, subsampling, querying, HDF5 round trip and bad files."""
 
+import errno
 import os
 import sys
 from fractions import Fraction
@@ -676,3 +677,194 @@ def test_ref_offset_must_be_a_non_negative_int():
         with pytest.raises(ValueError, match="ref_offset must be an int >= 0"):
             ReferenceDatabase(config=config, ref_offset=bad, **fields)
     assert ReferenceDatabase(config=config, ref_offset=5, **fields).ref_offset == 5
+
+
+# --------------------------------------------------------------------------- a full disk
+
+FULL_DISK_CHILD = r"""
+import errno, gc, json, os, resource, signal, sys
+import numpy as np
+from flash_jax import FrameConfig, ReferenceDatabase, make_events, pack_frames, save_events
+from flash_jax import load_events
+
+writer, limit, folder, elsewhere = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4]
+rng = np.random.default_rng(0)
+n = 3000
+frames = rng.random((n, 65, 86)) < 0.2
+config = FrameConfig(sensor_size=(86, 65), frame_size=(86, 65), window_us=10)
+big = ReferenceDatabase(packed=pack_frames(frames), popcounts=frames.reshape(n, -1).sum(1),
+                        times_us=np.arange(n) * 10.0, config=config)
+small = ReferenceDatabase(packed=big.packed[:40], popcounts=big.popcounts[:40],
+                          times_us=big.times_us[:40], config=config)
+m = 400_000
+events = make_events(np.arange(m), rng.integers(0, 86, m), rng.integers(0, 65, m),
+                     rng.integers(0, 2, m), sensor_size=(86, 65))
+
+def save(obj, path):
+    if writer == "database":
+        obj.save(path)
+    else:
+        save_events(path, events if obj is big else events[:1000], sensor_size=(86, 65))
+
+dest = os.path.join(folder, "out.h5")
+save(small, dest)  # the previous output
+before = open(dest, "rb").read()
+if limit != "none":
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit: EFBIG
+    resource.setrlimit(resource.RLIMIT_FSIZE, (int(limit), resource.RLIM_INFINITY))
+try:
+    save(big, dest)
+    failure = None
+except OSError as err:
+    failure = [err.errno, str(err)]
+gc.collect()
+intact = open(dest, "rb").read() == before
+left = sorted(os.listdir(folder))
+# the same process goes on (the limit still in place): saves elsewhere, loads, searches
+other = os.path.join(elsewhere, "other.h5")
+save(small, other)
+if writer == "database":
+    loaded = ReferenceDatabase.load(other)
+    idx, score = loaded.match(big.packed[:12])
+    result = np.asarray(idx).tolist()
+    same = bool(np.array_equal(loaded.packed, small.packed))
+else:
+    result = load_events(other).events["t"][-3:].tolist()
+    same = bool(np.array_equal(load_events(other).events, events[:1000]))
+gc.collect()
+print(json.dumps({"failure": failure, "intact": intact, "left": left, "result": result,
+                  "same": same}), flush=True)
+"""
+
+
+def _mount_tmpfs(folder: Path, size: str) -> None:
+    import subprocess
+
+    folder.mkdir()
+    try:
+        proc = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+    except (OSError, subprocess.TimeoutExpired) as err:
+        pytest.skip(f"cannot mount a small tmpfs here ({err}); the file-size limit variant runs")
+    if proc.returncode != 0:
+        pytest.skip(
+            f"cannot mount a small tmpfs here ({proc.stderr.strip() or proc.returncode}: "
+            "needs root); the file-size limit variant runs"
+        )
+
+
+@pytest.mark.parametrize("writer", ["database", "events"])
+@pytest.mark.parametrize("disk", ["file-size-limit", "tmpfs-1MiB"])
+def test_a_failed_save_on_a_full_disk_leaves_the_process_working(tmp_path, writer, disk):
+    # before atomic_hdf5, h5py flushed the failed file's datasets at the next collection and
+    # the process segfaulted (exit 139) after a correct OSError
+    import json
+    import subprocess
+
+    from reference import reference_top1
+
+    folder, elsewhere = tmp_path / "full", tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    if disk == "tmpfs-1MiB":
+        _mount_tmpfs(folder, "1m")
+        limit = "none"
+    else:
+        folder.mkdir()
+        limit = str(300_000)  # bytes per file: the previous output fits, the new one does not
+    try:
+        env = dict(os.environ, JAX_PLATFORMS="cpu")
+        env["PYTHONPATH"] = os.pathsep.join(
+            [str(Path(__file__).resolve().parent.parent), env.get("PYTHONPATH", "")]
+        )
+        proc = subprocess.run(
+            [sys.executable, "-c", FULL_DISK_CHILD, writer, limit, str(folder), str(elsewhere)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+        )
+    finally:
+        if disk == "tmpfs-1MiB":
+            subprocess.run(["umount", str(folder)], check=False, timeout=30)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Exception ignored" not in proc.stderr and "Traceback" not in proc.stderr
+    out = json.loads(proc.stdout.splitlines()[-1])
+    code = {"file-size-limit": errno.EFBIG, "tmpfs-1MiB": errno.ENOSPC}[disk]
+    assert out["failure"][0] == code and "out.h5" in out["failure"][1]
+    assert out["intact"] and out["left"] == ["out.h5"]  # the previous file, no temporary
+    assert out["same"]
+    if writer == "database":  # an independent reference for the search of the reloaded file
+        rng = np.random.default_rng(0)
+        frames = rng.random((3000, 65, 86)) < 0.2
+        packed = pack_frames(frames)
+        want, _ = reference_top1(packed[:12], packed[:40], rac=True)
+        assert out["result"] == want.tolist()
+    else:
+        assert out["result"] == [997, 998, 999]
+
+
+# --------------------------------------------------------------------------- damaged files
+
+
+def test_an_attribute_name_that_is_not_text_is_a_value_error(tmp_path):
+    # a damaged name reads back as bytes: `startswith` raised TypeError before
+    path = _small_db().save(tmp_path / "db.h5")
+    with h5py.File(path, "r+") as f:
+        f.attrs[b"meta_\xff\xfe"] = 1
+    with pytest.raises(ValueError, match=r"db.h5: attribute name b'meta_\\xff\\xfe' is not text"):
+        ReferenceDatabase.load(path)
+
+
+def test_h5py_errors_inside_a_damaged_old_file_are_value_errors(tmp_path):
+    # the layout before checksums: damage around the dataset names (the root group's link
+    # storage) made h5py raise RuntimeError ('bad heap free list'), which escaped
+    path = tmp_path / "old.h5"
+    _write_v1_without_checksums(path, _small_db())
+    data = path.read_bytes()
+    outcomes = set()
+    for name in (b"packed", b"popcounts", b"times_us"):
+        i = data.find(name)
+        for j in range(i, i + 64):
+            bad = bytearray(data)
+            bad[j] ^= 0xFF
+            path.write_bytes(bytes(bad))
+            try:
+                ReferenceDatabase.load(path)
+                outcomes.add("loaded")
+            except ValueError as err:
+                assert "old.h5" in str(err)
+                outcomes.add("ValueError")
+    assert "ValueError" in outcomes
+
+
+def test_strings_are_stored_inline_and_old_heap_strings_still_load(tmp_path):
+    db = _small_db(metadata={"source": "a recording"})
+    path = db.save(tmp_path / "db.h5")
+    assert b"GCOL" not in path.read_bytes()  # no global heap: every string is checksummed
+    with h5py.File(path, "r+") as f:  # as files saved before: variable-length strings
+        for key in ("format", "integrity", "meta_source", "attributes_sha256"):
+            value = f.attrs[key].decode()
+            del f.attrs[key]
+            f.attrs[key] = value
+    assert b"GCOL" in path.read_bytes()
+    loaded = ReferenceDatabase.load(path)  # the digest covers both forms alike
+    assert loaded.metadata == {"source": "a recording"}
+    np.testing.assert_array_equal(loaded.packed, db.packed)
+
+
+def test_save_cost_script_runs(tmp_path):
+    import json
+
+    import save_cost  # experiments/ is on sys.path (above)
+
+    assert save_cost.main(["--n-refs", "50", "--runs", "1", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "save_cost.json").read_text())
+    assert [r["write"] for r in report["rows"]] == [
+        "save (atomic_hdf5 sink)",
+        "plain h5py write (sec2)",
+    ]
+    assert all(r["p50_s"] > 0 for r in report["rows"]) and report["meta"]["file_bytes"] > 50 * 700

@@ -135,8 +135,9 @@ def test_interrupts_at_every_point_stop_with_130_and_keep_the_output(tmp_path, e
     assert sorted(os.listdir(tmp_path)) == sorted(f"{p.replace(':', '-')}.h5" for p in POINTS)
     lines = proc.stderr.splitlines()
     assert lines.count("flash-vpr: interrupted") == len(POINTS)
-    # the swallowed ones really were swallowed where they landed
-    assert proc.stderr.count("Exception ignored in: <function SignalInDel.__del__") == 3
+    # the one sent in the framing really was swallowed where it landed; those sent in the
+    # HDF5 write were held (atomic_hdf5: no exception is raised there) and raised after it
+    assert proc.stderr.count("Exception ignored in: <function SignalInDel.__del__") == 1
 
 
 def test_the_hooks_alone_change_nothing(tmp_path, events_file):
@@ -187,3 +188,43 @@ def test_an_external_signal_during_the_write_keeps_the_output(tmp_path, events_f
     assert "flash-vpr: interrupted" in stderr
     assert db.read_bytes() == b"previous"
     assert os.listdir(out_dir) == ["write-sleep.h5"]  # the temporary file is gone
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="reads /proc (Linux)")
+def test_twenty_sigints_at_random_times_are_never_lost(tmp_path, events_file):
+    # before flash_jax.import_signals, a Ctrl-C while flash_jax was imported landed in JAX's gc callback
+    # ('Exception ignored in _xla_gc_callback') and the command ran on: exit 0, output replaced.
+    # Two commands at a time (each pays JAX's import): ~30 s on 2 quiet cores, minutes on a
+    # loaded machine. The longer version: experiments/interrupt_fuzz.py.
+    import random
+
+    sys.path.insert(0, str(REPO / "experiments"))
+    import interrupt_fuzz
+
+    outs = [tmp_path / "a" / "db.h5", tmp_path / "b" / "db.h5"]
+    for out in outs:
+        out.parent.mkdir()
+    proc, ready = interrupt_fuzz.start(events_file, outs[0])  # one run to its end
+    stdout, stderr = proc.communicate(timeout=120)
+    span = time.monotonic() - ready
+    assert proc.returncode == 0, stderr
+    complete = outs[0].read_bytes()
+    rng = random.Random(20)
+    outcomes = []
+    for _ in range(10):
+        runs = []
+        for out in outs:
+            out.write_bytes(b"previous")
+            proc, ready = interrupt_fuzz.start(events_file, out)
+            runs.append((ready + rng.uniform(0, span), proc, out))
+        for when, proc, _ in sorted(runs, key=lambda r: r[0]):
+            time.sleep(max(0.0, when - time.monotonic()))
+            proc.send_signal(signal.SIGINT)
+        for _, proc, out in runs:
+            stdout, stderr = proc.communicate(timeout=120)
+            outcomes.append(interrupt_fuzz.classify(proc.returncode, stdout, stderr, out, complete))
+    # every run: stopped (130, the one line, the previous output, no temporary file) or the
+    # signal came once the work was committed (the complete new output)
+    assert set(outcomes) <= {"stopped", "after commit"}, outcomes
+    assert outcomes.count("stopped") >= 10, outcomes  # most land while the command works
