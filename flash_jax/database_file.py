@@ -183,8 +183,11 @@ def read_database(path, *, refs: slice | None = None) -> dict:
     """
     if refs is not None and not isinstance(refs, slice):
         raise TypeError(f"refs must be None or a slice(start, stop), got {type(refs).__name__}")
-    if refs is not None:  # the ends' types and order before the file is opened
-        check_row_range(refs, _MAX_ROWS)
+    if refs is not None:  # the ends' types before the file is opened (h5py's TypeErrors
+        try:  # inside mean damage); the range is checked against the file's count below
+            check_row_range(refs, _MAX_ROWS)
+        except ValueError:
+            pass
     path = _database_file(path)
     with _reading(path) as f:
         # the attributes, then their checks, then the datasets' layout, then the data
