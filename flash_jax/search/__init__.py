@@ -14,6 +14,9 @@ functional form (it lays raw references out on every call).
 
 Modules, top-down:
 
+* :mod:`~flash_jax.search.index`: the :class:`Index` contract every index
+  satisfies;
+
 * :mod:`~flash_jax.search.ranking`: the exact ranking rule, block and top-k
   merges (JAX, with numpy twins for the host paths);
 * :mod:`~flash_jax.search.dense`: one packed frame per reference
@@ -44,6 +47,8 @@ from .dense import flash_scores as flash_scores
 from .dense import prepare_refs as prepare_refs
 from .hybrid import LAYOUTS as LAYOUTS
 from .hybrid import HybridIndex as HybridIndex
+from .index import Index as Index
+from .index import check_query_frame_size as check_query_frame_size
 from .sharded import ShardedIndex as ShardedIndex
 from .sharded import ShardedRefs as ShardedRefs
 from .sharded import shard_refs as shard_refs
@@ -58,11 +63,13 @@ __all__ = [
     "Rates",
     "DenseIndex",
     "HybridIndex",
+    "Index",
     "PreparedRefs",
     "ShardedIndex",
     "ShardedRefs",
     "TransposedIndex",
     "build_transposed_index",
+    "check_query_frame_size",
     "flash_match",
     "flash_overlaps",
     "flash_scores",
