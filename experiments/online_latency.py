@@ -260,7 +260,7 @@ def main(argv=None):
         if args.n_refs:
             big = tiled_database(own, args.n_refs)
             t = time.perf_counter()
-            big.prepared(), big.transposed()
+            big.index(layout="dense"), big.index(layout="transposed")
             builds[window] = time.perf_counter() - t
             big_rows, big_answer = run(big, "qcr-scale", window, events, warm, args, bandwidth)
             # the tiles are copies: the best match is the own database's, in the first tile

@@ -14,7 +14,8 @@ Then, per layout of ``--index-layouts`` (dense, transposed, hybrid), a
 :class:`flash_jax.search.ShardedIndex` over the same devices: checked
 identical to ``flash_match``, then ``search`` timed for the batch and for one
 query, with the shards searched in one host thread each (``concurrent=True``,
-the default on several devices) and in turn (``concurrent=False``).
+the default on several devices) and in turn (``concurrent=False``; the
+field of :class:`~flash_jax.ShardedIndex`).
 
 **Forced host devices are not extra hardware.** They are XLA CPU devices that
 share the same cores (2 here), so this measures the overhead of sharding
@@ -45,6 +46,7 @@ N_WORDS = 175  # 86 x 65 frames
 def _index_rows(refs, queries, want, layouts, repeats, median_time) -> list[dict]:
     """:class:`ShardedIndex` of each layout: exactness vs ``want``, then search times with
     the shards in one thread each (``concurrent``) and in turn, for the batch and B = 1."""
+    import dataclasses
     import time
 
     import jax
@@ -67,7 +69,8 @@ def _index_rows(refs, queries, want, layouts, repeats, median_time) -> list[dict
         row = {"layout": layout, "shards": len(index.shards), "build_s": build_s}
         for name, q in (("batch", queries), ("single", queries[:1])):
             for concurrent in (True, False):
-                fn = lambda q=q, c=concurrent, ix=index: ix.search(q, concurrent=c)  # noqa: E731
+                ix = dataclasses.replace(index, concurrent=concurrent)
+                fn = lambda q=q, ix=ix: ix.search(q)  # noqa: E731
                 med, _ = median_time(fn)
                 row[f"{name}_{'concurrent' if concurrent else 'serial'}_s"] = med
         row["batch_concurrent_over_serial"] = row["batch_concurrent_s"] / row["batch_serial_s"]

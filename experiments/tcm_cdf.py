@@ -25,6 +25,7 @@ import _common as common  # experiments/ is on sys.path when run as a script
 import numpy as np
 
 import flash_jax as fj
+from flash_jax.evaluation import tcm_column
 from flash_jax.metrics import tcm_cdf_subset, tcm_horizon_windows
 from flash_jax.plots import plot_tcm_cdf
 
@@ -67,7 +68,7 @@ def main(argv=None) -> int:
             "method": r["method"],
             "window_ms": r["window_ms"],
             "recall@1": r["recall@1"],
-            f"tcm_cdf@{args.horizon_ms:g}ms": r["tcm_cdf@1ms"],
+            tcm_column(args.horizon_ms): r[tcm_column(args.horizon_ms)],
         }
         for h in HORIZONS_MS:
             row[f"tcm_cdf@{h:g}ms"] = float(cdf[tcm_horizon_windows(w_us, horizon_ms=h)])
@@ -79,7 +80,7 @@ def main(argv=None) -> int:
             n_ref=r["n_ref"],
         )
         rows.append(row)
-    key = f"tcm_cdf@{args.horizon_ms:g}ms"
+    key = tcm_column(args.horizon_ms)
     baselines = [r for r in rows if r["method"] in common.BASELINES]
     best = max(baselines, key=lambda r: r[key]) if baselines else None
     for r in rows:

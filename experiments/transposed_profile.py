@@ -272,13 +272,11 @@ def main():
         np.bitwise_or.at(frame[0], pix // 32, np.uint32(1) << (pix % 32).astype(np.uint32))
         return (frame,)
 
-    for top_k in (None, 10):
-        t = _times(
-            lambda q, k=top_k: T.transposed_match(q, index, top_k=k), packed_query, args.runs
-        )
+    for top in (None, 10):
+        t = _times(lambda q, k=top: T.transposed_match(q, index, k=k), packed_query, args.runs)
         table.append(
             dict(
-                step=f"transposed_match, top_k={top_k}",
+                step=f"transposed_match, k={top}",
                 k=27,
                 rows=30,
                 rac=True,
@@ -286,7 +284,7 @@ def main():
                 p10_ms=float(np.percentile(t, 10) * 1e3),
             )
         )
-        print(f"transposed_match top_k={top_k!s:4} p50 {table[-1]['p50_ms']:.3f} ms")
+        print(f"transposed_match k={top!s:4} p50 {table[-1]['p50_ms']:.3f} ms")
 
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     meta = dict(

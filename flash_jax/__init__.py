@@ -24,8 +24,6 @@ from .bits import popcount as popcount
 from .bits import unpack_frames as unpack_frames
 from .database import ReferenceDatabase as ReferenceDatabase
 from .datasets import load_traverse as load_traverse
-from .distances import count_match as count_match
-from .distances import prepare_counts as prepare_counts
 from .evaluation import QuerySubset as QuerySubset
 from .evaluation import evaluate as evaluate
 from .evaluation import evaluate_pairs as evaluate_pairs
@@ -79,13 +77,15 @@ from .readers import iter_events as iter_events
 from .readers import load_events as load_events
 from .readers import save_events as save_events
 from .search import CostModel as CostModel
+from .search import CountIndex as CountIndex
 from .search import DenseIndex as DenseIndex
 from .search import HybridIndex as HybridIndex
-from .search import PreparedRefs as PreparedRefs
+from .search import Index as Index
 from .search import ShardedIndex as ShardedIndex
 from .search import ShardedRefs as ShardedRefs
 from .search import TransposedIndex as TransposedIndex
 from .search import build_transposed_index as build_transposed_index
+from .search import check_query_frame_size as check_query_frame_size
 from .search import flash_match as flash_match
 from .search import flash_overlaps as flash_overlaps
 from .search import flash_scores as flash_scores

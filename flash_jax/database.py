@@ -15,14 +15,20 @@ It saves to / loads from HDF5 (``format = "flash_jax.reference_database"``,
 ``format_version = 1``), written atomically; the file format is
 :mod:`flash_jax.database_file`.
 
-Searching goes through an index built from it once
-(:meth:`ReferenceDatabase.index`: ``"dense"``, ``"transposed"`` or
-``"auto"`` = both, see :mod:`flash_jax.search`); the database keeps the
-layouts it has built, so repeated queries reuse them.
+Searching goes through an index (:meth:`ReferenceDatabase.index`:
+``"dense"``, ``"transposed"`` or ``"auto"`` = both, see
+:mod:`flash_jax.search`). Lifecycle of the indexes: each layout is built on
+first use and kept *for this database object* (a cache keyed on its
+identity, outside its fields, released with it), so repeated queries reuse
+it; a database made by :func:`dataclasses.replace` or :meth:`subsample` is
+another object and builds its own, so it never serves an index of other
+frames.
 """
 
 from __future__ import annotations
 
+import threading
+import weakref
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -44,13 +50,10 @@ from .traverse import POSITION_KINDS, Positions, Traverse
 __all__ = ["DATABASE_FORMAT", "DATABASE_FORMAT_VERSION", "ReferenceDatabase", "check_metadata"]
 
 
-class _Layouts:
-    """The indexes a database has built (mutable slots inside the frozen database)."""
-
-    def __init__(self):
-        self.dense: DenseIndex | None = None
-        self.transposed: TransposedIndex | None = None
-        self.hybrid: HybridIndex | None = None  # both, with its measured cost model
+#: The indexes each database object has built: {database: {layout: index}}. Keyed on
+#: the object itself (hashed by identity, ``eq=False``), so ``replace`` starts empty.
+_INDEXES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_INDEX_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,8 +61,8 @@ class ReferenceDatabase:
     """Packed reference frames with their times, positions and frame config.
 
     Build one with :meth:`from_events` or :meth:`from_traverse`; search it
-    through :meth:`index` (``db.index().search(packed_queries)``), or with
-    :meth:`match` (packed frames, numpy results) / :meth:`match_events` (raw
+    through :meth:`index` (``db.index().search(packed_queries)``, the
+    contract of :mod:`flash_jax.search.index`) or :meth:`match_events` (raw
     events).
 
     Attributes:
@@ -79,7 +82,6 @@ class ReferenceDatabase:
     positions: np.ndarray | None = None
     position_kind: str | None = None
     metadata: dict = field(default_factory=dict)
-    _layouts: _Layouts = field(default_factory=lambda: _Layouts(), repr=False, compare=False)
 
     def __post_init__(self):
         packed = np.asarray(self.packed)
@@ -258,60 +260,44 @@ class ReferenceDatabase:
             times_us=self.times_us[::step].copy(),
             positions=None if self.positions is None else self.positions[::step].copy(),
             metadata=meta,
-            _layouts=_Layouts(),
         )
 
     # ------------------------------------------------------------------ querying
 
     def index(self, *, layout: str = "auto"):
-        """The search index of this database, built on first use and kept.
+        """The search index of this database, built on first use and kept with it.
 
         Args:
           layout: ``"dense"`` (:class:`flash_jax.search.DenseIndex`, about the
             packed size in memory), ``"transposed"``
-            (:class:`flash_jax.search.TransposedIndex`, about the packed size;
-            ~10 s per 10^6 references of 86x65 frames to build on 2 CPU cores)
+            (:class:`flash_jax.search.TransposedIndex`, about the packed size)
             or ``"auto"`` (:class:`flash_jax.search.HybridIndex`: both, the
             faster per query batch). Each layout is built once per database
-            and shared (``"auto"`` reuses a dense or transposed index built
-            before).
+            object (``"auto"`` reuses a dense or transposed index built
+            before) and released with the object (module docstring).
 
         Returns:
-          The index; ``index.search(queries, k=None, rac=True)`` gives
-          ``(indices, scores)`` (JAX arrays), identical for every layout. The
-          index knows the frame size, so queries with padding bits set (or
-          of another stated ``frame_size``) are rejected.
+          The index (:class:`flash_jax.search.Index`): ``index.search(queries,
+          k=None, rac=True)`` gives ``(indices, scores)`` (JAX arrays),
+          identical for every layout. The index knows the frame size, so
+          queries with padding bits set are rejected; check a stated frame
+          size with :meth:`check_compatible`.
+
+        Raises:
+          ValueError: an unknown ``layout``.
         """
         if layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
-        slots = self._layouts
-        size = self.config.frame_size
-        if layout in ("dense", "auto") and slots.dense is None:
-            slots.dense = DenseIndex.build(self.packed, frame_size=size)
-        if layout in ("transposed", "auto") and slots.transposed is None:
-            slots.transposed = TransposedIndex.build(self.packed, frame_size=size)
-        if layout == "dense":
-            return slots.dense
-        if layout == "transposed":
-            return slots.transposed
-        if slots.hybrid is None:
-            slots.hybrid = HybridIndex(dense=slots.dense, transposed=slots.transposed)
-        return slots.hybrid
-
-    def prepared(self, *, ref_chunk: int | None = None) -> DenseIndex:
-        """The dense index (:meth:`index` with ``layout="dense"``).
-
-        Args:
-          ref_chunk: references per scan step; None = the kernel's default
-            (the kept index); another value builds a new index, not kept.
-        """
-        if ref_chunk is None:
-            return self.index(layout="dense")
-        return DenseIndex.build(self.packed, frame_size=self.config.frame_size, ref_chunk=ref_chunk)
-
-    def transposed(self) -> TransposedIndex:
-        """The transposed index (:meth:`index` with ``layout="transposed"``)."""
-        return self.index(layout="transposed")
+        with _INDEX_LOCK:  # one build per layout, also when threads ask at once
+            built = _INDEXES.setdefault(self, {})
+            size = self.config.frame_size
+            if layout in ("dense", "auto") and "dense" not in built:
+                built["dense"] = DenseIndex.build(self.packed, frame_size=size)
+            if layout in ("transposed", "auto") and "transposed" not in built:
+                built["transposed"] = TransposedIndex.build(self.packed, frame_size=size)
+            if layout == "auto" and "auto" not in built:
+                built["auto"] = HybridIndex(dense=built["dense"], transposed=built["transposed"])
+            return built[layout]
 
     def check_compatible(self, config: FrameConfig, *, check_window: bool = False) -> None:
         """Raise ValueError if frames made with ``config`` cannot query this database."""
@@ -331,64 +317,6 @@ class ReferenceDatabase:
                 f"query windows are {config.window_us} us but the database uses "
                 f"{mine.window_us} us (pass check_window=False to allow it)"
             )
-
-    def match(
-        self,
-        queries,
-        *,
-        frame_size=None,
-        rac: bool = True,
-        top_k: int | None = None,
-        query_batch: int = 256,
-        ref_chunk: int | None = None,
-        layout: str = "dense",
-    ):
-        """Best reference(s) of packed query frames, as numpy arrays.
-
-        ``self.index(layout).search(queries, k=top_k, rac=rac,
-        frame_size=frame_size)`` with numpy results (kept for existing
-        callers; the index is built once and reused).
-
-        Args:
-          queries: uint32 ``(n_query, n_words)`` packed frames.
-          frame_size: the queries' ``(width, height)``, checked against the
-            database when given (recommended; the word count and the padding
-            bits are always checked).
-          query_batch: queries per dense kernel call (per layout decision
-            for ``"auto"``, at most 64).
-          ref_chunk: the dense kernel's scan chunk (None = default).
-          layout: ``"dense"`` (default), ``"transposed"`` or ``"auto"``
-            (see :meth:`index`). All give the same answer.
-
-        Returns:
-          ``(indices, scores)`` as numpy arrays (int32, float32).
-        """
-        if frame_size is not None:
-            self.check_compatible(
-                FrameConfig(
-                    sensor_size=self.config.sensor_size,
-                    frame_size=frame_size,
-                    window_us=self.config.window_us,
-                )
-            )
-        q = np.asarray(queries)
-        if q.ndim == 2 and q.shape[1] != self.config.n_words:
-            raise ValueError(
-                f"query frames have {q.shape[1]} words per frame but the database's "
-                f"{self.config.frame_size[0]}x{self.config.frame_size[1]} frames have "
-                f"{self.config.n_words}: they were built with another frame size"
-            )
-        if layout not in LAYOUTS:
-            raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
-        if layout == "dense":
-            index = self.prepared(ref_chunk=ref_chunk)
-            idx, score = index.search(q, k=top_k, rac=rac, query_batch=query_batch)
-        elif layout == "transposed":
-            idx, score = self.index(layout="transposed").search(q, k=top_k, rac=rac)
-        else:
-            batch = min(query_batch, 64)
-            idx, score = self.index(layout="auto").search(q, k=top_k, rac=rac, query_batch=batch)
-        return np.asarray(idx), np.asarray(score)
 
     def query_frames(self, events, *, window_us=None, sensor_size=None, t_start=None, t_end=None):
         """Packed query frames from ``events`` made with this database's config.
@@ -416,20 +344,22 @@ class ReferenceDatabase:
         events,
         *,
         rac: bool = True,
-        top_k: int | None = None,
+        k: int | None = None,
         layout: str = "dense",
         **frame_options,
     ):
         """Cut ``events`` into query windows with this database's config and match them.
 
-        ``layout`` as for :meth:`match`.
+        ``layout`` as for :meth:`index`; ``frame_options`` as for
+        :meth:`query_frames`.
 
         Returns:
-          ``(indices, scores, starts_us)``.
+          ``(indices, scores, starts_us)``: numpy int32 and float32
+          ``(n_query,)`` (``(n_query, k)`` with ``k``) and the window starts.
         """
         packed, starts = self.query_frames(events, **frame_options)
-        idx, score = self.match(packed, rac=rac, top_k=top_k, layout=layout)
-        return idx, score, starts
+        idx, score = self.index(layout=layout).search(packed, k=k, rac=rac)
+        return np.asarray(idx), np.asarray(score), starts
 
     # ------------------------------------------------------------------ files
 

@@ -5,7 +5,7 @@ a list of window sizes and a list of method names (:data:`flash_jax.METHODS`),
 and returns one row per (window, method)::
 
     method, window_ms, window_us, recall@1, recall@5, recall@10, recall@20,
-    pr_auc, recall@100%precision, recall@99%precision, chance_recall@1, tcm_cdf@1ms,
+    pr_auc, recall@100%precision, recall@99%precision, chance_recall@1, tcm_cdf@<h>ms,
     n_ref, n_query, n_lead_in, n_query_windows, query_subset, query_step,
     seconds, frame_seconds
 
@@ -14,7 +14,9 @@ Recall@N for N in :data:`RECALL_NS` (NaN where fewer than N references or
 the confidence (higher score = more confident for Flash, lower distance for
 SAD/Zoom/sparse-pixel methods; :mod:`flash_jax.precision_recall`);
 ``chance_recall@1`` is the Recall@1 of a uniformly random answer on the
-same queries (:func:`flash_jax.ground_truth.chance_recall_at_1`).
+same queries (:func:`flash_jax.ground_truth.chance_recall_at_1`);
+``tcm_cdf@<h>ms`` is the TCM CDF at the horizon ``horizon_ms`` (named by
+:func:`tcm_column`: ``tcm_cdf@1ms`` for the paper's 1 ms).
 
 Frames for one window size are built once and shared by all methods that
 need them: for Flash-family methods a :class:`~flash_jax.ReferenceDatabase`
@@ -35,7 +37,7 @@ the row says which subset was used. TCM is defined on the whole query
 sequence (spacing ``step * window``); before each run of scored queries,
 ``ceil(lead_in / spacing)`` unscored lead-in windows are evaluated too
 (``n_lead_in`` in the row), so the first queries of a run are timed from the
-previous correct match, and the ``tcm_cdf@1ms`` column is exactly the
+previous correct match, and the TCM CDF column is exactly the
 whole-traverse CDF restricted to the scored queries (an unbiased estimate
 of it; restarting ``t_0`` at each run would inflate low-recall methods ~3x).
 Evenly spaced queries far apart (spacing > 1 ms) have a TCM CDF@1ms of 0 by
@@ -82,6 +84,7 @@ __all__ = [
     "evaluate",
     "safe_count_frames",
     "save_table",
+    "tcm_column",
 ]
 
 #: The N of the Recall@N columns.
@@ -97,7 +100,7 @@ TABLE_COLUMNS = (
     *(f"recall@{n}" for n in RECALL_NS),
     *PR_COLUMNS,
     "chance_recall@1",
-    "tcm_cdf@1ms",
+    "tcm_cdf@1ms",  # the column of the default horizon_ms=1: see tcm_column
     "n_ref",
     "n_query",
     "n_lead_in",
@@ -394,6 +397,30 @@ def safe_count_frames(
     return frames.astype(want), starts
 
 
+def tcm_column(horizon_ms: float) -> str:
+    """The name of the TCM CDF column of a horizon: ``"tcm_cdf@1ms"`` for 1 ms."""
+    return f"tcm_cdf@{float(horizon_ms):g}ms"
+
+
+class _WindowQueries(NamedTuple):
+    """The query windows of one window size: the whole grid's count and the selection."""
+
+    n_windows: int
+    chosen: QuerySelection
+
+
+class _WindowFrames(NamedTuple):
+    """One window size's frames of one kind: the references as a method takes them
+    (a :class:`~flash_jax.ReferenceDatabase` for Flash, count frames otherwise), the
+    reference frames and starts, and the selected query frames and starts."""
+
+    refs: object
+    ref_frames: np.ndarray
+    ref_starts: np.ndarray
+    query_frames: np.ndarray
+    query_starts: np.ndarray
+
+
 def evaluate(
     reference: Traverse,
     query: Traverse,
@@ -414,6 +441,11 @@ def evaluate(
 ) -> EvaluationResult:
     """Evaluate every method at every window size on a reference/query pair.
 
+    Per window size, in steps: select the query windows
+    (:func:`_select_queries`), build the window's frames and database once per
+    frame kind (:func:`_window_frames`), run each method (:func:`_run_method`)
+    and build its row (:func:`_row`; the sequence-matched rows too).
+
     Args:
       reference: the reference traverse (the database).
       query: the query traverse (same route, another time).
@@ -425,7 +457,8 @@ def evaluate(
       query_subset: which query windows to evaluate (see :class:`QuerySubset`).
       top_n: how many matches to keep per query (for Recall@N; a
         ``recall@N`` column with ``N > top_n`` is NaN).
-      horizon_ms: horizon of the TCM CDF column (1 ms in the paper).
+      horizon_ms: horizon of the TCM CDF column (1 ms in the paper), which
+        is named after it (:func:`tcm_column`: ``tcm_cdf@1ms``).
       lead_in_ms: unscored lead-in before each run of queries, milliseconds
         (default ``horizon_ms``): the TCM CDF is exact up to this horizon
         (see :meth:`QuerySubset.select_with_lead_in`).
@@ -468,7 +501,6 @@ def evaluate(
         raise ValueError("give at least one window size and one method")
     options = dict(method_options or {})
     resolved = {name: get_method(name, **options.get(name, {})) for name in methods}
-    kind = reference.positions.kind
     seq_len = None
     if sequence_length is not None:
         if isinstance(sequence_length, bool) or int(sequence_length) != sequence_length:
@@ -479,158 +511,221 @@ def evaluate(
     lead = horizon_ms if lead_in_ms is None else lead_in_ms
     if lead < horizon_ms:
         raise ValueError(f"lead_in_ms={lead_in_ms} is shorter than horizon_ms={horizon_ms}")
+    truth = _GroundTruth(reference, query, tolerance, horizon_ms)
     result = EvaluationResult()
     for window in windows:
         w = as_window_us(window)
-        frames: dict[str, tuple] = {}
+        queries = _select_queries(query, w, query_subset, lead_in_ms=lead, seq_len=seq_len)
+        frames: dict[str, _WindowFrames] = {}
         chance = None  # the same queries and references for every method of a window
-        for name, method in resolved.items():
-            if getattr(method, "selection", None) == "mean-sampling":
-                # the original sampler's radius and hot-pixel weight, scaled to these
-                # frames and this window (unless given in method_options)
-                scaled = mean_sampling_options(
-                    frame_size, window_us=w, sensor_size=reference.sensor_size
-                )
-                method = get_method(name, **{**scaled, **options.get(name, {})})
+        for name, base in resolved.items():
+            method = _method_for_window(name, base, w, frame_size, reference, options)
             t0 = time.perf_counter()
             if method.frames not in frames:
-                ref_f, ref_t = _frames(reference, w, method.frames, frame_size, count_dtype)
-                # only the selected query windows are built (a sub-ms query traverse has
-                # millions of windows; count frames of all of them would not fit)
-                q_all = window_grid(query.events["t"], w) if len(query.events) else None
-                n_windows = q_all.n_windows if q_all is not None else 0
-                if len(ref_f) == 0 or n_windows == 0:
-                    raise ValueError(
-                        f"no complete {float(w)} us window in the "
-                        f"{'reference' if len(ref_f) == 0 else 'query'} traverse"
-                    )
-                chosen = query_subset.select_with_lead_in(
-                    q_all.starts_us(),
-                    window_us=w,
-                    lead_in_ms=lead,
-                    extra_windows=(seq_len - 1) if seq_len else 0,
+                frames[method.frames] = _window_frames(
+                    reference, query, w, method.frames, frame_size, count_dtype, queries
                 )
-                if not chosen.scored.any():
-                    raise ValueError(f"the query subset selects no window ({query_subset})")
-                q_f, q_t = _frames(
-                    query, w, method.frames, frame_size, count_dtype, windows=chosen.indices
-                )
-                refs = ref_f
-                if method.frames == "binary":  # the database: one search index per window
-                    config = FrameConfig(
-                        sensor_size=reference.sensor_size, frame_size=frame_size, window_us=w
-                    )
-                    refs = ReferenceDatabase.from_frames(
-                        ref_f,
-                        ref_t,
-                        config=config,
-                        positions=reference.positions,
-                        metadata={"traverse": reference.name},
-                    )
-                frames[method.frames] = (refs, ref_f, ref_t, q_f, q_t, n_windows, chosen)
-            refs, ref_f, ref_t, q_f, q_t, n_windows, chosen = frames[method.frames]
-            step, runs, scored = chosen.step, chosen.runs, chosen.scored
+            data = frames[method.frames]
             t_build = time.perf_counter() - t0
-            k = min(top_n, len(ref_f))
-            t0 = time.perf_counter()
-            prepared = method.prepare(refs)
-            idx, scores = method.match(prepared, q_f, top_k=k)
-            idx = np.asarray(idx)
-            best = np.asarray(scores)[scored, 0]
-            seconds = time.perf_counter() - t0
-            q_pos, r_pos = query.positions.at(q_t), reference.positions.at(ref_t)
-            evaluated = match_is_correct(q_pos, r_pos, idx, tolerance=tolerance, kind=kind)
+            k = min(top_n, len(data.ref_frames))
+            idx, best, index, seconds = _run_method(method, data, k, queries.chosen.scored)
+            evaluated, q_pos, r_pos = truth.correctness(data, idx)
             if chance is None:
-                chance = chance_recall_at_1(q_pos[scored], r_pos, tolerance=tolerance, kind=kind)
-            correct = evaluated[scored]
-            spacing = w * step
+                chance = truth.chance(q_pos[queries.chosen.scored], r_pos)
+            common = dict(
+                window_us=w, k=k, queries=queries, query_subset=query_subset,
+                n_ref=len(data.ref_frames), chance=chance, frame_seconds=t_build,
+            )  # fmt: skip
             conf = confidence(best, higher_is_better=method.higher_is_better)
-            row = {
-                "method": name,
-                "window_ms": float(w) / 1000.0,
-                "window_us": float(w),
-                "recall@1": recall_at_n(correct, 1),
-                **{
-                    f"recall@{n}": recall_at_n(correct, n) if k >= n else float("nan")
-                    for n in RECALL_NS
-                },
-                **pr_summary(correct[:, 0], conf),
-                "chance_recall@1": chance,
-                "tcm_cdf@1ms": tcm_cdf_at_subset(
-                    evaluated[:, 0],
-                    chosen.positions,
-                    spacing,
-                    horizon_ms=horizon_ms,
-                    scored=scored,
-                ),
-                "n_ref": int(len(ref_f)),
-                "n_query": int(np.count_nonzero(scored)),
-                "n_lead_in": int(np.count_nonzero(~scored)),
-                "n_query_windows": int(n_windows),
-                "query_subset": query_subset.describe(step, runs),
-                "query_step": int(step),
-                "seconds": seconds,
-                "frame_seconds": t_build,
-            }
-            result.rows.append(row)
-            result.correct[(name, float(w))] = correct[:, 0]
-            result.matches[(name, float(w))] = idx[scored]
-            result.sequences[(name, float(w))] = (evaluated[:, 0], chosen.positions, scored)
-            result.confidence[(name, float(w))] = conf
-            result.query_windows[float(w)] = np.asarray(chosen.indices[scored], np.int64)
+            chosen = queries.chosen
+            row = _row(
+                name, truth, evaluated, chosen.positions, chosen.scored, conf,
+                seconds=seconds, **common,
+            )  # fmt: skip
+            _record(result, name, w, row, idx, evaluated, chosen.positions, chosen.scored, conf)
+            result.query_windows[float(w)] = np.asarray(chosen.indices[chosen.scored], np.int64)
             if seq_len:
                 t0 = time.perf_counter()
-                rows_of = _score_rows(method, prepared, ref_f, q_f)
                 known, s_idx, s_score = sequence_match(
-                    rows_of,
+                    _score_rows(method, index, data.ref_frames, data.query_frames),
                     chosen.positions,
                     length=seq_len,
                     higher_is_better=method.higher_is_better,
                     velocities=velocities,
-                    step=step,
-                    top_k=k,
+                    step=chosen.step,
+                    k=k,
                 )
                 s_seconds = time.perf_counter() - t0
                 s_eval = match_is_correct(
-                    q_pos[known], r_pos, s_idx, tolerance=tolerance, kind=kind
+                    q_pos[known], r_pos, s_idx, tolerance=tolerance, kind=truth.kind
                 )
-                s_scored = scored[known]
-                if np.count_nonzero(s_scored) != np.count_nonzero(scored):
+                s_scored = chosen.scored[known]
+                if np.count_nonzero(s_scored) != np.count_nonzero(chosen.scored):
                     raise ValueError("a scored query lacks its sequence (lead-in too short)")
-                s_correct = s_eval[s_scored]
                 s_conf = confidence(s_score[s_scored, 0], higher_is_better=method.higher_is_better)
                 seq_name = f"{name}+seq{seq_len}"
-                s_row = dict(row)
-                s_row.update(
-                    {
-                        "method": seq_name,
-                        **{
-                            f"recall@{n}": recall_at_n(s_correct, n) if k >= n else float("nan")
-                            for n in RECALL_NS
-                        },
-                        **pr_summary(s_correct[:, 0], s_conf),
-                        "tcm_cdf@1ms": tcm_cdf_at_subset(
-                            s_eval[:, 0],
-                            chosen.positions[known],
-                            spacing,
-                            horizon_ms=horizon_ms,
-                            scored=s_scored,
-                        ),
-                        "seconds": seconds + s_seconds,
-                    }
-                )
-                result.rows.append(s_row)
-                key = (seq_name, float(w))
-                result.correct[key] = s_correct[:, 0]
-                result.matches[key] = s_idx[s_scored]
-                result.sequences[key] = (s_eval[:, 0], chosen.positions[known], s_scored)
-                result.confidence[key] = s_conf
+                s_row = _row(
+                    seq_name, truth, s_eval, chosen.positions[known], s_scored, s_conf,
+                    seconds=seconds + s_seconds, **common,
+                )  # fmt: skip
+                _record(
+                    result, seq_name, w, s_row, s_idx, s_eval, chosen.positions[known],
+                    s_scored, s_conf,
+                )  # fmt: skip
             if progress is not None:
                 progress(f"{name} @ {float(w) / 1000:g} ms")
     return result
 
 
-#: Columns averaged over traverse pairs by :func:`aggregate_pairs`.
+def _method_for_window(name: str, method, window_us, frame_size, reference, options):
+    """The method as evaluated at this window: the mean-sampling method gets the original
+    sampler's radius and hot-pixel weight scaled to these frames and this window (unless
+    given in ``options``)."""
+    if getattr(method, "selection", "all") != "mean-sampling":
+        return method
+    scaled = mean_sampling_options(
+        frame_size, window_us=window_us, sensor_size=reference.sensor_size
+    )
+    return get_method(name, **{**scaled, **options.get(name, {})})
+
+
+def _select_queries(query: Traverse, window_us, subset: QuerySubset, *, lead_in_ms, seq_len):
+    """Step 1: the query windows to evaluate (lead-in and scored) of one window size.
+
+    Only the selected windows are built later (a sub-ms query traverse has
+    millions of windows; count frames of all of them would not fit).
+
+    Raises:
+      ValueError: no complete window in the query traverse, or a subset that
+        selects none.
+    """
+    grid = window_grid(query.events["t"], window_us) if len(query.events) else None
+    n_windows = grid.n_windows if grid is not None else 0
+    if n_windows == 0:
+        raise ValueError(f"no complete {float(window_us)} us window in the query traverse")
+    chosen = subset.select_with_lead_in(
+        grid.starts_us(),
+        window_us=window_us,
+        lead_in_ms=lead_in_ms,
+        extra_windows=(seq_len - 1) if seq_len else 0,
+    )
+    if not chosen.scored.any():
+        raise ValueError(f"the query subset selects no window ({subset})")
+    return _WindowQueries(n_windows, chosen)
+
+
+def _window_frames(reference, query, window_us, kind, frame_size, count_dtype, queries):
+    """Step 2: the window's frames of one kind, and for Flash its reference database.
+
+    The database (:class:`~flash_jax.ReferenceDatabase`) is what every Flash
+    method of the window searches: its index is built once and shared.
+
+    Raises:
+      ValueError: no complete window in the reference traverse.
+    """
+    ref_f, ref_t = _frames(reference, window_us, kind, frame_size, count_dtype)
+    if len(ref_f) == 0:
+        raise ValueError(f"no complete {float(window_us)} us window in the reference traverse")
+    q_f, q_t = _frames(
+        query, window_us, kind, frame_size, count_dtype, windows=queries.chosen.indices
+    )
+    refs = ref_f
+    if kind == "binary":
+        config = FrameConfig(
+            sensor_size=reference.sensor_size, frame_size=frame_size, window_us=window_us
+        )
+        refs = ReferenceDatabase.from_frames(
+            ref_f,
+            ref_t,
+            config=config,
+            positions=reference.positions,
+            metadata={"traverse": reference.name},
+        )
+    return _WindowFrames(refs, ref_f, ref_t, q_f, q_t)
+
+
+def _run_method(method, data: _WindowFrames, k: int, scored: np.ndarray):
+    """Step 3: one method's ``k`` best matches of every selected query, timed.
+
+    Returns ``(indices (n, k), best score of each scored query, the index,
+    seconds)``; the seconds are its ``prepare`` (a Flash method after the
+    first of a window reuses the database's index) and ``match``.
+    """
+    t0 = time.perf_counter()
+    index = method.prepare(data.refs)
+    idx, scores = method.match(index, data.query_frames, k=k)
+    idx = np.asarray(idx)
+    best = np.asarray(scores)[scored, 0]
+    return idx, best, index, time.perf_counter() - t0
+
+
+class _GroundTruth:
+    """The traverses' positions and the tolerance: which answers are correct."""
+
+    def __init__(self, reference: Traverse, query: Traverse, tolerance: float, horizon_ms):
+        self.reference, self.query = reference, query
+        self.tolerance, self.kind = tolerance, reference.positions.kind
+        self.horizon_ms = horizon_ms
+
+    def correctness(self, data: _WindowFrames, idx: np.ndarray):
+        """``(correct (n, k), query positions, reference positions)`` of the answers ``idx``."""
+        q_pos = self.query.positions.at(data.query_starts)
+        r_pos = self.reference.positions.at(data.ref_starts)
+        ok = match_is_correct(q_pos, r_pos, idx, tolerance=self.tolerance, kind=self.kind)
+        return ok, q_pos, r_pos
+
+    def chance(self, q_pos, r_pos) -> float:
+        return chance_recall_at_1(q_pos, r_pos, tolerance=self.tolerance, kind=self.kind)
+
+
+def _row(
+    name, truth: _GroundTruth, evaluated, positions, scored, conf, *, window_us, k,
+    queries: _WindowQueries, query_subset: QuerySubset, n_ref, chance, seconds, frame_seconds,
+) -> dict:  # fmt: skip
+    """Step 4: the table row of one method at one window (:data:`TABLE_COLUMNS`).
+
+    ``evaluated``: bool ``(n, k)`` correctness of every evaluated window
+    (lead-in included), ``positions`` their TCM positions, ``scored`` which
+    count, ``conf`` the scored queries' confidences.
+    """
+    correct = evaluated[scored]
+    step = queries.chosen.step
+    return {
+        "method": name,
+        "window_ms": float(window_us) / 1000.0,
+        "window_us": float(window_us),
+        "recall@1": recall_at_n(correct, 1),
+        **{f"recall@{n}": recall_at_n(correct, n) if k >= n else float("nan") for n in RECALL_NS},
+        **pr_summary(correct[:, 0], conf),
+        "chance_recall@1": chance,
+        tcm_column(truth.horizon_ms): tcm_cdf_at_subset(
+            evaluated[:, 0], positions, window_us * step, horizon_ms=truth.horizon_ms, scored=scored
+        ),
+        "n_ref": int(n_ref),
+        "n_query": int(np.count_nonzero(scored)),
+        "n_lead_in": int(np.count_nonzero(~queries.chosen.scored)),
+        "n_query_windows": int(queries.n_windows),
+        "query_subset": query_subset.describe(step, queries.chosen.runs),
+        "query_step": int(step),
+        "seconds": seconds,
+        "frame_seconds": frame_seconds,
+    }
+
+
+def _record(
+    result: EvaluationResult, name, window_us, row, idx, evaluated, positions, scored, conf
+):
+    """The row and the per-query arrays of one method at one window, into ``result``."""
+    key = (name, float(window_us))
+    result.rows.append(row)
+    result.correct[key] = evaluated[scored][:, 0]
+    result.matches[key] = idx[scored]
+    result.sequences[key] = (evaluated[:, 0], positions, scored)
+    result.confidence[key] = conf
+
+
+#: Columns averaged over traverse pairs by :func:`aggregate_pairs` (with the default
+#: horizon; the TCM CDF column of another horizon is averaged under its own name).
 MEAN_COLUMNS = (*(f"recall@{n}" for n in RECALL_NS), *PR_COLUMNS, "chance_recall@1", "tcm_cdf@1ms")
 
 
@@ -663,6 +758,7 @@ def aggregate_pairs(rows: Sequence[Mapping]) -> list[dict]:
       One row per (method, window), in first-seen order: ``method``,
       ``window_ms``, ``window_us``, ``n_pairs``, ``pairs`` (``"; "``-joined)
       and the plain mean of every :data:`MEAN_COLUMNS` entry over the pairs
+      (the TCM CDF column under the name its rows carry, :func:`tcm_column`)
       (NaN when a pair's value is NaN, e.g. ``recall@20`` with fewer than 20
       references: a mean over some pairs only would not be comparable).
     """
@@ -678,7 +774,8 @@ def aggregate_pairs(rows: Sequence[Mapping]) -> list[dict]:
             "n_pairs": len(items),
             "pairs": "; ".join(str(r.get("pair", "")) for r in items),
         }
-        for c in MEAN_COLUMNS:
+        tcm = [c for c in dict.fromkeys(c for r in items for c in r) if c.startswith("tcm_cdf@")]
+        for c in (*(c for c in MEAN_COLUMNS if not c.startswith("tcm_cdf@")), *tcm):
             values = [float(r[c]) for r in items if c in r]
             row[f"mean_{c}"] = float(np.mean(values)) if values else float("nan")
         out.append(row)
@@ -730,7 +827,7 @@ def _score_rows(method, prepared, ref_frames, query_frames):
         return lambda j: flash_scores(query_frames[j], ref_frames, rac=method.rac)
 
     def rows(j):
-        idx, sc = method.match(prepared, query_frames[j], top_k=n_ref)
+        idx, sc = method.match(prepared, query_frames[j], k=n_ref)
         out = np.empty((len(j), n_ref))
         np.put_along_axis(out, np.asarray(idx, dtype=np.int64), np.asarray(sc, np.float64), 1)
         return out

@@ -39,6 +39,8 @@ from .limits import check_allocation
 from .windows import STARTS_PEAK_BYTES, WindowGrid, as_window_us, format_window, window_grid
 
 __all__ = [
+    "COUNT_DTYPES",
+    "check_count_frames",
     "DEFAULT_FRAME_SIZE",
     "FrameConfig",
     "binary_frames",
@@ -96,6 +98,26 @@ class FrameConfig:
             f"{self.frame_size[0]}x{self.frame_size[1]} frames from a "
             f"{self.sensor_size[0]}x{self.sensor_size[1]} sensor, {self.window_us} us windows"
         )
+
+
+#: Dtypes of count frames the count baselines accept (see :func:`count_frames`).
+COUNT_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16))
+
+
+def check_count_frames(name: str, frames) -> np.ndarray:
+    """Validate count frames ``(n, H, W)`` uint8/uint16; return them as numpy (no copy)."""
+    if not hasattr(frames, "dtype") or not hasattr(frames, "shape"):
+        frames = np.asarray(frames)
+    if np.dtype(frames.dtype) not in COUNT_DTYPES:
+        raise TypeError(
+            f"{name} must be count frames of dtype uint8 or uint16 (see "
+            f"flash_jax.count_frames(..., dtype=np.uint8)), got dtype {frames.dtype}"
+        )
+    if frames.ndim != 3:
+        raise ValueError(f"{name} must have shape (n, H, W), got {tuple(frames.shape)}")
+    if frames.shape[1] == 0 or frames.shape[2] == 0:
+        raise ValueError(f"{name} have empty frames of shape {tuple(frames.shape[1:])}")
+    return np.asarray(frames)
 
 
 def _pair(name, value) -> tuple[int, int]:

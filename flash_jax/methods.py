@@ -1,22 +1,27 @@
-"""Every matching method behind one interface, by name.
+"""Every matching method behind one interface, by name: a registry.
 
     method = get_method("zoom")                 # or METHODS["zoom"], or with options:
     method = get_method("randpix-sad", n_pixels=100, seed=3)
     method.frames                               # "binary" or "count": what to feed it
-    db = method.prepare(ref_frames)             # once per reference traverse
-    db = METHODS["flash"].prepare(reference_db) # Flash: a ReferenceDatabase (its index)
-    idx, scores = method.match(db, query_frames)            # idx int32 (n_query,)
-    idx, scores = method.match(db, query_frames, top_k=5)   # (n_query, 5), best first
+    index = method.prepare(ref_frames)          # once per reference traverse: its index
+    index = METHODS["flash"].prepare(reference_db)  # Flash: the database's kept dense index
+    idx, scores = method.match(index, query_frames)       # idx int32 (n_query,)
+    idx, scores = method.match(index, query_frames, k=5)  # (n_query, 5), best first
+
+Each entry of :data:`METHODS` names what a method is made of: its frame kind
+(``method.frames``), its pixel selection (``method.selection``, count methods)
+and its index (``method.index_kind``: the class :meth:`prepare` builds, a
+:class:`flash_jax.search.Index`). ``match`` is ``index.search(queries, k=k,
+rac=method.rac)``.
 
 Frames:
 
 * ``method.frames == "binary"`` (Flash): a :class:`flash_jax.ReferenceDatabase`
-  (the database concept of the package: Flash methods search its index, built
-  once per database and shared by every Flash method; what
-  :func:`flash_jax.evaluate` passes), or **packed** uint32 ``(n, n_words)``
-  frames (:func:`flash_jax.frames.packed_frames` or
-  :func:`flash_jax.bits.pack_frames`), laid out for this method alone; queries
-  are always packed frames;
+  (its dense index, built once per database and shared by every Flash
+  method; what :func:`flash_jax.evaluate` passes), an index of the Flash
+  family (used as it is), or **packed** uint32 ``(n, n_words)`` frames
+  (:func:`flash_jax.frames.packed_frames` or :func:`flash_jax.bits.pack_frames`),
+  laid out for this method alone; queries are always packed frames;
 * ``method.frames == "count"`` (all others): uint8/uint16 ``(n, H, W)``
   (:func:`flash_jax.frames.count_frames`; counts above the dtype saturate).
 
@@ -44,8 +49,9 @@ name                               frames  score
 Methods are frozen dataclasses of their options (keyword-only);
 ``get_method(name, **options)`` is ``dataclasses.replace(METHODS[name], ...)``
 with a clear error for unknown options. Pixel-selection methods expose the
-chosen pixels as ``db.pixels`` (a :class:`~flash_jax.pixel_selection.PixelSelection`
-with ``.x``, ``.y``, ``.xy``).
+chosen pixels as ``index.pixels`` (a
+:class:`~flash_jax.pixel_selection.PixelSelection` with ``.x``, ``.y``,
+``.xy``).
 """
 
 from __future__ import annotations
@@ -57,21 +63,19 @@ from typing import ClassVar, Literal, NamedTuple
 import jax
 
 from .database import ReferenceDatabase
-from .distances import PreparedCounts, check_count_frames, count_match, prepare_counts
+from .frames import check_count_frames
 from .pixel_selection import (
     PixelSelection,
     mean_sampling_pixels,
     random_pixels,
     variance_pixels,
 )
-from .search import DenseIndex, prepare_refs
+from .search import CountIndex, DenseIndex, Index
 from .search.checks import check_packed
 
 __all__ = [
     "METHODS",
-    "CountDatabase",
     "CountMethod",
-    "FlashDatabase",
     "FlashMethod",
     "Matches",
     "get_method",
@@ -82,76 +86,12 @@ class Matches(NamedTuple):
     """Result of :meth:`match`: unpack as ``idx, scores = method.match(...)``.
 
     Attributes:
-      indices: int32 ``(n_query,)`` or ``(n_query, top_k)``, best first.
+      indices: int32 ``(n_query,)`` or ``(n_query, k)``, best first.
       scores: float32, same shape: the method's score of those references.
     """
 
     indices: jax.Array
     scores: jax.Array
-
-
-@dataclass(frozen=True)
-class FlashDatabase:
-    """A packed binary reference database prepared by :class:`FlashMethod`.
-
-    Attributes:
-      index: the search index (:class:`flash_jax.search.DenseIndex`, or any
-        index with ``search(queries, *, k, rac)``, e.g. from
-        :meth:`flash_jax.ReferenceDatabase.index`).
-      method: name of the method that prepared it.
-      database: the :class:`flash_jax.ReferenceDatabase` whose index it is,
-        or None when prepared from packed frames.
-    """
-
-    index: object
-    method: str
-    database: ReferenceDatabase | None = None
-
-    @property
-    def refs(self):
-        """The old name of :attr:`index`."""
-        return self.index
-
-    @property
-    def n_refs(self) -> int:
-        return self.index.n_refs
-
-    @property
-    def n_words(self) -> int:
-        return self.index.n_words
-
-
-@dataclass(frozen=True)
-class CountDatabase:
-    """A count reference database prepared by :class:`CountMethod`.
-
-    Attributes:
-      counts: the chunked device layout (:class:`~flash_jax.distances.PreparedCounts`).
-      pixels: the chosen pixels, or None for all-pixel methods.
-      method: name of the method that prepared it.
-    """
-
-    counts: PreparedCounts
-    pixels: PixelSelection | None
-    method: str
-
-    @property
-    def n_refs(self) -> int:
-        return self.counts.n_refs
-
-    @property
-    def frame_shape(self) -> tuple[int, int]:
-        """``(H, W)`` of the frames it was built from."""
-        return self.counts.frame_shape
-
-
-def _check_kind(method: str, db, kind: type):
-    if not isinstance(db, kind):
-        raise TypeError(
-            f"method {method!r} needs a database from its own prepare(), got {type(db).__name__}"
-        )
-    if db.method != method:
-        raise TypeError(f"this database was prepared by {db.method!r}, not by {method!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -165,18 +105,20 @@ class FlashMethod:
         None = the kernel's default, with which a
         :class:`~flash_jax.ReferenceDatabase`'s kept index is reused (another
         value builds an index of its own; results are identical either way).
-      query_batch: queries per compiled call.
+      query_batch: queries per compiled call of the dense index it builds.
     """
 
     frames: ClassVar[Literal["binary"]] = "binary"
     higher_is_better: ClassVar[bool] = True
+    selection: ClassVar[Literal["all"]] = "all"  # every pixel of the packed frame
+    index_kind: ClassVar[type] = DenseIndex
 
     name: str = "flash"
     rac: bool = True
     ref_chunk: int | None = None
     query_batch: int = 256
 
-    def prepare(self, ref_frames) -> FlashDatabase:
+    def prepare(self, ref_frames) -> Index:
         """The dense index of a :class:`flash_jax.ReferenceDatabase` or of packed frames.
 
         Args:
@@ -184,34 +126,47 @@ class FlashMethod:
             (:meth:`~flash_jax.ReferenceDatabase.index`, built on the first
             call and kept by the database, so every Flash method shares it;
             it knows the frame size and rejects queries with padding bits
-            set); or packed uint32 ``(n_ref, n_words)`` frames, laid out
-            here (:func:`flash_jax.prepare_refs`).
+            set); an index of the Flash family (returned as it is); or
+            packed uint32 ``(n_ref, n_words)`` frames, laid out here
+            (:meth:`flash_jax.DenseIndex.build`).
 
         Returns:
-          A :class:`FlashDatabase` for :meth:`match`.
+          The index for :meth:`match`.
 
         Raises:
           TypeError: anything else (count frames, wrong dtype or shape).
         """
+        options = {"query_batch": self.query_batch}
+        if self.ref_chunk is not None:
+            options["ref_chunk"] = self.ref_chunk
         if isinstance(ref_frames, ReferenceDatabase):
-            index = ref_frames.prepared(ref_chunk=self.ref_chunk)
-            return FlashDatabase(index, self.name, database=ref_frames)
+            if self.ref_chunk is None and self.query_batch == DenseIndex.query_batch:
+                return ref_frames.index(layout="dense")
+            size = ref_frames.config.frame_size
+            return DenseIndex.build(ref_frames.packed, frame_size=size, **options)
+        if _is_flash_index(ref_frames):
+            return ref_frames
         _check_packed(self.name, "reference frames", ref_frames)
-        options = {} if self.ref_chunk is None else {"ref_chunk": self.ref_chunk}
-        return FlashDatabase(prepare_refs(ref_frames, **options), self.name)
+        return DenseIndex.build(ref_frames, **options)
 
-    def match(self, db: FlashDatabase, query_frames, *, top_k: int | None = None) -> Matches:
+    def match(self, index, query_frames, *, k: int | None = None) -> Matches:
         """Best references of packed uint32 ``(n_query, n_words)`` queries (see module doc)."""
-        _check_kind(self.name, db, FlashDatabase)
+        if not _is_flash_index(index):
+            raise TypeError(
+                f"method {self.name!r} needs a Flash index (from its prepare()), "
+                f"got {type(index).__name__}"
+            )
         _check_packed(self.name, "query frames", query_frames)
-        if query_frames.shape[1] != db.n_words:
+        if query_frames.shape[1] != index.n_words:
             raise ValueError(
                 f"query frames have {query_frames.shape[1]} words but the database was built "
-                f"from frames of {db.n_words} words: different frame sizes"
+                f"from frames of {index.n_words} words: different frame sizes"
             )
-        options = {"query_batch": self.query_batch} if isinstance(db.index, DenseIndex) else {}
-        idx, scores = db.index.search(query_frames, k=top_k, rac=self.rac, **options)
-        return Matches(idx, scores)
+        return Matches(*index.search(query_frames, k=k, rac=self.rac))
+
+
+def _is_flash_index(index) -> bool:
+    return isinstance(index, Index) and getattr(index, "higher_is_better", True) is True
 
 
 def _check_packed(method: str, what: str, frames) -> None:
@@ -254,6 +209,7 @@ class CountMethod:
 
     frames: ClassVar[Literal["count"]] = "count"
     higher_is_better: ClassVar[bool] = False
+    index_kind: ClassVar[type] = CountIndex
 
     name: str
     distance: Literal["sad", "zoom"] = "sad"
@@ -298,30 +254,36 @@ class CountMethod:
             outlier_value=self.outlier_value,
         )
 
-    def prepare(self, ref_frames) -> CountDatabase:
-        """Pick pixels (if any) and lay out uint8/uint16 ``(n_ref, H, W)`` references."""
+    def prepare(self, ref_frames) -> CountIndex:
+        """Pick pixels (if any) and lay out uint8/uint16 ``(n_ref, H, W)`` references.
+
+        Returns:
+          The :class:`~flash_jax.search.CountIndex` for :meth:`match`; its
+          ``pixels`` are the chosen pixels (None for all-pixel methods).
+        """
         refs = check_count_frames("reference frames", ref_frames)
         pixels = self.select_pixels(refs)
-        counts = prepare_counts(
+        return CountIndex.build(
             refs,
             pixel_index=None if pixels is None else pixels.flat_index,
             clip=self.clip,
             ref_chunk=self.ref_chunk,
-        )
-        return CountDatabase(counts, pixels, self.name)
-
-    def match(self, db: CountDatabase, query_frames, *, top_k: int | None = None) -> Matches:
-        """Best references of uint8/uint16 ``(n_query, H, W)`` queries (see module doc)."""
-        _check_kind(self.name, db, CountDatabase)
-        idx, scores = count_match(
-            query_frames,
-            db.counts,
             masked=self.distance == "zoom",
-            rac=self.rac,
-            top_k=top_k,
             query_batch=self.query_batch,
+            pixels=pixels,
+            built_by=self.name,
         )
-        return Matches(idx, scores)
+
+    def match(self, index: CountIndex, query_frames, *, k: int | None = None) -> Matches:
+        """Best references of uint8/uint16 ``(n_query, H, W)`` queries (see module doc)."""
+        if not isinstance(index, CountIndex):
+            raise TypeError(
+                f"method {self.name!r} needs an index from its own prepare(), "
+                f"got {type(index).__name__}"
+            )
+        if index.built_by != self.name:
+            raise TypeError(f"this index was prepared by {index.built_by!r}, not by {self.name!r}")
+        return Matches(*index.search(query_frames, k=k, rac=self.rac))
 
 
 Method = FlashMethod | CountMethod

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .distances import check_count_frames
+from .frames import check_count_frames
 
 __all__ = [
     "ORIGINAL_EXCLUSION_RADIUS_PX",

@@ -131,7 +131,7 @@ def sequence_match(
     higher_is_better: bool,
     velocities: Sequence = DEFAULT_VELOCITIES,
     step: int = 1,
-    top_k: int = 1,
+    k: int = 1,
     batch: int = 16,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sequence-matched answers of every evaluated window whose sequence is known.
@@ -147,14 +147,14 @@ def sequence_match(
       higher_is_better: the method's orientation.
       velocities: velocity ratios (:data:`DEFAULT_VELOCITIES`).
       step: query spacing in reference windows.
-      top_k: answers per query, best first.
+      k: answers per query, best first.
       batch: windows whose rows are computed per call.
 
     Returns:
       ``(known, indices, scores)``: bool ``(n,)`` -- the windows whose ``L - 1``
       predecessors were all evaluated (or that are within ``L - 1`` of the
-      sequence start); int64 ``(n_known, top_k)`` answers and float64
-      ``(n_known, top_k)`` sequence scores of those windows, best first.
+      sequence start); int64 ``(n_known, k)`` answers and float64
+      ``(n_known, k)`` sequence scores of those windows, best first.
       Memory ``O((L + batch) x N)``.
     """
     pos = np.asarray(positions, dtype=np.int64)
@@ -170,22 +170,22 @@ def sequence_match(
         rows = np.asarray(score_rows(j), dtype=np.float64)
         if rows.ndim != 2 or rows.shape[0] != len(j):
             raise ValueError(f"score_rows returned shape {rows.shape} for {len(j)} windows")
-        for k, row in zip(j, rows, strict=True):
-            p = int(pos[k])
+        for w, row in zip(j, rows, strict=True):
+            p = int(pos[w])
             buffer[p] = row
             for old in [q for q in buffer if q <= p - length]:
                 del buffer[old]
             need = [p - i for i in range(length) if p - i >= 0]
             if any(q not in buffer for q in need):
                 continue
-            known[k] = True
+            known[w] = True
             seq = sequence_scores(
                 np.stack([buffer[q] for q in need]), offsets, higher_is_better=higher_is_better
             )
             key = seq if higher_is_better else -seq
-            order = np.argsort(-key, kind="stable")[:top_k]
+            order = np.argsort(-key, kind="stable")[:k]
             out_idx.append(order)
             out_score.append(seq[order])
     if not out_idx:
-        return known, np.zeros((0, top_k), np.int64), np.zeros((0, top_k))
+        return known, np.zeros((0, k), np.int64), np.zeros((0, k))
     return known, np.asarray(out_idx, dtype=np.int64), np.asarray(out_score, dtype=np.float64)

@@ -1,4 +1,4 @@
-"""Tests for flash_jax.distances (SAD / Zoom kernels) and flash_jax.pixel_selection.
+"""Tests for flash_jax.search.count (SAD / Zoom: CountIndex) and flash_jax.pixel_selection.
 
 Every kernel result is compared with an independent Python-integer reference
 (loops over pixels; exact keys; ties -> lowest index) on small random data.
@@ -6,14 +6,22 @@ Every kernel result is compared with an independent Python-integer reference
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from flash_jax import distances
-from flash_jax.distances import count_match, prepare_counts
 from flash_jax.pixel_selection import mean_sampling_pixels, random_pixels, variance_pixels
+from flash_jax.search import CountIndex, count
 
 H, W = 5, 7  # 35 pixels: not a multiple of the 64-pixel block
+
+prepare_counts = CountIndex.build  # the layout, as these tests build it
+
+
+def count_match(queries, index, *, masked=False, rac=False, k=None, query_batch=64):
+    """``index`` searched as SAD (or Zoom with ``masked``) with these search fields."""
+    return replace(index, masked=masked, query_batch=query_batch).search(queries, k=k, rac=rac)
 
 
 def ref_keys(queries, refs, *, masked, rac, pixel_index=None, clip=None):
@@ -57,18 +65,18 @@ KERNELS = {"sad": (False, False), "zoom-norac": (True, False), "zoom": (True, Tr
 
 
 @pytest.mark.parametrize("kind", list(KERNELS))
-@pytest.mark.parametrize("top_k", [None, 3])
-def test_kernel_matches_python_reference(kind, top_k):
+@pytest.mark.parametrize("k", [None, 3])
+def test_kernel_matches_python_reference(kind, k):
     masked, rac = KERNELS[kind]
     rng = np.random.default_rng(1)
     refs = random_counts(rng, 37)  # 37 = 4 chunks of 8, the last one padded
     refs[20] = refs[3]  # exact duplicates: ties across chunks
     queries = np.concatenate([random_counts(rng, 9), refs[[3, 11]], np.zeros((1, H, W), np.uint8)])
     prepared = prepare_counts(refs, ref_chunk=8)
-    idx, score = count_match(queries, prepared, masked=masked, rac=rac, top_k=top_k, query_batch=4)
+    idx, score = count_match(queries, prepared, masked=masked, rac=rac, k=k, query_batch=4)
     keys, dist = ref_keys(queries, refs, masked=masked, rac=rac)
-    want = ref_rank(keys, 1 if top_k is None else top_k)
-    if top_k is None:
+    want = ref_rank(keys, 1 if k is None else k)
+    if k is None:
         want = want[:, 0]
     np.testing.assert_array_equal(np.asarray(idx), want)
     picked = np.take_along_axis(dist, want.reshape(len(queries), -1), axis=1).reshape(want.shape)
@@ -80,7 +88,7 @@ def test_sad_distances_are_exact_integers_uint16():
     rng = np.random.default_rng(2)
     refs = random_counts(rng, 10, high=3000, dtype=np.uint16)
     queries = random_counts(rng, 4, high=3000, dtype=np.uint16)
-    idx, score = count_match(queries, prepare_counts(refs, ref_chunk=4), top_k=6)
+    idx, score = count_match(queries, prepare_counts(refs, ref_chunk=4), k=6)
     keys, _ = ref_keys(queries, refs, masked=False, rac=False)
     np.testing.assert_array_equal(np.asarray(idx), ref_rank(keys, 10)[:, :6])
     exact = np.sort(np.asarray(keys, np.int64), axis=1)[:, :6]
@@ -93,7 +101,7 @@ def test_pixel_subset_and_clip():
     queries = random_counts(rng, 5, high=20)
     pix = np.array([34, 0, 17, 5, 9])
     prepared = prepare_counts(refs, pixel_index=pix, clip=10, ref_chunk=4)
-    idx, _ = count_match(queries, prepared, top_k=4)
+    idx, _ = count_match(queries, prepared, k=4)
     keys, _ = ref_keys(queries, refs, masked=False, rac=False, pixel_index=pix, clip=10)
     np.testing.assert_array_equal(np.asarray(idx), ref_rank(keys, 4))
 
@@ -104,9 +112,7 @@ def test_identical_references_give_index_zero(kind):
     rng = np.random.default_rng(4)
     refs = np.repeat(random_counts(rng, 1), 13, axis=0)
     queries = np.concatenate([random_counts(rng, 3), np.zeros((1, H, W), np.uint8)])
-    idx, _ = count_match(
-        queries, prepare_counts(refs, ref_chunk=4), masked=masked, rac=rac, top_k=5
-    )
+    idx, _ = count_match(queries, prepare_counts(refs, ref_chunk=4), masked=masked, rac=rac, k=5)
     np.testing.assert_array_equal(np.asarray(idx), np.tile(np.arange(5), (4, 1)))
 
 
@@ -115,7 +121,7 @@ def test_empty_query_zoom_scores_zero_everywhere(rac):
     rng = np.random.default_rng(5)
     refs = random_counts(rng, 9)
     idx, score = count_match(
-        np.zeros((2, H, W), np.uint8), prepare_counts(refs), masked=True, rac=rac, top_k=3
+        np.zeros((2, H, W), np.uint8), prepare_counts(refs), masked=True, rac=rac, k=3
     )
     np.testing.assert_array_equal(np.asarray(idx), [[0, 1, 2]] * 2)
     np.testing.assert_array_equal(np.asarray(score), 0)
@@ -127,7 +133,7 @@ def test_empty_query_sad_picks_least_active_reference():
     refs[1, 0, :2] = 1
     refs[2, 1, 1] = 2
     refs[3, 2, 2] = 5
-    idx, score = count_match(np.zeros((1, H, W), np.uint8), prepare_counts(refs), top_k=4)
+    idx, score = count_match(np.zeros((1, H, W), np.uint8), prepare_counts(refs), k=4)
     np.testing.assert_array_equal(np.asarray(idx), [[1, 2, 0, 3]])  # 2, 2, 3, 5: tie -> 1 first
     np.testing.assert_array_equal(np.asarray(score), [[2, 2, 3, 5]])
 
@@ -166,10 +172,10 @@ def test_zoom_ranking_is_exact_where_float32_would_tie():
     # ref 1: |R| = |Q| = 3, D = 3840                             -> key 11520 (tie -> 0)
     refs[1, 0, :3] = 1
     refs[1, 0, 0] = 1 + 3840
-    idx, _ = count_match(q, prepare_counts(refs), masked=True, rac=True, top_k=2)
+    idx, _ = count_match(q, prepare_counts(refs), masked=True, rac=True, k=2)
     np.testing.assert_array_equal(np.asarray(idx), [[0, 1]])
     refs[1, 0, 0] = 1 + 3839  # key 11517: now strictly better
-    idx, _ = count_match(q, prepare_counts(refs), masked=True, rac=True, top_k=2)
+    idx, _ = count_match(q, prepare_counts(refs), masked=True, rac=True, k=2)
     np.testing.assert_array_equal(np.asarray(idx), [[1, 0]])
 
 
@@ -190,10 +196,10 @@ def test_no_recompilation_on_second_call():
     rng = np.random.default_rng(6)
     prepared = prepare_counts(random_counts(rng, 21), ref_chunk=8)
     count_match(random_counts(rng, 5), prepared, masked=True, rac=True, query_batch=4)
-    before = distances._TRACE_COUNT["count_search"]
+    before = count.compile_count()
     other = prepare_counts(random_counts(rng, 23), ref_chunk=8)  # same chunk count
     count_match(random_counts(rng, 7), other, masked=True, rac=True, query_batch=4)
-    assert distances._TRACE_COUNT["count_search"] == before
+    assert count.compile_count() == before
 
 
 def test_validation_errors():
@@ -207,8 +213,8 @@ def test_validation_errors():
         count_match(np.zeros((1, 4, 9), np.uint8), prepared)
     with pytest.raises(ValueError, match="empty"):
         prepare_counts(np.zeros((0, H, W), np.uint8))
-    with pytest.raises(ValueError, match="top_k=4 exceeds"):
-        count_match(random_counts(rng, 1), prepared, top_k=4)
+    with pytest.raises(ValueError, match="k=4 exceeds"):
+        count_match(random_counts(rng, 1), prepared, k=4)
     with pytest.raises(ValueError, match="power of two"):
         prepare_counts(random_counts(rng, 3), ref_chunk=3)
     with pytest.raises(ValueError, match="pixel_index"):
@@ -222,7 +228,7 @@ def test_validation_errors():
 def test_empty_query_batch():
     rng = np.random.default_rng(8)
     idx, score = count_match(
-        np.zeros((0, H, W), np.uint8), prepare_counts(random_counts(rng, 3)), top_k=2
+        np.zeros((0, H, W), np.uint8), prepare_counts(random_counts(rng, 3)), k=2
     )
     assert idx.shape == (0, 2) and score.shape == (0, 2)
 

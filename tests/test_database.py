@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from reference import reference_match
 
 from flash_jax import (
     FrameConfig,
@@ -68,13 +69,19 @@ def test_subsample_keeps_every_step_th(db):
         db.subsample(0)
 
 
+def _match(db, queries, *, rac=True, layout="dense"):
+    """The database's index searched, numpy results."""
+    idx, score = db.index(layout=layout).search(queries, rac=rac)
+    return np.asarray(idx), np.asarray(score)
+
+
 def test_match_finds_itself_and_equals_flash_scores(db):
     # every non-empty reference frame, queried with itself, scores |R| (the maximum possible);
     # the kernel returns the lowest index among equal scorers
     from flash_jax import flash_scores
 
     queries = db.packed[:50]
-    idx, score = db.match(queries)
+    idx, score = _match(db, queries)
     full = flash_scores(queries, db.packed)
     best = full.max(axis=1)
     expected = np.argmax(full == best[:, None], axis=1)  # lowest index of the maximum
@@ -88,23 +95,23 @@ def test_every_layout_matches_like_the_kernel(db, layout):
 
     queries = np.concatenate([db.packed[:20], db.packed[-5:] | db.packed[:5]])
     for rac in (True, False):
-        idx, score = db.match(queries, rac=rac, layout=layout)
+        idx, score = _match(db, queries, rac=rac, layout=layout)
         full = flash_scores(queries, db.packed, rac=rac)
         best = full.max(axis=1)
         np.testing.assert_array_equal(idx, np.argmax(full == best[:, None], axis=1))
-        want_idx, want_score = db.match(queries, rac=rac)
+        want_idx, want_score = _match(db, queries, rac=rac)
         np.testing.assert_array_equal(idx, want_idx)
         np.testing.assert_array_equal(score, want_score)
-    assert db.transposed() is db.transposed()  # built once
+    assert db.index(layout="transposed") is db.index(layout="transposed")  # built once
     with pytest.raises(ValueError, match="layout"):
-        db.match(queries, layout="bitsliced")
+        _match(db, queries, layout="bitsliced")
 
 
 def test_match_events_uses_the_database_config(db):
     events = _random_events(seed=1)
     idx, score, starts = db.match_events(events)
     packed, starts2 = db.query_frames(events)
-    idx2, _ = db.match(packed)
+    idx2, _ = _match(db, packed)
     np.testing.assert_array_equal(idx, idx2)
     np.testing.assert_array_equal(starts, starts2)
 
@@ -112,9 +119,9 @@ def test_match_events_uses_the_database_config(db):
 def test_query_with_other_frame_size_names_both_sizes(db):
     other = np.zeros((3, 32), np.uint32)
     with pytest.raises(ValueError, match="86x65"):
-        db.match(other)
+        _match(db, other)
     with pytest.raises(ValueError, match=r"43x32.*86x65"):
-        db.match(np.zeros((3, 175), np.uint32), frame_size=(43, 32))
+        db.check_compatible(FrameConfig(frame_size=(43, 32)))
     with pytest.raises(ValueError, match=r"173x130.*86x65"):
         db.check_compatible(FrameConfig(frame_size=(173, 130)))
 
@@ -540,12 +547,12 @@ def test_index_is_built_once_per_layout_and_shared(db):
 
     dense, trans = db.index(layout="dense"), db.index(layout="transposed")
     assert isinstance(dense, fj.DenseIndex) and isinstance(trans, fj.TransposedIndex)
-    assert db.index(layout="dense") is dense and db.prepared() is dense
+    assert db.index(layout="dense") is dense
     both = db.index(layout="auto")
     assert both.dense is dense and both.transposed is trans  # "auto" reuses both
     assert dense.frame_size == db.config.frame_size == trans.frame_size
     queries = db.packed[:7]
-    want = db.match(queries)
+    want = _match(db, queries)
     for layout in ("dense", "transposed", "auto"):
         idx, score = db.index(layout=layout).search(queries)
         np.testing.assert_array_equal(np.asarray(idx), want[0])
@@ -553,9 +560,31 @@ def test_index_is_built_once_per_layout_and_shared(db):
     # the Flash method searches a database through the same index
     method = fj.get_method("flash")
     prepared = method.prepare(db)
-    assert prepared.index is dense
+    assert prepared is dense
     idx, score = method.match(prepared, queries)
     np.testing.assert_array_equal(np.asarray(idx), want[0])
     with pytest.raises(ValueError, match="layout"):
         db.index(layout="bitsliced")
     assert db.subsample(2).index(layout="dense") is not dense
+
+
+@pytest.mark.parametrize("layout", ["dense", "transposed", "auto"])
+def test_a_replaced_database_never_serves_a_stale_index(db, layout):
+    # the indexes are kept per database object: a database made by replace() (other
+    # frames, same config) builds its own, and the original keeps its own
+    import dataclasses
+
+    old = db.index(layout=layout)
+    frames = db.packed[::-1].copy()  # the same frames in reverse order
+    other = dataclasses.replace(db, packed=frames, popcounts=db.popcounts[::-1].copy())
+    new = other.index(layout=layout)
+    assert new is not old and db.index(layout=layout) is old
+    assert new.n_refs == old.n_refs and other.index(layout=layout) is new
+    queries = db.packed[:5]
+    idx, _ = new.search(queries)
+    want = reference_match(queries, frames, rac=True, k=1)[0][:, 0]  # independent reference
+    np.testing.assert_array_equal(np.asarray(idx), want)
+    old_idx, _ = old.search(queries)
+    np.testing.assert_array_equal(
+        np.asarray(old_idx), reference_match(queries, db.packed, rac=True, k=1)[0][:, 0]
+    )

@@ -8,7 +8,7 @@ of Flash (``S_w = |Q|`` only for ``R == Q``) and of SAD (distance 0), so the
 top-1 match is the shown place, and the query's position decides by design
 whether that match is correct.
 
-Flash compiles one kernel per shape and ``top_k``; the tests keep to few
+Flash compiles one kernel per shape and ``k``; the tests keep to few
 shapes (4-word frames, 200 references, 6 queries) so the file stays fast.
 """
 
@@ -40,7 +40,7 @@ from flash_jax import (
     save_table,
 )
 from flash_jax import tcm_cdf_at as fj_tcm_cdf_at
-from flash_jax.evaluation import TABLE_COLUMNS
+from flash_jax.evaluation import TABLE_COLUMNS, aggregate_pairs, tcm_column
 from flash_jax.metrics import tcm_cdf_at_subset
 from flash_jax.search import DenseIndex
 
@@ -108,7 +108,7 @@ def pair():
     return ref, qry
 
 
-def _direct(ref, qry, name, window, top_k, **options):
+def _direct(ref, qry, name, window, k, **options):
     """One method called directly, as a user would: (indices, correct)."""
     method = get_method(name, **options)
     if method.frames == "binary":
@@ -121,7 +121,7 @@ def _direct(ref, qry, name, window, top_k, **options):
         qf, qt = count_frames(
             qry.events, window, sensor_size=SENSOR, frame_size=FRAME, dtype=np.uint8
         )
-    idx, _ = method.match(method.prepare(rf), qf, top_k=top_k)
+    idx, _ = method.match(method.prepare(rf), qf, k=k)
     idx = np.asarray(idx)
     correct = match_is_correct(
         qry.positions.at(qt), ref.positions.at(rt), idx, tolerance=0.5, kind="metres"
@@ -190,7 +190,7 @@ class _ExactLookup:
         self.log.append((self.name, "prepare", ref_frames))
         return ref_frames
 
-    def match(self, db, query_frames, *, top_k=None):
+    def match(self, db, query_frames, *, k=None):
         self.log.append((self.name, "match", query_frames))
         ref = np.asarray(db.packed if isinstance(db, ReferenceDatabase) else db)
         ref = ref.reshape(len(ref), -1)
@@ -198,7 +198,7 @@ class _ExactLookup:
         for q, frame in enumerate(np.asarray(query_frames).reshape(len(query_frames), -1)):
             hits = np.flatnonzero((ref == frame).all(axis=1))
             idx[q] = hits[0] if hits.size else 0
-        idx = np.repeat(idx[:, None], top_k, axis=1)
+        idx = np.repeat(idx[:, None], k, axis=1)
         return idx, np.zeros(idx.shape, np.float32)
 
 
@@ -424,7 +424,9 @@ def test_subset_in_evaluate_rows_describe_it(pair, fake_methods):
         assert row["query_step"] == step
         assert text in row["query_subset"], row["query_subset"]
         assert row["recall@1"] == expect.sum() / len(chosen)
-        assert row["tcm_cdf@1ms"] == tcm
+        # the column is named from horizon_ms (it was "tcm_cdf@1ms" whatever the horizon)
+        assert row["tcm_cdf@0.5ms"] == tcm and "tcm_cdf@1ms" not in row
+        assert tcm_column(0.5) in row and tcm_column(1.0) == "tcm_cdf@1ms"
     # describe() states what was evaluated
     assert "every 3" in QuerySubset(step=3).describe(3)
     assert QuerySubset().describe(1) == "every window"
@@ -697,7 +699,7 @@ def test_mean_sampling_is_scaled_to_the_frames_unless_given(pair):
     qs, _ = count_frames(qry.events, W, sensor_size=SENSOR, frame_size=FRAME, dtype=np.uint8)
     for user in ({"n_pixels": 20}, {"exclusion_radius": 0.0, "n_pixels": 30}):
         method = get_method(name, **{**opts, **user})
-        want = np.asarray(method.match(method.prepare(refs), qs, top_k=1)[0])[:, 0]
+        want = np.asarray(method.match(method.prepare(refs), qs, k=1)[0])[:, 0]
         got = evaluate(ref, qry, **kw, method_options={name: user})
         np.testing.assert_array_equal(got.matches[(name, float(W))][:, 0], want)
 
@@ -798,3 +800,15 @@ def test_sequence_rows_equal_a_numpy_sequence_matcher(pair):
             frame_size=FRAME,
             sequence_length=1,
         )
+
+
+def test_pairs_average_the_tcm_column_of_their_horizon():
+    # rows of two pairs evaluated with horizon_ms=0.5: their TCM column is averaged under
+    # its own name (the mean of 0.25 and 0.75), and no 1 ms column is made up
+    rows = [
+        {"method": "flash", "window_us": 250.0, "pair": p, "recall@1": r, "tcm_cdf@0.5ms": t}
+        for p, r, t in (("a -> b", 0.5, 0.25), ("c -> d", 1.0, 0.75))
+    ]
+    (mean,) = aggregate_pairs(rows)
+    assert mean["mean_tcm_cdf@0.5ms"] == 0.5 and mean["mean_recall@1"] == 0.75
+    assert "mean_tcm_cdf@1ms" not in mean and mean["n_pairs"] == 2

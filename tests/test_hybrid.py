@@ -45,7 +45,8 @@ def data():
 def test_every_layout_gives_the_reference_answer(data, layout, rac):
     refs, sparse, dense, index = data
     queries = np.concatenate([sparse, dense[:3], refs[[9]]])
-    idx, score = index.match(queries, rac=rac, layout=layout, query_batch=4)
+    chosen = dataclasses.replace(index, layout=layout, query_batch=4)
+    idx, score = chosen.search(queries, rac=rac)
     np.testing.assert_array_equal(np.asarray(idx), reference_top1(queries, refs, rac=rac)[0])
     want_idx, want_score = fj.flash_match(queries, refs, rac=rac)
     np.testing.assert_array_equal(np.asarray(idx), np.asarray(want_idx))
@@ -61,7 +62,8 @@ def test_auto_uses_the_rule_per_batch(data, monkeypatch):
     )
     monkeypatch.setattr(DenseIndex, "search", lambda *a, **k: calls.append("d") or real_d(*a, **k))
     queries = np.concatenate([sparse, dense])  # batches of 5: sparse, then 4 of dense queries
-    index.search(queries, query_batch=5)
+    by5 = dataclasses.replace(index, query_batch=5)
+    by5.search(queries)
     active = np.bitwise_count(queries).sum(1)
     want = [
         "t" if fj.prefer_transposed(5, active[i : i + 5], model=MODEL) else "d"
@@ -70,23 +72,19 @@ def test_auto_uses_the_rule_per_batch(data, monkeypatch):
     assert calls == want
     assert calls == ["t", "d", "d", "d", "d"]  # the data exercise both branches
     layouts = ["transposed", "dense", "dense", "dense", "dense"]
-    assert index.plan(queries, query_batch=5) == [
+    assert by5.plan(queries) == [
         (i, i + 5, chosen) for i, chosen in zip(range(0, 25, 5), layouts, strict=True)
     ]
-    assert index.plan(queries[:7], query_batch=5) == [(0, 5, "transposed"), (5, 7, "dense")]
+    assert by5.plan(queries[:7]) == [(0, 5, "transposed"), (5, 7, "dense")]
     assert index.plan(sparse, k=2) == [(0, 5, "dense")]  # top-k: the dense kernel
     calls.clear()
     idx, _ = index.search(sparse, k=2)  # auto sends top-k to the dense kernel
     assert calls == ["d"]
-    t_idx, _ = index.search(sparse, k=2, layout="transposed")  # the host ranking's top-k
+    t_idx, _ = dataclasses.replace(index, layout="transposed").search(sparse, k=2)  # host top-k
     assert calls == ["d", "t"]
     want = reference_match(sparse, refs, rac=True, k=2)[0]
     np.testing.assert_array_equal(np.asarray(idx), want)
     np.testing.assert_array_equal(np.asarray(t_idx), want)
-    calls.clear()
-    m_idx, _ = index.match(sparse, top_k=2, layout="transposed")  # the old name: an alias
-    assert calls == ["t"]
-    np.testing.assert_array_equal(np.asarray(m_idx), want)
 
 
 def test_prefer_transposed_follows_the_cost_model():
@@ -226,17 +224,17 @@ def test_model_of_an_index_is_the_measured_one_and_compiles_none_of_it(data):
 def test_bad_input(data):
     refs, sparse, _, index = data
     with pytest.raises(ValueError, match="layout"):
-        index.match(sparse, layout="fastest")
+        dataclasses.replace(index, layout="fastest")
     with pytest.raises(ValueError, match="query_batch"):
-        index.match(sparse, query_batch=0)
+        dataclasses.replace(index, query_batch=0)
     with pytest.raises(ValueError, match="different frame sizes"):
-        index.match(sparse[:, :100])
+        index.search(sparse[:, :100])
     with pytest.raises(TypeError, match="uint32"):
-        index.match(sparse.astype(np.int32))
-    idx, score = index.match(sparse[:0])
+        index.search(sparse.astype(np.int32))
+    idx, score = index.search(sparse[:0])
     assert idx.shape == (0,) and score.shape == (0,)
     with pytest.raises(ValueError, match="query_batch"):
-        index.plan(sparse, query_batch=0)
+        fj.HybridIndex.build(refs, query_batch=0)
     with pytest.raises(TypeError, match="uint32"):
         index.plan(sparse.astype(np.float64))
     with pytest.raises(ValueError, match="words"):

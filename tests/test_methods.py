@@ -7,9 +7,10 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from flash_jax import FrameConfig, ReferenceDatabase, distances
+from flash_jax import DenseIndex, FrameConfig, ReferenceDatabase
 from flash_jax.bits import pack_frames
-from flash_jax.methods import METHODS, CountMethod, FlashDatabase, FlashMethod, get_method
+from flash_jax.methods import METHODS, CountMethod, FlashMethod, get_method
+from flash_jax.search import count
 
 H, W = 16, 20  # 320 pixels: room for 150 selected pixels
 
@@ -44,7 +45,7 @@ def test_registry_round_trip(name):
     idx, scores = method.match(db, queries)
     assert idx.shape == (3,) and scores.shape == (3,)
     np.testing.assert_array_equal(np.asarray(idx), [4, 17, 29])  # a frame matches itself
-    top = method.match(db, queries, top_k=2)
+    top = method.match(db, queries, k=2)
     assert top.indices.shape == (3, 2) and top.scores.dtype == np.float32
     np.testing.assert_array_equal(np.asarray(top.indices[:, 0]), np.asarray(idx))
     if isinstance(method, CountMethod) and method.selection != "all":
@@ -61,7 +62,7 @@ def test_flash_matches_fraction_reference(rac):
     queries = np.concatenate([rng.random((6, H, W)) < 0.1, np.zeros((1, H, W), bool)])
     method = get_method("flash" if rac else "flash-norac", ref_chunk=16)
     db = method.prepare(pack_frames(refs))
-    idx, _ = method.match(db, pack_frames(queries), top_k=2)
+    idx, _ = method.match(db, pack_frames(queries), k=2)
     np.testing.assert_array_equal(np.asarray(idx), flash_reference(queries, refs, rac=rac, k=2))
 
 
@@ -108,9 +109,9 @@ def test_second_call_does_not_recompile():
     method = get_method("randpix-sad", n_pixels=20)
     db = method.prepare(rng.integers(0, 3, (12, H, W), dtype=np.uint8))
     method.match(db, rng.integers(0, 3, (5, H, W), dtype=np.uint8))
-    before = distances._TRACE_COUNT["count_search"]
+    before = count.compile_count()
     method.match(db, rng.integers(0, 3, (5, H, W), dtype=np.uint8))
-    assert distances._TRACE_COUNT["count_search"] == before
+    assert count.compile_count() == before
 
 
 def test_options_are_keyword_only_and_validated():
@@ -153,20 +154,18 @@ def test_flash_methods_search_a_reference_database_index():
     )
     a = METHODS["flash"].prepare(database)
     b = METHODS["flash-norac"].prepare(database)
-    assert isinstance(a, FlashDatabase) and a.database is database and b.database is database
-    assert a.index is b.index is database.index(layout="dense")  # built once, shared
-    assert METHODS["flash"].prepare(pack_frames(refs)).database is None
+    assert isinstance(a, DenseIndex)
+    assert a is b is database.index(layout="dense")  # built once, shared
+    assert METHODS["flash"].prepare(pack_frames(refs)) is not a
     for method, db, rac in ((METHODS["flash"], a, True), (METHODS["flash-norac"], b, False)):
-        idx, scores = method.match(db, pack_frames(queries), top_k=3)
+        idx, scores = method.match(db, pack_frames(queries), k=3)
         np.testing.assert_array_equal(np.asarray(idx), flash_reference(queries, refs, rac=rac, k=3))
-        idx_p, scores_p = method.match(
-            method.prepare(pack_frames(refs)), pack_frames(queries), top_k=3
-        )
+        idx_p, scores_p = method.match(method.prepare(pack_frames(refs)), pack_frames(queries), k=3)
         np.testing.assert_array_equal(np.asarray(idx), np.asarray(idx_p))
         np.testing.assert_array_equal(np.asarray(scores), np.asarray(scores_p))
     # an explicit ref_chunk builds an index of its own (not the database's), same answers
     own = get_method("flash", ref_chunk=16).prepare(database)
-    assert own.index is not a.index and own.index.chunk == 16
+    assert own is not a and own.chunk == 16
     idx, _ = METHODS["flash"].match(own, pack_frames(queries))
     np.testing.assert_array_equal(
         np.asarray(idx), flash_reference(queries, refs, rac=True, k=1)[:, 0]

@@ -158,7 +158,7 @@ def test_layouts_and_batches_give_the_same_estimates(db, layout):
 
 def test_top_k_and_positions(db):
     ev = _stream(np.random.default_rng(6), 300, 20_000)
-    loc = Localizer(db, "1ms", frame_config=_config("1ms"), top_k=3, layout="transposed")
+    loc = Localizer(db, "1ms", frame_config=_config("1ms"), k=3, layout="transposed")
     ests = _run(loc, ev, [50, 51, 200])
     packed, _ = _offline(db, ev, "1ms")
     busy = np.bitwise_count(packed).sum(axis=1) > 0

@@ -6,7 +6,7 @@ from reference import reference_match, unpack
 
 from flash_jax.bits import pack_frames
 from flash_jax.search import (
-    PreparedRefs,
+    DenseIndex,
     dense,
     flash_match,
     flash_overlaps,
@@ -25,7 +25,7 @@ def random_frames(rng, n, shape, density):
 
 def assert_matches(queries, refs, *, rac, k=None, prepared=None, **kw):
     target = refs if prepared is None else prepared
-    idx, score = flash_match(queries, target, rac=rac, top_k=k, **kw)
+    idx, score = flash_match(queries, target, rac=rac, k=k, **kw)
     want_idx, want_s, want_m, q_pop = reference_match(queries, refs, rac=rac, k=k or 1)
     idx, score = np.asarray(idx), np.asarray(score)
     if k is None:
@@ -119,7 +119,7 @@ def test_rac_boundaries():
     queries = pack_frames(q.reshape(1, 45, 86))
     for rac in (True, False):
         assert_matches(queries, refs, rac=rac, k=3)
-    idx, score = flash_match(queries, refs, rac=True, top_k=3)
+    idx, score = flash_match(queries, refs, rac=True, k=3)
     np.testing.assert_array_equal(np.asarray(idx)[0], [1, 2, 3])
     np.testing.assert_allclose(np.asarray(score)[0], [10, 100 / 11, 9])
     want = [10, 100 / 11, 9, 9, 100 / 12, 8, 0]
@@ -244,7 +244,7 @@ def test_prepared_refs_layout():
     rng = np.random.default_rng(10)
     refs = random_frames(rng, 70, SMALL, 0.2)
     prepared = prepare_refs(refs, ref_chunk=32)
-    assert isinstance(prepared, PreparedRefs)
+    assert isinstance(prepared, DenseIndex)
     assert (prepared.n_refs, prepared.n_words, prepared.chunk) == (70, refs.shape[1], 32)
     np.testing.assert_array_equal(prepared.popcounts, np.bitwise_count(refs).sum(1))
     assert (prepared.n_blocks, prepared.block_refs) == (1, 96)  # 3 chunks, the last padded
@@ -268,9 +268,9 @@ def test_validation_errors():
     with pytest.raises(ValueError, match="ref_block must be a positive power of two"):
         prepare_refs(refs, ref_block=1000)
     with pytest.raises(ValueError, match="exceeds the database size"):
-        flash_match(refs, refs, top_k=11)
-    with pytest.raises(ValueError, match="top_k"):
-        flash_match(refs, refs, top_k=0)
+        flash_match(refs, refs, k=11)
+    with pytest.raises(ValueError, match="k"):
+        flash_match(refs, refs, k=0)
     with pytest.raises(ValueError, match="query_batch"):
         flash_match(refs, refs, query_batch=0)
     with pytest.raises(ValueError, match="zero words"):
@@ -281,5 +281,5 @@ def test_validation_errors():
         flash_overlaps(np.zeros((9000, 1), np.uint32), np.zeros((9000, 1), np.uint32))
     idx, score = flash_match(refs[:0], refs)
     assert idx.shape == (0,) and score.shape == (0,)
-    idx, score = flash_match(refs[:0], refs, top_k=2)
+    idx, score = flash_match(refs[:0], refs, k=2)
     assert idx.shape == (0, 2)

@@ -1,5 +1,7 @@
 """One set of input rules for every layout: padding bits, flag/int types, frame sizes."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from reference import reference_match
@@ -38,7 +40,7 @@ def test_padding_bits_are_refused_by_every_layout(db, layout):
     queries = db.packed[:3].copy()
     queries[1, -1] |= np.uint32(1 << 31)
     with pytest.raises(ValueError, match="padding bits set past pixel 5590"):
-        db.match(queries, layout=layout)
+        db.index(layout=layout).search(queries)
     with pytest.raises(ValueError, match="padding bits"):
         db.index(layout=layout).search(queries)
 
@@ -64,19 +66,19 @@ def test_frames_of_another_size_with_the_same_word_count(db):
     caught = _other_frames(rng, 2, (80, 70), last_row=True)  # pixel 5,599: a padding bit here
     for layout in LAYOUTS:
         with pytest.raises(ValueError, match="padding bits"):
-            db.match(caught, layout=layout)
+            db.index(layout=layout).search(caught)
         with pytest.raises(ValueError, match=r"80x70 .*86x65"):
-            db.index(layout=layout).search(caught, frame_size=(80, 70))
+            fj.check_query_frame_size(db.index(layout=layout), (80, 70))
     with pytest.raises(ValueError, match=r"80x70 .*86x65"):
-        db.match(caught, frame_size=(80, 70))
+        db.check_compatible(dataclasses.replace(db.config, frame_size=(80, 70)))
     # what a raw array cannot tell: 80x70 frames whose last 10 pixels are off look exactly
     # like 86x65 frames (documented in flash_jax.search.checks); stating the size catches it
     hidden = _other_frames(rng, 2, (80, 70), last_row=False)
     assert not np.any(hidden[:, -1] >> np.uint32(22))
-    idx, _ = db.match(hidden)
+    idx, _ = db.index(layout="dense").search(hidden)
     assert idx.shape == (2,)
     with pytest.raises(ValueError, match=r"80x70"):
-        db.index(layout="dense").search(hidden, frame_size=(80, 70))
+        fj.check_query_frame_size(db.index(layout="dense"), (80, 70))
 
 
 @pytest.mark.parametrize(
@@ -87,7 +89,7 @@ def test_frames_of_another_size_with_the_same_word_count(db):
         lambda db, q: fj.transposed_match(q, db.index(layout="transposed"), rac="no"),
         lambda db, q: db.index(layout="auto").search(q, rac=None),
         lambda db, q: db.index(layout="transposed").search(q, rac="False"),
-        lambda db, q: db.match(q, rac="no"),
+        lambda db, q: db.index(layout="dense").search(q, rac="no"),
         lambda db, q: fj.sharded_match(q, fj.shard_refs(db.packed), rac="no"),
         lambda db, q: fj.ShardedIndex.build(db.packed).search(q, rac="no"),
     ],
@@ -110,13 +112,13 @@ def test_rac_must_be_a_bool(db, call):
 @pytest.mark.parametrize(
     "call, name",
     [
-        (lambda db, q: fj.flash_match(q, db.packed, top_k=1.5), "top_k"),
-        (lambda db, q: fj.flash_match(q, db.packed, top_k=True), "top_k"),
+        (lambda db, q: fj.flash_match(q, db.packed, k=1.5), "k"),
+        (lambda db, q: fj.flash_match(q, db.packed, k=True), "k"),
         (lambda db, q: fj.flash_match(q, db.packed, query_batch=2.0), "query_batch"),
         (lambda db, q: db.index(layout="dense").search(q, k="3"), "k"),
-        (lambda db, q: db.index(layout="transposed").search(q, k=2.0), "k|top_k"),
-        (lambda db, q: db.index(layout="transposed").search(q, query_batch=True), "query_batch"),
-        (lambda db, q: db.index(layout="auto").search(q, query_batch=1.0), "query_batch"),
+        (lambda db, q: db.index(layout="transposed").search(q, k=2.0), "k"),
+        (lambda db, q: fj.TransposedIndex.build(db.packed, query_batch=True), "query_batch"),
+        (lambda db, q: fj.HybridIndex.build(db.packed, query_batch=1.0), "query_batch"),
         (lambda db, q: fj.prepare_refs(db.packed, ref_chunk=512.0), "ref_chunk"),
     ],
 )

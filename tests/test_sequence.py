@@ -75,7 +75,7 @@ def test_sequence_match_streams_rows_and_ranks_with_ties_to_lowest():
         return scores[j]
 
     known, idx, sc = sequence_match(
-        rows, positions, length=3, higher_is_better=True, velocities=[1], top_k=4, batch=5
+        rows, positions, length=3, higher_is_better=True, velocities=[1], k=4, batch=5
     )
     assert max(calls) <= 5 and sum(calls) == n_q
     # known: positions 0..3 (history or traverse start) and 8..13 (6, 7 evaluated before)

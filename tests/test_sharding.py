@@ -21,6 +21,7 @@ from reference import reference_match
 from flash_jax.search import (
     ShardedIndex,
     ShardedRefs,
+    check_query_frame_size,
     dense,
     flash_match,
     shard_refs,
@@ -81,8 +82,8 @@ SCRIPT = textwrap.dedent(
         same(got, flash_match(queries, refs, rac=rac), f"ties rac={rac}")
         if rac:
             assert np.array_equal(np.asarray(got[0])[: len(expect)], expect), got[0]
-    got = sharded_match(queries, sharded, rac=True, top_k=3)
-    same(got, flash_match(queries, refs, rac=True, top_k=3), "ties top_k=3")
+    got = sharded_match(queries, sharded, rac=True, k=3)
+    same(got, flash_match(queries, refs, rac=True, k=3), "ties k=3")
     # 3 and 2 of the 4 devices; with 2, several query batches (the last one padded)
     want = flash_match(queries, refs)
     for n_dev, batch in ((3, 256), (2, 8)):
@@ -90,7 +91,7 @@ SCRIPT = textwrap.dedent(
         assert sub.n_devices == n_dev
         same(sharded_match(queries, sub, query_batch=batch), want, f"D={n_dev}")
 
-    # tiny databases: shards smaller than top_k, an empty shard (3 refs on 4
+    # tiny databases: shards smaller than k, an empty shard (3 refs on 4
     # devices), B < 8 (references-in-lanes), vs flash_match and a Fraction reference.
     cases = ((10, True, None), (10, True, 10), (10, False, 10), (3, True, 3))
     for n_ref, rac, k in cases:
@@ -101,14 +102,14 @@ SCRIPT = textwrap.dedent(
         queries[1] = refs[0]
         queries[2] = 0
         sharded = shard_refs(refs, ref_chunk=2)
-        got = sharded_match(queries, sharded, rac=rac, top_k=k)
-        same(got, flash_match(queries, refs, rac=rac, top_k=k), (n_ref, rac, k))
+        got = sharded_match(queries, sharded, rac=rac, k=k)
+        same(got, flash_match(queries, refs, rac=rac, k=k), (n_ref, rac, k))
         exact = fraction_top_k(queries, refs, rac=rac, k=1 if k is None else k)
         idx = np.asarray(got[0]).reshape(len(queries), -1)
         assert np.array_equal(idx, exact), (n_ref, rac, k, idx, exact)
 
     # no queries at all
-    empty = sharded_match(np.zeros((0, 3), np.uint32), sharded, top_k=2)
+    empty = sharded_match(np.zeros((0, 3), np.uint32), sharded, k=2)
     assert empty[0].shape == (0, 2) and empty[0].dtype == np.int32
     assert empty[1].shape == (0, 2) and empty[1].dtype == np.float32
     print("SHARDING-OK")
@@ -118,7 +119,7 @@ SCRIPT = textwrap.dedent(
 
 INDEX_SCRIPT = textwrap.dedent(
     """
-    import threading
+    import dataclasses, threading
     import numpy as np, jax
     from flash_jax.search import HybridIndex, ShardedIndex, TransposedIndex
     from tests.test_sharding import arrays_of, expected, sparse_words, tie_database
@@ -151,7 +152,7 @@ INDEX_SCRIPT = textwrap.dedent(
                  what=(layout, rac, k))
         got = index.search(queries[:4])
         assert np.asarray(got[0]).tolist() == expect.tolist(), got
-    serial = index.search(queries, k=3, concurrent=False)
+    serial = dataclasses.replace(index, concurrent=False).search(queries, k=3)
     same(serial, refs, queries, k=3, what=(layout, "serial"))
 
     # uneven shards given explicitly (one of a single reference), ties across them, top-k
@@ -185,8 +186,6 @@ INDEX_SCRIPT = textwrap.dedent(
     # any index class with build and ranked; the 4 shards are searched at the same time
     # (a barrier of 4 breaks unless all of them are in ranked together), and in turn
     # from this thread with concurrent=False
-    from flash_jax.search import transposed
-
     barrier, threads = threading.Barrier(4, timeout=30), set()
 
     class Recording:
@@ -201,14 +200,15 @@ INDEX_SCRIPT = textwrap.dedent(
             threads.add(threading.get_ident())
             if barrier is not None:
                 barrier.wait()
-            return transposed.ranked(queries, self.inner, k=k, rac=rac)
+            return self.inner.ranked(queries, k=k, rac=rac)
 
     index = ShardedIndex.build(refs, layout=Recording)
     assert index.layout == "Recording"
     same(index.search(queries, k=2), refs, queries, k=2, what="class")
     assert threading.get_ident() not in threads and len(threads) == 4, threads
     barrier, threads = None, set()
-    same(index.search(queries, concurrent=False), refs, queries, what="class serial")
+    serial = dataclasses.replace(index, concurrent=False)
+    same(serial.search(queries), refs, queries, what="class serial")
     assert threads == {threading.get_ident()}, threads
     print("SHARDED-INDEX-OK")
     """
@@ -325,8 +325,8 @@ def test_single_device_equals_flash_match_and_fractions(rac):
     sharded = shard_refs(refs, ref_chunk=2)
     assert isinstance(sharded, ShardedRefs) and sharded.n_devices == 1
     for k in (None, 7):
-        got = sharded_match(queries, sharded, rac=rac, top_k=k)
-        want = flash_match(queries, refs, rac=rac, top_k=k)
+        got = sharded_match(queries, sharded, rac=rac, k=k)
+        want = flash_match(queries, refs, rac=rac, k=k)
         for x, y in zip(got, want, strict=True):
             assert np.asarray(x).dtype == np.asarray(y).dtype
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -354,8 +354,8 @@ def test_single_device_equals_flash_match_and_fractions(rac):
         ),
         (lambda s: shard_refs(np.zeros((4, 3), np.uint32), ref_chunk=3), ValueError, "power"),
         (lambda s: sharded_match(np.zeros((1, 4), np.uint32), s), ValueError, "4 words"),
-        (lambda s: sharded_match(np.zeros((1, 3), np.uint32), s, top_k=5), ValueError, "exceeds"),
-        (lambda s: sharded_match(np.zeros((1, 3), np.uint32), s, top_k=0), ValueError, "top_k"),
+        (lambda s: sharded_match(np.zeros((1, 3), np.uint32), s, k=5), ValueError, "exceeds"),
+        (lambda s: sharded_match(np.zeros((1, 3), np.uint32), s, k=0), ValueError, "k"),
         (
             lambda s: sharded_match(np.zeros((1, 3), np.uint32), s, query_batch=0),
             ValueError,
@@ -398,7 +398,8 @@ def test_sharded_index_on_one_device_equals_the_reference(layout):
     assert index.devices == (jax.devices()[0],) and index.frame_size == (12, 8)
     for rac in (True, False):
         for k in (None, 4):
-            got = index.search(queries, k=k, rac=rac, frame_size=(12, 8))
+            check_query_frame_size(index, (12, 8))
+            got = index.search(queries, k=k, rac=rac)
             for x, y in zip(got, expected(queries, refs, rac=rac, k=k), strict=True):
                 x = np.asarray(x)
                 assert x.dtype == y.dtype and x.shape == y.shape
@@ -408,11 +409,9 @@ def test_sharded_index_on_one_device_equals_the_reference(layout):
     assert empty[0].shape == (0, 2) and empty[1].dtype == np.float32
 
 
-def test_ranked_winners_refuses_an_index_without_exact_winners():
-    from flash_jax.search.sharded import ranked_winners
-
+def test_sharded_index_refuses_an_index_without_exact_winners():
     with pytest.raises(TypeError, match="ranked"):
-        ranked_winners(object(), np.zeros((1, 3), np.uint32), k=1, rac=True)
+        ShardedIndex.from_shards([object()])
 
 
 class _NoRanked:  # an index class whose shards cannot give exact (s, m, idx) winners
@@ -445,10 +444,10 @@ _DB = np.ones((4, 3), np.uint32)
         (lambda: ShardedIndex.build(_DB).search(_DB, k=5), ValueError, "exceeds"),
         (lambda: ShardedIndex.build(_DB).search(_DB, k=0), ValueError, "k"),
         (lambda: ShardedIndex.build(_DB).search(_DB, rac="no"), TypeError, "rac"),
-        (lambda: ShardedIndex.build(_DB).search(_DB, concurrent=1), TypeError, "concurrent"),
+        (lambda: ShardedIndex.build(_DB, concurrent=1), TypeError, "concurrent"),
         (lambda: ShardedIndex.build(_DB).search(_DB.astype(np.int64)), TypeError, "uint32"),
         (
-            lambda: ShardedIndex.build(_DB, frame_size=(12, 8)).search(_DB, frame_size=(8, 12)),
+            lambda: check_query_frame_size(ShardedIndex.build(_DB, frame_size=(12, 8)), (8, 12)),
             ValueError,
             "8x12",
         ),

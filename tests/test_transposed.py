@@ -124,7 +124,7 @@ def test_top_k_matches_reference_and_flash_match(k, ref_chunk):
     empty = np.zeros((1, refs.shape[1]), np.uint32)  # every reference at 0: the first k win
     queries = np.concatenate([random_frames(rng, 4, 0.005), refs[[300]], empty])
     for rac in (True, False):
-        idx, score = transposed_match(queries, index, rac=rac, top_k=k)
+        idx, score = transposed_match(queries, index, rac=rac, k=k)
         idx, score = np.asarray(idx), np.asarray(score)
         assert idx.shape == score.shape == (len(queries), k)
         want_idx, want_s, want_m, q_pop = reference_match(queries, refs, rac=rac, k=k)
@@ -135,11 +135,11 @@ def test_top_k_matches_reference_and_flash_match(k, ref_chunk):
         else:
             want_score = want_s.astype(np.float32)
         np.testing.assert_array_equal(score, want_score)
-        d_idx, d_score = flash_match(queries, refs, rac=rac, top_k=k)
+        d_idx, d_score = flash_match(queries, refs, rac=rac, k=k)
         np.testing.assert_array_equal(idx, np.asarray(d_idx))
         np.testing.assert_array_equal(score, np.asarray(d_score))
     assert list(idx[-1]) == list(range(k))  # the empty query, without RAC as well
-    single, _ = transposed_match(queries[:1], index, top_k=k)
+    single, _ = transposed_match(queries[:1], index, k=k)
     assert single.shape == (1, k)
 
 
@@ -158,10 +158,10 @@ def test_top_k_when_fewer_segments_than_k_overlap_the_query(ref_chunk):
     index = build_transposed_index(refs, frame_size=FRAME_SIZE, ref_chunk=ref_chunk)
     for rac in (True, False):
         for k in (1, 3, 600):
-            idx, score = transposed_match(queries, index, rac=rac, top_k=k)
+            idx, score = transposed_match(queries, index, rac=rac, k=k)
             want_idx = reference_match(queries, refs, rac=rac, k=k)[0]
             np.testing.assert_array_equal(np.asarray(idx), want_idx)
-            d_idx, d_score = flash_match(queries, refs, rac=rac, top_k=k)
+            d_idx, d_score = flash_match(queries, refs, rac=rac, k=k)
             np.testing.assert_array_equal(np.asarray(idx), np.asarray(d_idx))
             np.testing.assert_array_equal(np.asarray(score), np.asarray(d_score))
     assert list(np.asarray(idx)[0, :3]) == [700, 1400, 0]  # no RAC: a tie at S = 1
@@ -174,17 +174,17 @@ def test_top_k_of_the_whole_database_and_its_limits():
     index = build_transposed_index(refs, frame_size=FRAME_SIZE)
     queries = random_frames(rng, 3, 0.05)
     for rac in (True, False):
-        idx, _ = transposed_match(queries, index, rac=rac, top_k=40)
+        idx, _ = transposed_match(queries, index, rac=rac, k=40)
         np.testing.assert_array_equal(
             np.asarray(idx), reference_match(queries, refs, rac=rac, k=40)[0]
         )
     with pytest.raises(ValueError, match="exceeds the database size"):
-        transposed_match(queries, index, top_k=41)
-    with pytest.raises(ValueError, match="top_k"):
-        transposed_match(queries, index, top_k=0)
+        transposed_match(queries, index, k=41)
+    with pytest.raises(ValueError, match="k"):
+        transposed_match(queries, index, k=0)
     with pytest.raises(NotImplementedError, match="host ranking"):
-        transposed_match(queries, index, top_k=2, host_ranking=False)
-    idx, score = transposed_match(queries[:0], index, top_k=2)
+        transposed_match(queries, index, k=2, host_ranking=False)
+    idx, score = transposed_match(queries[:0], index, k=2)
     assert idx.shape == score.shape == (0, 2)
 
 

@@ -63,7 +63,7 @@ from ..bits import pack_frames
 from ..database import ReferenceDatabase
 from ..events import EVENT_DTYPE, make_events, validate_events
 from ..frames import FrameConfig, frame_pixel_index
-from ..search import LAYOUTS, HybridIndex
+from ..search import LAYOUTS, Index, check_query_frame_size
 from ..search.checks import check_flag, check_positive
 from ..windows import WindowGrid, as_window_us, whole_us
 
@@ -100,8 +100,8 @@ class Estimate:
         stamps it).
       index: best reference index; -1 for an empty window.
       score: its score (``S_w`` with RAC, ``S`` without; 0 for an empty window).
-      indices, scores: with ``top_k``, the ``top_k`` best in rank order
-        (int32 / float32 ``(top_k,)``; -1 / 0 for an empty window), else None.
+      indices, scores: with ``k``, the ``k`` best in rank order
+        (int32 / float32 ``(k,)``; -1 / 0 for an empty window), else None.
       position: the best reference's position (float64 ``(d,)``) when the
         database has positions and the window is not empty, else None.
       active_pixels: active pixels of the window's binary frame.
@@ -223,21 +223,22 @@ class Localizer:
         and frame config come with it; its index for ``layout``,
         :meth:`~flash_jax.ReferenceDatabase.index`, is built here, once, and
         kept by the database: ~10 s per 10^6 references for the transposed
-        layout) or any search index (:class:`flash_jax.DenseIndex`,
-        :class:`~flash_jax.TransposedIndex`, :class:`~flash_jax.HybridIndex`,
-        :class:`~flash_jax.ShardedIndex`): every batch goes through its
-        ``search``.
+        layout) or any search index (:class:`flash_jax.Index`: a
+        :class:`~flash_jax.DenseIndex`, :class:`~flash_jax.TransposedIndex`,
+        :class:`~flash_jax.HybridIndex`, :class:`~flash_jax.ShardedIndex`, or
+        another object of the contract), used as built: every batch goes
+        through its ``search``.
       window: window duration (µs or a string such as ``"0.125ms"``); None =
         the database's (or ``frame_config``'s) window.
       frame_config: sensor and frame size of the queries; None = the
         database's config (an index: :class:`flash_jax.FrameConfig`'s
         defaults, the DAVIS346 to 86x65). Checked against the database/index.
       rac: Reference Activity Compensation.
-      top_k: None (the best reference) or the number of best references per
+      k: None (the best reference) or the number of best references per
         window (``Estimate.indices`` / ``scores``).
       layout: ``"auto"``, ``"dense"`` or ``"transposed"``: the database's
-        index to build, or the layout a :class:`~flash_jax.HybridIndex` uses
-        (same matches, only speed differs; ignored by single-layout indexes).
+        index to use (same matches, only speed differs; a given index keeps
+        the layout it was built with).
       t_start: start of window 0 (integer µs); None = the first event.
       max_batch: at most this many windows per search call (1 = every window
         searched on its own, the per-query path).
@@ -261,7 +262,7 @@ class Localizer:
         *,
         frame_config: FrameConfig | None = None,
         rac: bool = True,
-        top_k: int | None = None,
+        k: int | None = None,
         layout: str = "auto",
         t_start=None,
         max_batch: int = 4096,
@@ -277,13 +278,13 @@ class Localizer:
             self._database, n_refs = db, len(db)
             if n_refs == 0:
                 raise ValueError("the reference database is empty")
-        elif all(hasattr(db, a) for a in ("search", "n_refs", "n_words")):
+        elif isinstance(db, Index):
             base = FrameConfig() if frame_config is None else frame_config
             self._database, n_refs = None, db.n_refs
         else:
             raise TypeError(
                 "index_or_database must be a ReferenceDatabase or a search index "
-                f"(DenseIndex, TransposedIndex, HybridIndex, ShardedIndex), got {type(db).__name__}"
+                f"(flash_jax.Index: DenseIndex, HybridIndex, ...), got {type(db).__name__}"
             )
         if not isinstance(base, FrameConfig):
             raise TypeError(f"frame_config must be a FrameConfig, got {type(base).__name__}")
@@ -301,13 +302,13 @@ class Localizer:
             )
         if layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
-        if top_k is not None:
-            top_k = check_positive("top_k", top_k)
-            if top_k > n_refs:
-                raise ValueError(f"top_k={top_k} exceeds the database size {n_refs}")
+        if k is not None:
+            k = check_positive("k", k)
+            if k > n_refs:
+                raise ValueError(f"k={k} exceeds the database size {n_refs}")
         if overload not in OVERLOAD_POLICIES:
             raise ValueError(f"overload must be one of {OVERLOAD_POLICIES}, got {overload!r}")
-        self.rac, self.top_k, self.layout = check_flag("rac", rac), top_k, layout
+        self.rac, self.k, self.layout = check_flag("rac", rac), k, layout
         self.max_batch = check_positive("max_batch", max_batch)
         self.max_pending = (
             None if max_pending is None else check_positive("max_pending", max_pending)
@@ -321,6 +322,7 @@ class Localizer:
         self._positions = None if self._database is None else self._database.positions
         # the index is built now (a database's, once), not inside the first push
         self._index = db if self._database is None else self._database.index(layout=layout)
+        check_query_frame_size(self._index, self.config.frame_size)
         num, den = self.config.window_us.numerator, self.config.window_us.denominator
         self._num, self._den = num, den
         self._t0 = None if t_start is None else whole_us("t_start", t_start)
@@ -481,12 +483,9 @@ class Localizer:
           packed: uint32 ``(n, n_words)`` non-empty query frames, in window order.
 
         Returns:
-          ``(indices, scores)`` as numpy arrays, ``(n,)`` (``(n, top_k)`` with top_k).
+          ``(indices, scores)`` as numpy arrays, ``(n,)`` (``(n, k)`` with k).
         """
-        options = {"layout": self.layout} if isinstance(self._index, HybridIndex) else {}
-        idx, score = self._index.search(
-            packed, k=self.top_k, rac=self.rac, frame_size=self.config.frame_size, **options
-        )
+        idx, score = self._index.search(packed, k=self.k, rac=self.rac)
         return np.asarray(idx), np.asarray(score)
 
     # ------------------------------------------------------------------ internals
@@ -628,7 +627,7 @@ class Localizer:
         return out
 
     def _estimate(self, w, start, idx, score, pop, frame, ready) -> Estimate:
-        if self.top_k is None:
+        if self.k is None:
             best, best_score, indices, scores = int(idx), float(score), None, None
         else:
             indices, scores = np.asarray(idx, np.int32), np.asarray(score, np.float32)
@@ -662,7 +661,7 @@ class Localizer:
         self._n["skipped"] += n - emit
         out = []
         words = self.config.n_words
-        k = self.top_k
+        k = self.k
         for c0 in range(a, a + emit, SPAN_WINDOWS):
             c1 = min(a + emit, c0 + SPAN_WINDOWS)
             starts = self._starts(np.arange(c0, c1))

@@ -1,10 +1,12 @@
 """The Flash search engine: exact RAC top-k over a packed reference database.
 
-One interface for every layout (FAISS's habit): an index is built once from
-packed references and searched many times,
+One interface for every layout (FAISS's habit), the :class:`Index` contract
+of :mod:`~flash_jax.search.index`: an index is built once from packed
+references, with its layout options fixed, and searched many times,
 
     index = DenseIndex.build(packed_refs, frame_size=(86, 65))  # or TransposedIndex,
     indices, scores = index.search(queries, k=None, rac=True)    # HybridIndex, ShardedIndex
+    s, m, idx = index.ranked(queries, k=5, rac=True)             # the exact winners
 
 with identical semantics and results for every layout: int32 indices and
 float32 scores ``S_w`` (``S`` without RAC), ``(n_query,)`` for ``k=None`` or
@@ -14,8 +16,7 @@ functional form (it lays raw references out on every call).
 
 Modules, top-down:
 
-* :mod:`~flash_jax.search.index`: the :class:`Index` contract every index
-  satisfies;
+* :mod:`~flash_jax.search.index`: the :class:`Index` contract;
 
 * :mod:`~flash_jax.search.ranking`: the exact ranking rule, block and top-k
   merges (JAX, with numpy twins for the host paths);
@@ -30,6 +31,8 @@ Modules, top-down:
 * :mod:`~flash_jax.search.sharded`: any index split over several devices
   (:class:`ShardedIndex`; :func:`shard_refs` / :func:`sharded_match` for the
   dense layout under one ``shard_map``);
+* :mod:`~flash_jax.search.count`: the count baselines (SAD, Zoom) under the
+  same contract, lower is better (:class:`CountIndex`);
 * :mod:`~flash_jax.search.checks`, :mod:`~flash_jax.search.compiled`: the
   argument checks and the per-backend compilation shared by all of them.
 """
@@ -39,8 +42,8 @@ from .choice import Rates as Rates
 from .choice import measure_rates as measure_rates
 from .choice import measured_model as measured_model
 from .choice import prefer_transposed as prefer_transposed
+from .count import CountIndex as CountIndex
 from .dense import DenseIndex as DenseIndex
-from .dense import PreparedRefs as PreparedRefs
 from .dense import flash_match as flash_match
 from .dense import flash_overlaps as flash_overlaps
 from .dense import flash_scores as flash_scores
@@ -60,11 +63,11 @@ from .transposed import transposed_match as transposed_match
 __all__ = [
     "LAYOUTS",
     "CostModel",
+    "CountIndex",
     "Rates",
     "DenseIndex",
     "HybridIndex",
     "Index",
-    "PreparedRefs",
     "ShardedIndex",
     "ShardedRefs",
     "TransposedIndex",

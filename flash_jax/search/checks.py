@@ -65,9 +65,17 @@ def check_top_k(top_k, n_refs: int, *, name: str = "top_k") -> int:
     return int(k)
 
 
-def check_same_words(query_words: int, ref_words: int, refs: str = "the references have") -> None:
-    """ValueError unless queries and references have the same words per packed frame."""
+def check_same_words(
+    query_words: int, ref_words: int, refs: str = "the references have", frame_size=None
+) -> None:
+    """ValueError unless queries and references have the same words per packed frame.
+
+    ``frame_size``: the references' ``(width, height)`` when known (named in
+    the message).
+    """
     if query_words != ref_words:
+        if frame_size is not None:
+            ref_words = f"{ref_words} ({frame_size[0]}x{frame_size[1]} frames)"
         raise ValueError(
             f"queries have {query_words} words per frame but {refs} {ref_words}: "
             "they were built with different frame sizes"

@@ -17,8 +17,7 @@ bucket: 15, 30, 45, 60, 90, 120, 180, 240, 480, 960, ...):
 The coefficients are not constants of the library. :func:`measure_rates`
 times three small fixed-shape XLA programs on synthetic data, each the
 inner loop of a kernel (compiled once per process and backend, concurrently;
-about a second or less in all, compilation included, on the 2-core
-development CPU under load: ``experiments/results/calibration/``):
+its cost: ``experiments/results/search_notes.md``):
 
 * *stream*: one query against 65,536 references of 32 words, 16 references
   per vector (the dense kernel's per-query pass), at the top level of a
@@ -42,9 +41,8 @@ wide path loops) plus ~3 bytes per reference for its filter
 overheads (microseconds, not per reference) are left out: they matter only
 for databases small enough that both layouts answer within a millisecond.
 :func:`measured_model` caches the rates per backend. The transposed index is
-chosen when its summed cost is lower (ties go to the dense kernel);
-``experiments/transposed_vs_dense.py`` checks the choice against the
-measured winner (``experiments/results/transposed/``).
+chosen when its summed cost is lower (ties go to the dense kernel); how
+often it picks the measured winner: ``experiments/results/search_notes.md``.
 """
 
 from __future__ import annotations
@@ -63,8 +61,7 @@ from jax import lax
 from .checks import check_positive
 from .compiled import Compiled, default_on_cpu
 from .dense import LANES, LANES_FROM
-from .transposed import recount
-from .transposed_programs import BYTE_ROWS, SEGMENT, bucket
+from .transposed_programs import BYTE_ROWS, SEGMENT, bucket, recount
 
 __all__ = ["CostModel", "Rates", "measure_rates", "measured_model", "prefer_transposed"]
 
@@ -295,8 +292,8 @@ _RATES_LOCK = threading.Lock()
 def measured_model(*, n_words: int = 175) -> CostModel:
     """The :class:`CostModel` of the default backend for ``n_words`` words per frame.
 
-    The rates are measured on first use (:func:`measure_rates`, about a
-    second or less) and cached per backend for the process; the model for each
+    The rates are measured on first use (:func:`measure_rates`) and cached
+    per backend for the process; the model for each
     ``n_words`` is derived from them. Threads that ask at once (the shards of a
     :class:`~flash_jax.search.ShardedIndex`) share one measurement.
     """

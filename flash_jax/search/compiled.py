@@ -1,7 +1,7 @@
 """One jitted function per backend kind: CPU compiler options only on CPU.
 
 ``xla_cpu_prefer_vector_width=512`` makes XLA:CPU use 512-bit vectors where
-the CPU has them (up to 1.6x for the popcount kernels); other backends
+the CPU has them (the measured gain: ``experiments/results/search_notes.md``); other backends
 reject CPU options, so they get the plain ``jax.jit``. Every program of the
 search engine goes through :class:`Compiled`; nothing else passes compiler
 options.

@@ -33,13 +33,13 @@ batch (queries in lanes), plus ``n_words`` popcounts per reference and query.
 One compilation per (query_batch, block shape, rac, top_k, layout); a short
 last query batch is padded and the blocks are equal, so repeated calls never
 recompile. Programs are compiled through :mod:`flash_jax.search.compiled`
-(CPU options on CPU only). Measurements: ``experiments/results/throughput``.
+(CPU options on CPU only). Measurements: ``experiments/results/search_notes.md``.
 """
 
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import jax
 import jax.numpy as jnp
@@ -64,8 +64,6 @@ from .compiled import Compiled, on_cpu
 
 __all__ = [
     "DenseIndex",
-    "PreparedRefs",
-    "ranked",
     "flash_match",
     "flash_overlaps",
     "flash_scores",
@@ -89,8 +87,7 @@ class DenseIndex:
     (the last one zero-padded); each block is one device array, and one
     kernel call searches one block. Build one with :meth:`build` (or
     :func:`prepare_refs`), search it with :meth:`search` (or
-    :func:`flash_match`). ``PreparedRefs`` is the same class under its old
-    name.
+    :func:`flash_match`); it satisfies :class:`flash_jax.search.Index`.
 
     Memory: the packed database's size on the device (``n_refs * n_words * 4``
     bytes, rounded up to whole blocks) plus 4 bytes per reference; building
@@ -115,6 +112,10 @@ class DenseIndex:
     n_refs: int
     frame_words: int
     frame_size: tuple[int, int] | None = None
+    query_batch: int = 256
+
+    def __post_init__(self):
+        object.__setattr__(self, "query_batch", check_positive("query_batch", self.query_batch))
 
     @classmethod
     def build(
@@ -124,6 +125,7 @@ class DenseIndex:
         frame_size=None,
         ref_chunk: int = 512,
         ref_block: int = _BLOCK_REFS,
+        query_batch: int = 256,
     ) -> DenseIndex:
         """The dense layout of uint32 ``(n_ref, n_words)`` ``packed_refs`` (:func:`prepare_refs`).
 
@@ -133,10 +135,13 @@ class DenseIndex:
             count, padding bits of the references must be zero, and queries
             with padding bits set are rejected by :meth:`search`.
           ref_chunk, ref_block: as for :func:`prepare_refs`.
+          query_batch: queries per compiled call of :meth:`search` (the
+            attribute; as for :func:`flash_match`).
         """
-        return prepare_refs(
+        index = prepare_refs(
             packed_refs, ref_chunk=ref_chunk, ref_block=ref_block, frame_size=frame_size
         )
+        return replace(index, query_batch=query_batch)
 
     @property
     def n_pixels(self) -> int:
@@ -146,31 +151,41 @@ class DenseIndex:
         return int(self.frame_size[0]) * int(self.frame_size[1])
 
     def search(
-        self,
-        queries,
-        *,
-        k: int | None = None,
-        rac: bool = True,
-        frame_size=None,
-        query_batch: int = 256,
+        self, queries, *, k: int | None = None, rac: bool = True
     ) -> tuple[jax.Array, jax.Array]:
-        """Best reference(s) of every query: :func:`flash_match` on this index.
+        """Best reference(s) of every query (:mod:`flash_jax.search.index`): :func:`flash_match`.
 
         Args:
           queries: uint32 ``(n_query, n_words)`` packed query frames.
           k: None for the best match (results ``(n_query,)``), an int for the
             ``k`` best in rank order (``(n_query, k)``).
           rac: apply Reference Activity Compensation.
-          frame_size: the queries' ``(width, height)`` when known: a
-            different one than the index's raises ValueError.
-          query_batch: queries per compiled call.
 
         Returns:
           ``(indices, scores)``: int32 and float32 JAX arrays.
         """
-        return flash_match(
-            queries, self, rac=rac, top_k=k, query_batch=query_batch, frame_size=frame_size
-        )
+        return flash_match(queries, self, rac=rac, k=k, query_batch=self.query_batch)
+
+    def ranked(self, queries, *, k: int, rac: bool):
+        """Exact winners ``(s, m, idx)`` of every query, int64 numpy ``(n_query, k)`` each.
+
+        The contract of :mod:`flash_jax.search.index`; checks as :meth:`search`.
+        """
+        queries, index, rac, k, query_batch = _checked(
+            queries, self, rac=rac, k=k, query_batch=self.query_batch, ref_chunk=512,
+            frame_size=None,
+        )  # fmt: skip
+        n_query = queries.shape[0]
+        out = tuple(np.zeros((n_query, k), np.int64) for _ in range(3))
+        if n_query == 0:
+            return out
+        wide = ranking.needs_wide(index.n_words * 32)
+        blocks, lanes = _batches(queries, query_batch)
+        for start, valid, block in blocks:
+            best = _best(block, index, rac=rac, top_k=k, wide=wide, lanes=lanes)
+            for o, b in zip(out, best, strict=True):
+                o[start : start + valid] = np.asarray(b).reshape(-1, k)[:valid]
+        return out
 
     @property
     def n_words(self) -> int:
@@ -198,9 +213,6 @@ class DenseIndex:
         return np.concatenate(flat)[: self.n_refs]
 
 
-PreparedRefs = DenseIndex  # the old name
-
-
 def prepare_refs(
     refs, *, ref_chunk: int = 512, ref_block: int = _BLOCK_REFS, frame_size=None
 ) -> DenseIndex:
@@ -210,7 +222,7 @@ def prepare_refs(
       refs: uint32 ``(n_ref, n_words)`` packed reference frames (numpy or a
         JAX array; a numpy database is copied to the device block by block).
       ref_chunk: references per scan step of the batched kernel, a power of
-        two (default 512, the best measured on CPU for 175-word frames; it is
+        two (default 512, see ``experiments/results/search_notes.md``; it is
         capped at the database size rounded up to a power of two; memory per
         step is ``query_batch * ref_chunk * 4`` bytes).
       ref_block: at most this many references per block, a power of two
@@ -338,7 +350,8 @@ def _flat_overlaps(acc, *, lanes: bool):
 
     Kept separate on purpose: the scan carries the raw uint32 accumulators, and
     this cast + reshape runs on them in the next step. Casting or reshaping
-    before the carry made XLA compile the popcount loop ~7x slower.
+    before the carry made XLA compile a slower popcount loop
+    (``experiments/results/search_notes.md``).
     """
     if lanes:
         chunk, n_blocks, n_lanes = acc.shape
@@ -460,8 +473,8 @@ def _block_overlaps(queries, ref_words):
     """uint32 ``(n_q, n_rows, row)`` overlaps of few queries with a whole block, in one loop.
 
     A separate computation on purpose: as the only operation of its program,
-    XLA:CPU splits this loop over the cores and it runs at the memory
-    bandwidth (~2.5x the same loop inside a scan, which runs on one thread).
+    XLA:CPU splits this loop over the cores (inside a scan it runs on one
+    thread; ``experiments/results/search_notes.md``).
     """
     _TRACE_COUNT["search"] += 1  # runs at trace time only: counts compilations
     n_chunks, per_chunk, width, row = ref_words.shape
@@ -535,41 +548,17 @@ def _batches(queries, query_batch: int):
     return out, lanes
 
 
-def _checked(queries, refs, *, rac, top_k, query_batch, ref_chunk, frame_size, name="top_k"):
+def _checked(queries, refs, *, rac, k, query_batch, ref_chunk, frame_size):
     """The checks of :func:`flash_match`: ``(queries, index, rac, k, query_batch)``."""
     rac = check_flag("rac", rac)
     queries = check_packed("queries", queries)
     prepared = refs if isinstance(refs, DenseIndex) else prepare_refs(refs, ref_chunk=ref_chunk)
-    check_same_words(queries.shape[1], prepared.n_words, "the references have")
+    check_same_words(queries.shape[1], prepared.n_words, "the references have", prepared.frame_size)
     check_frame_size(frame_size, prepared.frame_size)
     check_padding("queries", queries, prepared.n_pixels, prepared.frame_size)
-    k = check_top_k(top_k, prepared.n_refs, name=name)
+    k = check_top_k(k, prepared.n_refs, name="k")
     query_batch = check_positive("query_batch", query_batch)
     return queries, prepared, rac, k, query_batch
-
-
-def ranked(queries, index: DenseIndex, *, k: int = 1, rac: bool = True, query_batch: int = 256):
-    """Exact winners ``(s, m, idx)`` of every query, int64 numpy ``(n_query, k)`` each.
-
-    ``s`` the overlap, ``m`` the RAC denominator (1 without RAC), ``idx`` the
-    reference, in rank order (:mod:`flash_jax.search.ranking`): what a merge
-    of several indexes' results needs. Checks as :func:`flash_match`.
-    """
-    queries, index, rac, k, query_batch = _checked(
-        queries, index, rac=rac, top_k=k, query_batch=query_batch, ref_chunk=512,
-        frame_size=None, name="k",
-    )  # fmt: skip
-    n_query = queries.shape[0]
-    out = tuple(np.zeros((n_query, k), np.int64) for _ in range(3))
-    if n_query == 0:
-        return out
-    wide = ranking.needs_wide(index.n_words * 32)
-    blocks, lanes = _batches(queries, query_batch)
-    for start, valid, block in blocks:
-        best = _best(block, index, rac=rac, top_k=k, wide=wide, lanes=lanes)
-        for o, b in zip(out, best, strict=True):
-            o[start : start + valid] = np.asarray(b).reshape(-1, k)[:valid]
-    return out
 
 
 def flash_match(
@@ -577,7 +566,7 @@ def flash_match(
     refs,
     *,
     rac: bool = True,
-    top_k: int | None = None,
+    k: int | None = None,
     query_batch: int = 256,
     ref_chunk: int = 512,
     frame_size=None,
@@ -596,8 +585,8 @@ def flash_match(
         :class:`DenseIndex` from :func:`prepare_refs` (reuse it across calls
         to skip the layout pass).
       rac: apply Reference Activity Compensation (default True).
-      top_k: None for the single best match; an int for the ``top_k`` best in
-        rank order (costs ``top_k`` selection passes per chunk).
+      k: None for the single best match; an int for the ``k`` best in rank
+        order (costs ``k`` selection passes per chunk).
       query_batch: queries per compiled call; the last batch is padded. Blocks
         of 8 or more queries use the queries-in-lanes layout (padded to a
         multiple of 16).
@@ -611,30 +600,30 @@ def flash_match(
 
     Returns:
       ``(indices, scores)``: int32 and float32, shape ``(n_query,)`` (or
-      ``(n_query, top_k)``), ``indices[query]`` into the references. Scores
+      ``(n_query, k)``), ``indices[query]`` into the references. Scores
       are ``S_w`` (``S`` without RAC). An empty query scores 0 everywhere and
       gets index 0 (ties -> lowest index).
 
     Raises:
       TypeError: non-uint32 input, ``rac`` not a bool, non-integer
-        ``top_k``/``query_batch``/``ref_chunk``.
+        ``k``/``query_batch``/``ref_chunk``.
       ValueError: wrong ndim, different word counts or frame sizes, padding
-        bits set, empty database, ``top_k`` larger than the database, invalid
+        bits set, empty database, ``k`` larger than the database, invalid
         batch/chunk sizes.
     """
-    queries, prepared, rac, k, query_batch = _checked(
-        queries, refs, rac=rac, top_k=top_k, query_batch=query_batch, ref_chunk=ref_chunk,
+    queries, prepared, rac, k_checked, query_batch = _checked(
+        queries, refs, rac=rac, k=k, query_batch=query_batch, ref_chunk=ref_chunk,
         frame_size=frame_size,
     )  # fmt: skip
     n_query = queries.shape[0]
-    out_shape = (n_query,) if top_k is None else (n_query, k)
+    out_shape = (n_query,) if k is None else (n_query, k_checked)
     if n_query == 0:
         return jnp.zeros(out_shape, jnp.int32), jnp.zeros(out_shape, jnp.float32)
     wide = ranking.needs_wide(prepared.n_words * 32)
     blocks, lanes = _batches(queries, query_batch)
     indices, scores = [], []
     for _, valid, block in blocks:
-        idx, score = _search(block, prepared, rac=rac, top_k=int(k), wide=wide, lanes=lanes)
+        idx, score = _search(block, prepared, rac=rac, top_k=k_checked, wide=wide, lanes=lanes)
         if valid < block.shape[0]:
             idx, score = idx[:valid], score[:valid]
         indices.append(idx)
@@ -643,7 +632,7 @@ def flash_match(
         indices, scores = indices[0], scores[0]
     else:
         indices, scores = jnp.concatenate(indices), jnp.concatenate(scores)
-    if indices.shape != out_shape:  # top_k=1 given explicitly: (n_query, 1)
+    if indices.shape != out_shape:  # k=1 given explicitly: (n_query, 1)
         indices, scores = indices.reshape(out_shape), scores.reshape(out_shape)
     return indices, scores
 

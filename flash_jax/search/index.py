@@ -52,9 +52,12 @@ variant that shares the laid-out arrays.
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 from .checks import check_frame_size
+
+if TYPE_CHECKING:
+    import jax
 
 __all__ = ["Index", "check_query_frame_size"]
 
@@ -72,7 +75,9 @@ class Index(Protocol):
     @property
     def frame_size(self) -> tuple[int, int] | None: ...
 
-    def search(self, queries, *, k: int | None = None, rac: bool = True):
+    def search(
+        self, queries, *, k: int | None = None, rac: bool = True
+    ) -> tuple[jax.Array, jax.Array]:
         """``(indices, scores)``: int32 and float32, ``(n_query,)`` or ``(n_query, k)``."""
         ...
 

@@ -80,10 +80,23 @@ def better(a, b, *, wide: bool):
     return gt | (eq & (a[2] < b[2]))
 
 
-def keep_better(best, new, *, wide: bool):
-    """Elementwise the better of two candidate triples (the top-1 block merge)."""
-    keep = better(best, new, wide=wide)
+def keep_better(best, new, *, wide: bool = False, before=None):
+    """Elementwise the better of two candidate triples (the top-1 block merge).
+
+    ``before(a, b)``: the comparison (True where ``a`` ranks before ``b``);
+    None = :func:`better` with ``wide``. The merges below take the same
+    argument, so another ranking (the count baselines' lower-is-better,
+    :mod:`flash_jax.search.count`) reuses them.
+    """
+    before = _comparison(before, wide)
+    keep = before(best, new)
     return tuple(jnp.where(keep, x, y) for x, y in zip(best, new, strict=True))
+
+
+def _comparison(before, wide: bool):
+    if before is not None:
+        return before
+    return lambda a, b: better(a, b, wide=wide)
 
 
 def initial_best(n_q: int, top_k: int = 1):
@@ -191,59 +204,71 @@ def best_by_index(s, m, idx, *, wide: bool):
 # --------------------------------------------------------------------------- top-k
 
 
-def tree_best(cand, *, wide: bool):
-    """Best candidate along the last axis (length a power of two) by pairwise halving."""
-    s, m, i = cand
-    while s.shape[-1] > 1:
-        h = s.shape[-1] // 2
-        lo = (s[..., :h], m[..., :h], i[..., :h])
-        hi = (s[..., h:], m[..., h:], i[..., h:])
-        take_lo = better(lo, hi, wide=wide)
-        s, m, i = (jnp.where(take_lo, x, y) for x, y in zip(lo, hi, strict=True))
-    return s[..., 0], m[..., 0], i[..., 0]
+NO_CANDIDATE = (-1, 1, INVALID_INDEX)  #: the Flash "no candidate" triple (padding)
 
 
-def top_k(cand, k: int, *, wide: bool):
+def tree_best(cand, *, wide: bool = False, before=None):
+    """Best candidate along the last axis (length a power of two) by pairwise halving.
+
+    ``cand``: a tuple of fields, the last one the reference index; ``before``
+    as for :func:`keep_better`.
+    """
+    before = _comparison(before, wide)
+    while cand[0].shape[-1] > 1:
+        h = cand[0].shape[-1] // 2
+        lo = tuple(x[..., :h] for x in cand)
+        hi = tuple(x[..., h:] for x in cand)
+        take_lo = before(lo, hi)
+        cand = tuple(jnp.where(take_lo, x, y) for x, y in zip(lo, hi, strict=True))
+    return tuple(x[..., 0] for x in cand)
+
+
+def top_k(cand, k: int, *, wide: bool = False, before=None, worst=NO_CANDIDATE):
     """The ``k`` best of flat candidates (length a power of two) in rank order, each ``(k,)``.
 
-    Removes the winner round by round; the rounds are a ``fori_loop`` (one
-    traced body), so compile time does not grow with ``k``.
+    Removes the winner round by round (its first field set to that of
+    ``worst``, the "no candidate" of the ranking, which ranks it after every
+    real candidate); the rounds are a
+    ``fori_loop`` (one traced body), so compile time does not grow with ``k``.
+    ``before`` as for :func:`keep_better`.
     """
-    s, m, i = cand
-    out = (
-        jnp.full((k,), -1, jnp.int32),
-        jnp.ones((k,), jnp.int32),
-        jnp.full((k,), INVALID_INDEX, jnp.int32),
-    )
+    before = _comparison(before, wide)
+    first, *rest = cand
+    out = tuple(jnp.full((k,), w, x.dtype) for x, w in zip(cand, worst, strict=True))
+    removed = jnp.asarray(worst[0], first.dtype)
 
     def round_(r, state):
-        s, out = state
-        best = tree_best((s, m, i), wide=wide)
+        first, out = state
+        best = tree_best((first, *rest), before=before)
         out = tuple(o.at[r].set(b) for o, b in zip(out, best, strict=True))
-        return jnp.where(i == best[2], -1, s), out
+        return jnp.where(rest[-1] == best[-1], removed, first), out
 
-    _, out = lax.fori_loop(0, k, round_, (s, out))
+    _, out = lax.fori_loop(0, k, round_, (first, out))
     return out
 
 
-def pad_pow2(cand):
-    """Flat candidates padded with ``(-1, 1, INVALID_INDEX)`` to a power-of-two length."""
+def pad_pow2(cand, fill=NO_CANDIDATE):
+    """Flat candidates padded with ``fill`` (default ``(-1, 1, INVALID_INDEX)``) to a
+    power-of-two length."""
     n = cand[0].shape[-1]
     extra = next_pow2(n) - n
     if extra == 0:
         return cand
-    fill = (-1, 1, INVALID_INDEX)
     return tuple(
         jnp.concatenate([x, jnp.full((extra,), f, x.dtype)])
         for x, f in zip(cand, fill, strict=True)
     )
 
 
-def merge_top_k(best, cand, *, k: int, wide: bool):
-    """One query's running top-k ``best`` (each ``(k,)``) merged with flat candidates."""
-    new = top_k(pad_pow2(cand), k, wide=wide)
-    merged = pad_pow2(tuple(jnp.concatenate([x, y]) for x, y in zip(best, new, strict=True)))
-    return top_k(merged, k, wide=wide)
+def merge_top_k(best, cand, *, k: int, wide: bool = False, before=None, worst=NO_CANDIDATE):
+    """One query's running top-k ``best`` (each ``(k,)``) merged with flat candidates.
+
+    ``before`` and ``worst`` as for :func:`top_k`.
+    """
+    options = {"wide": wide, "before": before, "worst": worst}
+    new = top_k(pad_pow2(cand, worst), k, **options)
+    merged = pad_pow2(tuple(jnp.concatenate([x, y]) for x, y in zip(best, new, strict=True)), worst)
+    return top_k(merged, k, **options)
 
 
 def merge_sorted(lists, k: int, *, wide: bool):

@@ -22,17 +22,18 @@ winners as exact triples ``(S, M, index)`` in rank order (``S = |Q AND R|``,
 ``all_gather``-ed and merged by :func:`flash_jax.search.ranking.merge_sorted`
 (integer cross-multiplication, then the lowest global index). Shards are
 contiguous, so the ``D``-way merge of the ranked lists is the global ranking:
-results (indices and float32 scores, ``top_k`` included) are identical to
+results (indices and float32 scores, top-k included) are identical to
 :func:`flash_jax.flash_match` on one device, bit for bit, including ties
 across shard boundaries. The merged result is replicated; it is returned as an
 array on the first local device.
 
-:class:`ShardedIndex` wraps *any* index the same way without ``shard_map``:
-one index per device (a slice of the dense frames, of the transposed
-bit-rows, or a :class:`~flash_jax.search.HybridIndex` with its own layout
-choice), each asked, in its own host thread when the shards are on several
-devices, for its exact ranked triples (:func:`ranked_winners`), merged on the
-host with the one rule of :mod:`flash_jax.search.ranking`.
+:class:`ShardedIndex` wraps *any* index the same way without ``shard_map``
+(as faiss's ``IndexShards``): one index per device (a slice of the dense
+frames, of the transposed bit-rows, a :class:`~flash_jax.search.HybridIndex`
+with its own layout choice, or any object with the ``n_refs`` and ``ranked``
+of :class:`flash_jax.search.Index`), each asked, in its own host thread when
+the shards are on several devices, for its exact ranked triples, merged on
+the host with the one rule of :mod:`flash_jax.search.ranking`.
 
 Conventions are those of :mod:`flash_jax.search`: scores are higher is better,
 ``indices[query]`` index the full (unsharded) database, ties go to the lowest
@@ -73,7 +74,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
@@ -87,7 +88,6 @@ from .checks import (
     check_database,
     check_devices,
     check_flag,
-    check_frame_size,
     check_packed,
     check_positive,
     check_same_words,
@@ -96,16 +96,13 @@ from .checks import (
 )
 from .compiled import Compiled
 from .dense import LANES, LANES_FROM, DenseIndex, prepare_refs, search_block
-from .dense import ranked as dense_ranked
-from .hybrid import DECISION_BATCH, HybridIndex
+from .hybrid import HybridIndex
 from .transposed import TransposedIndex
-from .transposed import ranked as transposed_ranked
 
 __all__ = [
     "SHARD_LAYOUTS",
     "ShardedIndex",
     "ShardedRefs",
-    "ranked_winners",
     "shard_refs",
     "sharded_match",
 ]
@@ -119,7 +116,7 @@ class ShardedRefs:
 
     Attributes:
       words: uint32 ``(D, n_chunks, chunk // row, padded_words, row)``, shard
-        ``d`` of the :class:`~flash_jax.search.PreparedRefs` layout on device
+        ``d`` of the :class:`~flash_jax.search.DenseIndex` layout on device
         ``d``, sharded over ``mesh`` along axis 0.
       popcounts: int32 ``(D, n_chunks, chunk)``, ``|R|`` per reference.
       shard_sizes: int32 ``(D,)``, real references per shard (the rest is masked).
@@ -252,7 +249,7 @@ def sharded_match(
     sharded: ShardedRefs,
     *,
     rac: bool = True,
-    top_k: int | None = None,
+    k: int | None = None,
     query_batch: int = 256,
 ) -> tuple[jax.Array, jax.Array]:
     """Best reference(s) for every query over a sharded database; equals :func:`flash_match`.
@@ -262,7 +259,7 @@ def sharded_match(
         every process).
       sharded: a :class:`ShardedRefs` from :func:`shard_refs`.
       rac: apply Reference Activity Compensation (default True).
-      top_k: None for the single best match; an int for the ``top_k`` best in
+      k: None for the single best match; an int for the ``k`` best in
         exact rank order (supported exactly: each shard finds its top ``k``,
         a ``D``-way exact merge takes the global top ``k``).
       query_batch: queries per compiled call (last batch padded), as in
@@ -270,14 +267,14 @@ def sharded_match(
 
     Returns:
       ``(indices, scores)``: int32 and float32, shape ``(n_query,)`` (or
-      ``(n_query, top_k)``), ``indices[query]`` into the full database, on the
+      ``(n_query, k)``), ``indices[query]`` into the full database, on the
       first local device; identical to ``flash_match(queries, refs, rac=rac,
-      top_k=top_k)`` bit for bit.
+      k=k)`` bit for bit.
 
     Raises:
       TypeError: non-uint32 queries or ``sharded`` not a :class:`ShardedRefs`.
-      ValueError: wrong ndim, different word counts, invalid ``top_k`` or
-        ``top_k`` larger than the database, invalid ``query_batch``.
+      ValueError: wrong ndim, different word counts, invalid ``k`` or
+        ``k`` larger than the database, invalid ``query_batch``.
     """
     if not isinstance(sharded, ShardedRefs):
         raise TypeError(
@@ -286,10 +283,10 @@ def sharded_match(
     rac = check_flag("rac", rac)
     queries = check_packed("queries", queries)
     check_same_words(queries.shape[1], sharded.n_words, "the references have")
-    k = check_top_k(top_k, sharded.n_refs)
+    kk = check_top_k(k, sharded.n_refs, name="k")
     query_batch = check_positive("query_batch", query_batch)
     n_query = int(queries.shape[0])
-    out_shape = (n_query,) if top_k is None else (n_query, int(k))
+    out_shape = (n_query,) if k is None else (n_query, kk)
     first = sharded.mesh.local_devices[0]
     if n_query == 0:
         zeros = functools.partial(jnp.zeros, out_shape, device=first)
@@ -316,7 +313,7 @@ def sharded_match(
             sharded.offsets,
             mesh=sharded.mesh,
             rac=bool(rac),
-            top_k=int(k),
+            top_k=kk,
             wide=wide,
             lanes=lanes,
             on_cpu=cpu,
@@ -333,44 +330,6 @@ def sharded_match(
 
 SHARD_LAYOUTS = ("dense", "transposed", "hybrid")  #: the ``layout`` names of ShardedIndex.build
 _BUILDERS = {"dense": DenseIndex, "transposed": TransposedIndex, "hybrid": HybridIndex}
-
-
-def ranked_winners(index, queries: np.ndarray, *, k: int, rac: bool):
-    """Exact winners ``(s, m, idx)`` of ``queries`` in ``index``: int64 numpy ``(n_query, k)``.
-
-    What a merge of several indexes' results needs (the float32 scores alone
-    do not rank exactly). ``index`` is a :class:`~flash_jax.search.DenseIndex`,
-    a :class:`~flash_jax.search.TransposedIndex`, a
-    :class:`~flash_jax.search.HybridIndex` (ranked in the layout its own cost
-    model picks per batch of ``DECISION_BATCH`` queries, top-k on the dense
-    layout, as its ``search(layout="auto")`` does), or any object with a
-    method ``ranked(queries, *, k, rac)`` returning the same triples.
-    ``queries`` are checked by the layout.
-
-    Raises:
-      TypeError: another kind of index.
-    """
-    if isinstance(index, DenseIndex):
-        return dense_ranked(queries, index, k=k, rac=rac)
-    if isinstance(index, TransposedIndex):
-        return transposed_ranked(queries, index, k=k, rac=rac)
-    if isinstance(index, HybridIndex):
-        parts = []
-        for start, stop, chosen in index.plan(queries, k=k, query_batch=DECISION_BATCH):
-            block = queries[start:stop]
-            if chosen == "transposed":
-                parts.append(transposed_ranked(block, index.transposed, k=k, rac=rac))
-            else:
-                parts.append(dense_ranked(block, index.dense, k=k, rac=rac))
-        return tuple(np.concatenate(col) for col in zip(*parts, strict=True))
-    method = getattr(index, "ranked", None)
-    if not callable(method):
-        raise TypeError(
-            "a sharded index needs exact (s, m, idx) winners from each shard: a DenseIndex, "
-            f"TransposedIndex, HybridIndex or an index with a ranked() method, got "
-            f"{type(index).__name__}"
-        )
-    return method(queries, k=k, rac=rac)
 
 
 def _shard_sizes(n_refs: int, n_devices: int, shard_sizes) -> list[int]:
@@ -392,26 +351,43 @@ def _shard_sizes(n_refs: int, n_devices: int, shard_sizes) -> list[int]:
     return sizes
 
 
+def _check_shard(shard) -> None:
+    """TypeError unless ``shard`` gives exact winners (``n_refs`` and ``ranked``)."""
+    if not callable(getattr(shard, "ranked", None)) or not hasattr(shard, "n_refs"):
+        raise TypeError(
+            "a sharded index needs exact (s, m, idx) winners from each shard: an index "
+            "with n_refs and a ranked(queries, *, k, rac) method (flash_jax.search.Index), "
+            f"got {type(shard).__name__}"
+        )
+    if getattr(shard, "higher_is_better", True) is not True:
+        raise TypeError(
+            f"a sharded index merges Flash rankings (higher is better); "
+            f"{type(shard).__name__} ranks lower first"
+        )
+
+
 @dataclass(frozen=True)
 class ShardedIndex:
     """Any index split over several devices: contiguous shards, one index per device.
 
-    Shard ``d`` holds references ``offsets[d] .. offsets[d] + shards[d].n_refs
-    - 1`` as an index of its own (dense frames, transposed bit-rows, or both
-    with their own layout choice), every array of it on ``devices[d]``.
-    :meth:`search` asks every shard for its exact ranked winners ``(S, M,
-    local index)`` (:func:`ranked_winners`), offsets the indices to global
-    ones and merges the per-shard lists with the one rule of
-    :mod:`flash_jax.search.ranking` (:func:`~flash_jax.search.ranking.host_rank`:
-    exact ``S / M``, ties to the lowest global index), so the results,
-    top-k included, equal one index over the whole database bit for bit.
+    Satisfies :class:`flash_jax.search.Index`. Shard ``d`` holds references
+    ``offsets[d] .. offsets[d] + shards[d].n_refs - 1`` as an index of its
+    own (dense frames, transposed bit-rows, both with their own layout
+    choice, or any object with ``n_refs`` and the ``ranked`` method of the
+    index contract), every array of it on ``devices[d]``. :meth:`ranked`
+    asks every shard for its exact ranked winners ``(S, M, local index)``,
+    offsets the indices to global ones and merges the per-shard lists with
+    the one rule of :mod:`flash_jax.search.ranking`
+    (:func:`~flash_jax.search.ranking.host_rank`: exact ``S / M``, ties to the
+    lowest global index), so the results, top-k included, equal one index
+    over the whole database bit for bit.
 
-    Concurrency: with shards on several devices each shard is searched in its
-    own host thread, so every device's work is dispatched before any result is
+    Concurrency: with ``concurrent`` each shard is searched in its own host
+    thread, so every device's work is dispatched before any result is
     awaited, and a layout that ranks on the host (the transposed index on CPU)
     overlaps its host work with the other shards' device work (JAX and the
-    numpy kernels release the GIL). With one device the shards are searched
-    in turn. Memory: the sum of the shards' layouts, each on its device (see
+    numpy kernels release the GIL); otherwise the shards are searched in
+    turn. Memory: the sum of the shards' layouts, each on its device (see
     the layout's docstring); a search holds ``k`` triples per query and shard
     on the host.
 
@@ -422,8 +398,10 @@ class ShardedIndex:
       frame_words: words per packed frame.
       frame_size: ``(width, height)`` when built with one, else None.
       layout: the shards' layout: ``"dense"``, ``"transposed"``, ``"hybrid"``,
-        or the name of the index class given to :meth:`build`.
+        or the name of the shards' class.
       devices: the device of each shard (None where not known).
+      concurrent: search the shards in one thread each; None = when they
+        are on more than one device.
     """
 
     shards: tuple
@@ -433,6 +411,50 @@ class ShardedIndex:
     frame_size: tuple[int, int] | None = None
     layout: str = "dense"
     devices: tuple | None = None
+    concurrent: bool | None = field(default=None)
+
+    def __post_init__(self):
+        for shard in self.shards:
+            _check_shard(shard)
+        if self.concurrent is not None:
+            object.__setattr__(self, "concurrent", check_flag("concurrent", self.concurrent))
+
+    @classmethod
+    def from_shards(
+        cls, shards: Sequence, *, frame_size=None, devices=None, concurrent: bool | None = None
+    ) -> ShardedIndex:
+        """A sharded index over existing indexes, in reference order (faiss ``IndexShards``).
+
+        Args:
+          shards: indexes with ``n_refs``, ``n_words`` and ``ranked`` (the
+            contract of :mod:`flash_jax.search.index`), all of the same
+            ``n_words``; shard ``d`` holds the references after those of
+            shards ``0 .. d - 1``.
+          frame_size, devices, concurrent: as the attributes.
+
+        Raises:
+          TypeError: a shard without exact winners. ValueError: no shard, or
+          shards of different word counts.
+        """
+        shards = tuple(shards)
+        if not shards:
+            raise ValueError("shards is empty: give at least one index")
+        for shard in shards:
+            _check_shard(shard)
+        words = {int(shard.n_words) for shard in shards}
+        if len(words) != 1:
+            raise ValueError(f"the shards have different words per frame: {sorted(words)}")
+        offsets = tuple(int(x) for x in np.cumsum([0] + [s.n_refs for s in shards[:-1]]))
+        return cls(
+            shards=shards,
+            offsets=offsets,
+            n_refs=int(sum(s.n_refs for s in shards)),
+            frame_words=words.pop(),
+            frame_size=None if frame_size is None else (int(frame_size[0]), int(frame_size[1])),
+            layout=type(shards[0]).__name__,
+            devices=None if devices is None else tuple(devices),
+            concurrent=concurrent,
+        )
 
     @classmethod
     def build(
@@ -444,6 +466,7 @@ class ShardedIndex:
         devices: Sequence[jax.Device] | None = None,
         shard_sizes: Sequence[int] | None = None,
         index_options: dict | None = None,
+        concurrent: bool | None = None,
     ) -> ShardedIndex:
         """Split ``packed_refs`` into contiguous shards, one per device, and build each there.
 
@@ -456,8 +479,7 @@ class ShardedIndex:
             device holds the bit-rows of its references), ``"hybrid"``
             (:class:`~flash_jax.search.HybridIndex`: both, and each shard
             calibrates its own layout choice), or an index class with
-            ``build(packed, *, frame_size)`` and a ``ranked`` method
-            (:func:`ranked_winners`).
+            ``build(packed, *, frame_size)`` and a ``ranked`` method.
           devices: the devices, in shard order (default: ``jax.devices()``).
             Without ``shard_sizes`` the shards have ``ceil(n_ref / D)``
             references (the last ones fewer) and a database smaller than the
@@ -467,10 +489,12 @@ class ShardedIndex:
           index_options: keyword arguments for every shard's ``build`` (e.g.
             ``{"cost_model": model}`` for hybrid shards, which otherwise
             calibrate their own choice at their first search).
+          concurrent: as the attribute.
 
         Raises:
           TypeError: non-uint32 input, an unknown index class, bad ``shard_sizes``,
-            ``index_options`` that is not a dict.
+            ``index_options`` that is not a dict, ``concurrent`` not None or
+            a bool, shards without exact winners.
           ValueError: wrong shape, empty database, unknown ``layout`` name,
             empty or repeated ``devices``, ``shard_sizes`` of the wrong length
             or sum or with a size below 1, and what the layout's build raises.
@@ -484,6 +508,8 @@ class ShardedIndex:
             builder, name = layout, layout.__name__
         else:
             raise TypeError(f"layout must be a layout name or an index class, got {layout!r}")
+        if concurrent is not None:
+            concurrent = check_flag("concurrent", concurrent)
         refs = check_database("packed_refs", packed_refs)
         devices = check_devices(devices)
         sizes = _shard_sizes(int(refs.shape[0]), len(devices), shard_sizes)
@@ -508,39 +534,36 @@ class ShardedIndex:
             frame_size=None if frame_size is None else (int(frame_size[0]), int(frame_size[1])),
             layout=name,
             devices=tuple(devices[: len(shards)]),
+            concurrent=concurrent,
         )
 
     @property
     def n_words(self) -> int:
         return int(self.frame_words)
 
-    def search(
-        self, queries, *, k: int | None = None, rac: bool = True, frame_size=None,
-        concurrent: bool | None = None,
-    ) -> tuple[jax.Array, jax.Array]:  # fmt: skip
-        """Best reference(s) of every query over all shards (see :meth:`DenseIndex.search`).
-
-        ``k``, ``rac``, ``frame_size`` and the results as for
-        :meth:`flash_jax.search.DenseIndex.search` (identical results, indices
-        into the whole database). ``concurrent``: search the shards in one
-        thread each (None: when they are on more than one device).
-        """
+    def _checked(self, queries, k, rac):
         rac = check_flag("rac", rac)
         queries = np.asarray(check_packed("queries", queries))
         check_same_words(queries.shape[1], self.n_words, "the index has")
-        check_frame_size(frame_size, self.frame_size)
-        kk = check_top_k(k, self.n_refs, name="k")
+        return queries, check_top_k(k, self.n_refs, name="k"), rac
+
+    def ranked(self, queries, *, k: int, rac: bool):
+        """Exact winners ``(s, m, idx)`` over all shards, int64 numpy ``(n_query, k)`` each.
+
+        The contract of :mod:`flash_jax.search.index`, indices into the whole
+        database.
+        """
+        queries, k, rac = self._checked(queries, k, rac)
+        return self._merged(queries, k, rac)
+
+    def _merged(self, queries, kk: int, rac: bool):
+        concurrent = self.concurrent
         if concurrent is None:
             concurrent = self.devices is not None and len(set(self.devices)) > 1
-        concurrent = check_flag("concurrent", concurrent) and len(self.shards) > 1
+        concurrent = concurrent and len(self.shards) > 1
         n_query = queries.shape[0]
-        out_shape = (n_query,) if k is None else (n_query, kk)
         jobs = [(shard, min(kk, shard.n_refs)) for shard in self.shards]
-        if kk == 1:  # hybrid shards calibrate their choice here, not timed against each other
-            for shard in self.shards:
-                if isinstance(shard, HybridIndex) and n_query:
-                    shard.model()
-        run = lambda job: ranked_winners(job[0], queries, k=job[1], rac=rac)  # noqa: E731
+        run = lambda job: job[0].ranked(queries, k=job[1], rac=rac)  # noqa: E731
         if concurrent:
             with ThreadPoolExecutor(max_workers=len(jobs)) as pool:
                 lists = list(pool.map(run, jobs))
@@ -550,9 +573,22 @@ class ShardedIndex:
         m = np.concatenate([lst[1] for lst in lists], axis=1)
         idx = np.concatenate([lst[2] + off for lst, off in zip(lists, self.offsets)], axis=1)
         best = [ranking.host_rank(s[q], m[q], idx[q], kk) for q in range(n_query)]
-        s, m, idx = (
+        return tuple(
             np.array([b[f] for b in best], np.int64).reshape(n_query, kk) for f in range(3)
         )
+
+    def search(
+        self, queries, *, k: int | None = None, rac: bool = True
+    ) -> tuple[jax.Array, jax.Array]:
+        """Best reference(s) of every query over all shards (:mod:`flash_jax.search.index`).
+
+        Identical results to one index over the whole database; indices into
+        the whole database.
+        """
+        queries, kk, rac = self._checked(queries, k, rac)
+        n_query = queries.shape[0]
+        out_shape = (n_query,) if k is None else (n_query, kk)
+        s, m, idx = self._merged(queries, kk, rac)
         q_pop = np.bitwise_count(queries).sum(axis=1, dtype=np.int64)
         score = ranking.host_scores(s, m, q_pop, rac=rac)
         return (

@@ -52,22 +52,18 @@ rows; ``N'``: ``N`` rounded up to the blocks, less than 512 more per block):
 * building: each block is allocated once on the device and filled in place
   (its buffer donated to the program that transposes the next 65,536
   references), so no host copy of the rows exists; the transient is one part
-  in flight (the part's frames, its bit-rows and the program's scratch:
-  ~0.15 GB at 175 words), independent of ``N``. Measured at ``N = 10^6``
-  (``experiments/results/memory/layouts_1e6.md``): the build's peak is the
-  index plus the database plus ~0.3x the packed size of runtime and scratch
-  (it was ~1x more while the rows were built on the host and copied);
+  in flight (65,536 frames, their bit-rows and the program's scratch),
+  independent of ``N``;
 * a search: ~1 byte per block reference and query of scratch.
 
-Design notes and measurements: ``experiments/results/transposed/design.md``
-and ``experiments/transposed_profile.py``.
+Design notes and measurements: ``experiments/results/search_notes.md``.
 """
 
 from __future__ import annotations
 
 import collections
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import jax
 import jax.numpy as jnp
@@ -88,6 +84,7 @@ from .checks import (
     frame_pixels,
     next_pow2,
 )
+from .choice import CostModel, measured_model
 from .compiled import Compiled, default_on_cpu, on_cpu
 from .transposed_programs import (
     FILTER_SLACK,
@@ -99,10 +96,11 @@ from .transposed_programs import (
     filter_kernel,
     initial_best,
     position_refs,
+    recount,
     resolve_kernel,
 )
 
-__all__ = ["TransposedIndex", "build_transposed_index", "ranked", "transposed_match"]
+__all__ = ["TransposedIndex", "build_transposed_index", "transposed_match"]
 
 _BUILD_BLOCK = 65536  # references transposed per call while building
 
@@ -141,40 +139,84 @@ class TransposedIndex:
     chunk: int
     ref_popcounts: np.ndarray
     frame_size: tuple[int, int] | None = None
+    query_batch: int = 1
+    host_ranking: bool | None = None
+    cost_model: CostModel | None = field(default=None, compare=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "query_batch", check_positive("query_batch", self.query_batch))
+        if self.host_ranking is not None and not isinstance(self.host_ranking, bool | np.bool_):
+            raise TypeError(f"host_ranking must be None, True or False, got {self.host_ranking!r}")
+        if self.cost_model is not None and not isinstance(self.cost_model, CostModel):
+            raise TypeError(
+                f"cost_model must be a CostModel or None, got {type(self.cost_model).__name__}"
+            )
 
     @classmethod
-    def build(cls, packed_refs, *, frame_size=None, ref_chunk: int = 1 << 21) -> TransposedIndex:
-        """Same as :func:`build_transposed_index`."""
-        return build_transposed_index(packed_refs, frame_size=frame_size, ref_chunk=ref_chunk)
-
-    def search(
-        self,
-        queries,
+    def build(
+        cls,
+        packed_refs,
         *,
-        k: int | None = None,
-        rac: bool = True,
         frame_size=None,
+        ref_chunk: int = 1 << 21,
         query_batch: int = 1,
         host_ranking: bool | None = None,
-        cost_model=None,
-    ) -> tuple[jax.Array, jax.Array]:
-        """Best reference(s) of every query: :func:`transposed_match` on this index.
+        cost_model: CostModel | None = None,
+    ) -> TransposedIndex:
+        """:func:`build_transposed_index`, with the search options fixed as attributes.
 
-        ``k``, ``rac``, ``frame_size`` and the results as for
-        :meth:`flash_jax.search.DenseIndex.search` (identical results);
-        ``query_batch``, ``host_ranking`` and ``cost_model`` as for
+        ``query_batch``, ``host_ranking`` and ``cost_model`` are those of
+        :func:`transposed_match`; :meth:`search` and :meth:`ranked` use them.
+        """
+        query_batch = check_positive("query_batch", query_batch)  # before the (long) build
+        index = build_transposed_index(packed_refs, frame_size=frame_size, ref_chunk=ref_chunk)
+        return replace(
+            index, query_batch=query_batch, host_ranking=host_ranking, cost_model=cost_model
+        )
+
+    def search(
+        self, queries, *, k: int | None = None, rac: bool = True
+    ) -> tuple[jax.Array, jax.Array]:
+        """Best reference(s) of every query (the index contract): :func:`transposed_match`.
+
+        Identical results to :meth:`flash_jax.search.DenseIndex.search`; the
+        attributes ``query_batch``, ``host_ranking`` and ``cost_model`` as for
         :func:`transposed_match`.
         """
         return transposed_match(
             queries,
             self,
             rac=rac,
-            top_k=k,
-            query_batch=query_batch,
-            host_ranking=host_ranking,
-            frame_size=frame_size,
-            cost_model=cost_model,
+            k=k,
+            query_batch=self.query_batch,
+            host_ranking=self.host_ranking,
+            cost_model=self.cost_model,
         )
+
+    def ranked(self, queries, *, k: int, rac: bool):
+        """Exact winners ``(s, m, idx)``, int64 numpy ``(n_query, k)`` each (the index contract).
+
+        Checks as :func:`transposed_match`.
+        """
+        k = check_top_k(k, self.n_refs, name="k")
+        top = None if k == 1 else k  # the top-1 ranking is the faster path
+        prepared = _prepare_queries(
+            queries, self, k=top, query_batch=self.query_batch,
+            host_ranking=self.host_ranking, frame_size=None, rac=rac,
+        )  # fmt: skip
+        if isinstance(prepared[0], jax.Array):
+            return tuple(np.zeros((0, k), np.int64) for _ in range(3))
+        rac, _, host, jobs, q_pop = prepared
+        n_query = len(q_pop)
+        if host:
+            best = _match_host(jobs, self, rac=rac, n_query=n_query, k=top, model=self.cost_model)
+            return tuple(b.reshape(n_query, k) for b in best)
+        out = tuple(np.zeros((n_query, 1), np.int64) for _ in range(3))
+        for members, ids, blk_pop in jobs:
+            best, _ = _search_device(ids, blk_pop, self, rac=rac)
+            for o, b in zip(out, best, strict=True):
+                o[members, 0] = np.asarray(b)[: len(members)]
+        return out
 
     @property
     def n_words(self) -> int:
@@ -201,8 +243,7 @@ def _transpose_bits_impl(refs):
     """uint32 ``(32 M, n_words)`` frames -> ``(32 n_words, M)`` bit-rows.
 
     Bit ``j`` of ``out[p, m]`` is pixel ``p`` of frame ``32 m + j`` (a 32-term
-    OR chain per output word, vectorised along ``m``; ~6x the numpy
-    unpack/transpose/pack it replaced).
+    OR chain per output word, vectorised along ``m``).
     """
     n, n_words = refs.shape
     x = refs.reshape(n // 32, 32, n_words).transpose(2, 1, 0)  # (n_words, 32, M)
@@ -359,23 +400,8 @@ def _host_affordable(k: int, n_cand: int, rows: int, n_segments: int, model, n_w
     if n_cand <= 1:
         return True
     if model is None:
-        from .choice import measured_model  # noqa: PLC0415 (choice times this module)
-
         model = measured_model(n_words=n_words)
     return model.host_affordable(k, n_cand, rows, n_segments)
-
-
-def recount(rows, pixels: np.ndarray, segs: np.ndarray) -> np.ndarray:
-    """``S`` of every reference of the segments ``segs``: ``(len(segs), 512)``, reference order.
-
-    Recounted from the bit-rows of the query's active ``pixels`` (a host view
-    of the block, ``(n_pixels + 1, J, 16)``): bit ``i`` of word ``16 j + l``
-    is reference ``512 j + 32 l + i``. Summed in the narrowest type that
-    holds ``len(pixels)`` (casting to int32 while summing was 4x slower).
-    """
-    words = rows[pixels[:, None], segs]  # (k, n, 16) uint32
-    bits = np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")  # (k, n, 512)
-    return bits.sum(axis=0, dtype=np.uint8 if len(pixels) < 256 else np.int32)
 
 
 def _denominators(pops: np.ndarray, segs: np.ndarray, q_pop: int) -> np.ndarray:
@@ -420,8 +446,7 @@ def _rank_host(launched, ids, q_pop, index: TransposedIndex, *, rac: bool, model
     (no counts are written); the host picks each query's candidate segments
     (the filter threshold of :func:`_resolve_one`), recounts their
     references from the bit-rows (a zero-copy view) and ranks them exactly.
-    This skips the ranking program and its per-op overhead
-    (``experiments/results/transposed_profile``). Without RAC the
+    This skips the ranking program and its per-op overhead. Without RAC the
     filter is exact (``S``), so only the first candidate segment is ranked.
     A block where some query has so many candidate segments that recounting
     them costs more than the device passes (:func:`_host_affordable`:
@@ -459,7 +484,8 @@ def _rank_host(launched, ids, q_pop, index: TransposedIndex, *, rac: bool, model
         pops_h = index.ref_popcounts[start : start + index.chunk]
         for q in range(n_q):
             if k_max[q] <= 0:  # no overlap anywhere: every reference ties, the first one wins
-                s, m, r = 0, 1, 0
+                s, r = 0, 0  # (with its RAC denominator, as the ranked triples state it)
+                m = max(int(index.ref_popcounts[start]), int(q_pop[q]), 1) if rac else 1
             else:
                 pixels = ids[q, : q_pop[q]]  # the active pixels (the rest pads the bucket)
                 s, m, r = _host_best(rows_h, pixels, cand[q], pops_h, int(q_pop[q]), rac=rac)
@@ -526,8 +552,9 @@ def _rank_host_top_k(launched, ids, q_pop, index: TransposedIndex, k: int, *, ra
             )
             if v <= 0:
                 fill = _lowest_outside(segs, n_valid, k)
+                fill_m = np.maximum(pops_h[fill], max(int(q_pop[q]), 1)) if rac else 1
                 s = np.concatenate([s, np.zeros_like(fill)])
-                m = np.concatenate([m, np.ones_like(fill)])
+                m = np.concatenate([m, np.ones_like(fill) * fill_m])
                 local = np.concatenate([local, fill])
             new = (s, m, start + local)
             merged = [np.concatenate([a, x]) for a, x in zip(lists[q], new, strict=True)]
@@ -536,17 +563,17 @@ def _rank_host_top_k(launched, ids, q_pop, index: TransposedIndex, k: int, *, ra
 
 
 _IN_FLIGHT = 8  # query blocks whose filters are dispatched ahead of the host ranking
-_to_device = jax.jit(lambda idx, score: (idx, score))  # both results in one dispatch (~26 us each)
+_to_device = jax.jit(lambda idx, score: (idx, score))  # both results in one dispatch
 
 
-def _match_host(jobs, index: TransposedIndex, *, rac: bool, n_query: int, top_k=None, model=None):
+def _match_host(jobs, index: TransposedIndex, *, rac: bool, n_query: int, k=None, model=None):
     """Host-ranked exact winners of ``jobs`` (``(members, ids, q_pop)`` query blocks), pipelined.
 
     The filters of up to ``_IN_FLIGHT`` blocks are dispatched ahead, so the
     device counts the next queries while the host ranks the current ones.
-    Returns numpy ``(s, m, idx)`` int64, each ``(n_query,)`` or ``(n_query, top_k)``.
+    Returns numpy ``(s, m, idx)`` int64, each ``(n_query,)`` or ``(n_query, k)``.
     """
-    shape = (n_query,) if top_k is None else (n_query, top_k)
+    shape = (n_query,) if k is None else (n_query, k)
     out = tuple(np.zeros(shape, np.int64) for _ in range(3))
     queue = collections.deque()
     for job in itertools.chain(jobs, [None] * _IN_FLIGHT):
@@ -555,20 +582,20 @@ def _match_host(jobs, index: TransposedIndex, *, rac: bool, n_query: int, top_k=
             queue.append((members, ids, q_pop, _launch_host(ids, q_pop, index, rac=rac)))
         if queue and (job is None or len(queue) > _IN_FLIGHT):
             members, ids, q_pop, launched = queue.popleft()
-            if top_k is None:
+            if k is None:
                 best = _rank_host(launched, ids, q_pop, index, rac=rac, model=model)
             else:
-                best = _rank_host_top_k(launched, ids, q_pop, index, top_k, rac=rac)
+                best = _rank_host_top_k(launched, ids, q_pop, index, k, rac=rac)
             for o, b in zip(out, best, strict=True):
                 o[members] = b[: len(members)]
     return out
 
 
-def _results(best, q_pop, *, rac: bool, top_k):
+def _results(best, q_pop, *, rac: bool, k):
     """``(indices, scores)`` as JAX arrays from exact host winners ``best = (s, m, idx)``."""
     s, m, idx = best
     idx, score = idx.astype(np.int32), ranking.host_scores(s, m, q_pop, rac=rac)
-    if len(idx) == 1 and top_k is None:  # one dispatch for both
+    if len(idx) == 1 and k is None:  # one dispatch for both
         return _to_device(idx, score)
     return jnp.asarray(idx), jnp.asarray(score)  # no compilation per query count
 
@@ -581,7 +608,7 @@ def transposed_match(
     index: TransposedIndex,
     *,
     rac: bool = True,
-    top_k: int | None = None,
+    k: int | None = None,
     query_batch: int = 1,
     host_ranking: bool | None = None,
     frame_size=None,
@@ -597,11 +624,10 @@ def transposed_match(
       queries_packed: uint32 ``(n_query, n_words)`` packed query frames.
       index: a :class:`TransposedIndex` from :func:`build_transposed_index`.
       rac: apply Reference Activity Compensation (default True).
-      top_k: None for the single best match; an int for the ``top_k`` best
+      k: None for the single best match; an int for the ``k`` best
         in rank order, as :func:`flash_jax.flash_match` returns them (host
         ranking only, i.e. an index on CPU).
-      query_batch: at most this many queries per compiled call (default 1,
-        the fastest measured: ``experiments/results/transposed/query_batch_*``;
+      query_batch: at most this many queries per compiled call (default 1;
         with the host ranking the next queries' filters are dispatched while
         the host ranks the current one). Queries are
         grouped by bucket (padded active-pixel count); a group's last block
@@ -614,30 +640,30 @@ def transposed_match(
         forces the host ranking (CPU indexes only: it reads the bit-rows
         through a zero-copy view). Both are exact and return identical
         results; the host ranking skips the device ranking program and its
-        per-op overhead (``experiments/results/transposed_profile``).
+        per-op overhead.
       frame_size: the queries' ``(width, height)`` when known (ValueError
         if the index was built for another one).
       cost_model: optional :class:`flash_jax.search.CostModel`: decides, for
         a block whose candidates spread over many segments, whether the host
         recount or the device passes rank it (both exact); None uses
         :func:`flash_jax.search.measured_model` (measured once per process,
-        about a second, when first needed).
+        when first needed).
 
     Returns:
       ``(indices, scores)``: int32 and float32 ``(n_query,)`` (``(n_query,
-      top_k)`` with ``top_k``), ``indices[query]`` into the references.
+      k)`` with ``k``), ``indices[query]`` into the references.
 
     Raises:
       TypeError: non-uint32 queries, ``index`` not a TransposedIndex,
         ``rac`` not a bool, ``host_ranking`` not None or a bool.
-      NotImplementedError: ``top_k`` with the device ranking.
+      NotImplementedError: ``k`` with the device ranking.
       ValueError: wrong shape, word count different from the index's, padding
-        bits set past ``index.n_pixels``, invalid ``query_batch``, ``top_k``
+        bits set past ``index.n_pixels``, invalid ``query_batch``, ``k``
         not in ``1 .. n_refs``, ``host_ranking=True`` with an index off the
         CPU.
     """
     prepared = _prepare_queries(
-        queries_packed, index, top_k=top_k, query_batch=query_batch,
+        queries_packed, index, k=k, query_batch=query_batch,
         host_ranking=host_ranking, frame_size=frame_size, rac=rac,
     )  # fmt: skip
     if isinstance(prepared[0], jax.Array):  # no queries: the empty result
@@ -645,8 +671,8 @@ def transposed_match(
     rac, k, host, jobs, q_pop = prepared
     n_query = len(q_pop)
     if host:
-        best = _match_host(jobs, index, rac=rac, n_query=n_query, top_k=k, model=cost_model)
-        return _results(best, q_pop, rac=rac, top_k=k)
+        best = _match_host(jobs, index, rac=rac, n_query=n_query, k=k, model=cost_model)
+        return _results(best, q_pop, rac=rac, k=k)
     out_idx = np.zeros(n_query, np.int32)
     out_score = np.zeros(n_query, np.float32)
     for members, ids, blk_pop in jobs:
@@ -658,37 +684,7 @@ def transposed_match(
     return jnp.asarray(out_idx), jnp.asarray(out_score)
 
 
-def ranked(
-    queries_packed, index: TransposedIndex, *, k: int = 1, rac: bool = True, cost_model=None
-):
-    """Exact winners ``(s, m, idx)`` of every query, int64 numpy ``(n_query, k)`` each.
-
-    ``s`` the overlap, ``m`` the RAC denominator (1 without RAC), ``idx`` the
-    reference, in rank order (:mod:`flash_jax.search.ranking`): what a merge
-    of several indexes' results needs (:class:`flash_jax.search.ShardedIndex`).
-    Checks as :func:`transposed_match`.
-    """
-    k = check_top_k(k, index.n_refs, name="k")
-    top = None if k == 1 else k  # the top-1 ranking is the faster path
-    prepared = _prepare_queries(
-        queries_packed, index, top_k=top, query_batch=1, host_ranking=None, frame_size=None, rac=rac
-    )
-    if isinstance(prepared[0], jax.Array):
-        return tuple(np.zeros((0, k), np.int64) for _ in range(3))
-    rac, _, host, jobs, q_pop = prepared
-    n_query = len(q_pop)
-    if host:
-        best = _match_host(jobs, index, rac=rac, n_query=n_query, top_k=top, model=cost_model)
-        return tuple(b.reshape(n_query, k) for b in best)
-    out = tuple(np.zeros((n_query, 1), np.int64) for _ in range(3))
-    for members, ids, blk_pop in jobs:
-        best, _ = _search_device(ids, blk_pop, index, rac=rac)
-        for o, b in zip(out, best, strict=True):
-            o[members, 0] = np.asarray(b)[: len(members)]
-    return out
-
-
-def _prepare_queries(queries_packed, index, *, top_k, query_batch, host_ranking, frame_size, rac):
+def _prepare_queries(queries_packed, index, *, k, query_batch, host_ranking, frame_size, rac):
     """Checked queries as jobs: ``(rac, k, host, jobs, q_pop)``, or the empty result."""
     if not isinstance(index, TransposedIndex):
         raise TypeError(
@@ -696,9 +692,9 @@ def _prepare_queries(queries_packed, index, *, top_k, query_batch, host_ranking,
         )
     rac = check_flag("rac", rac)
     queries = np.asarray(check_packed("queries_packed", queries_packed))
-    check_same_words(queries.shape[1], index.frame_words, "the index has")
+    check_same_words(queries.shape[1], index.frame_words, "the index has", index.frame_size)
     check_frame_size(frame_size, index.frame_size)
-    k = None if top_k is None else check_top_k(top_k, index.n_refs)
+    k = None if k is None else check_top_k(k, index.n_refs, name="k")
     query_batch = check_positive("query_batch", query_batch)
     cpu = on_cpu(index.blocks[0])
     if host_ranking is None:
@@ -711,7 +707,7 @@ def _prepare_queries(queries_packed, index, *, top_k, query_batch, host_ranking,
         raise TypeError(f"host_ranking must be None, True or False, got {host_ranking!r}")
     if k is not None and not host:
         raise NotImplementedError(
-            "top_k on the transposed index needs the host ranking (an index on CPU); "
+            "top-k on the transposed index needs the host ranking (an index on CPU); "
             "use flash_jax.flash_match for top-k on other devices"
         )
     n_query = queries.shape[0]

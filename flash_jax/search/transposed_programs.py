@@ -5,7 +5,7 @@ filter's maxima per segment of 512 references, and the device ranking (the
 first candidate segments ranked exactly with :mod:`flash_jax.search.ranking`,
 then passes for strictly better candidates). The layouts and the filter's
 guarantee are in the :mod:`flash_jax.search.transposed` docstring; the
-measurements behind each choice in ``experiments/results/transposed``.
+measurements behind each choice in ``experiments/results/search_notes.md``.
 
 Public inside the package: :func:`bucket`, :func:`position_refs`, the
 compiled programs ``filter_kernel``, ``count_kernel``, ``resolve_kernel``,
@@ -115,8 +115,7 @@ def _two_groups(rows, ids):
     """A bucket of one group padded with a second group of zero rows.
 
     Alone, the group was fused into its consumers by XLA:CPU and recomputed
-    per slice (2.7 ms instead of 0.43 ms at 1.3x10^6 references without RAC,
-    ``experiments/transposed_profile.py``).
+    per slice (``experiments/results/search_notes.md``).
     """
     pad = jnp.full((NIBBLE_ROWS,), rows.shape[0] - 1, ids.dtype)
     return jnp.concatenate([ids, pad])
@@ -149,9 +148,8 @@ def _nibble_slices(nibbles):
     ``nibbles`` is ``(groups, J, 4, 16)`` (:func:`_nibble_group` stacked); slice
     ``q = 16 h + 4 y + s`` sums nibble ``2 y + h`` of ``[g, :, s, :]`` over the
     groups. For a few groups this is cheaper than the byte stage of
-    :func:`_byte_counts`, which XLA:CPU runs as a slow loop of its own (the
-    filter program took 0.66 ms instead of 0.38 ms for 1.3x10^6 references,
-    ``experiments/transposed_profile.py``).
+    :func:`_byte_counts`, which XLA:CPU runs as a slow loop of its own
+    (``experiments/results/search_notes.md``).
     """
     out = []
     for h in range(2):
@@ -226,8 +224,7 @@ def _fold_lanes(op, cell):
     """``op`` folded over the 16 lanes of ``(J, 16)`` by pairwise halving: ``(J,)``.
 
     (Folding the strided lane slices one by one made the filter program
-    ~1.2x slower on XLA:CPU, 0.45 ms instead of 0.38 ms:
-    ``experiments/transposed_profile.py``.)
+    slower on XLA:CPU: ``experiments/results/search_notes.md``.)
     """
     while cell.shape[-1] > 1:
         half = cell.shape[-1] // 2
@@ -379,3 +376,16 @@ better_kernel = Compiled(_better_impl, ("rac", "wide"))
 def initial_best(n_q: int):
     """The running best before any block (immutable device arrays, so cached)."""
     return ranking.initial_best(n_q)
+
+
+def recount(rows, pixels: np.ndarray, segs: np.ndarray) -> np.ndarray:
+    """``S`` of every reference of the segments ``segs``: ``(len(segs), 512)``, reference order.
+
+    Recounted from the bit-rows of the query's active ``pixels`` (a host view
+    of the block, ``(n_pixels + 1, J, 16)``): bit ``i`` of word ``16 j + l``
+    is reference ``512 j + 32 l + i``. Summed in the narrowest type that
+    holds ``len(pixels)`` (casting to int32 while summing was 4x slower).
+    """
+    words = rows[pixels[:, None], segs]  # (k, n, 16) uint32
+    bits = np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")  # (k, n, 512)
+    return bits.sum(axis=0, dtype=np.uint8 if len(pixels) < 256 else np.int32)
