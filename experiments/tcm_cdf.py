@@ -71,7 +71,7 @@ def main(argv=None) -> int:
             tcm_column(args.horizon_ms): r[tcm_column(args.horizon_ms)],
         }
         for h in HORIZONS_MS:
-            row[f"tcm_cdf@{h:g}ms"] = float(cdf[tcm_horizon_windows(w_us, horizon_ms=h)])
+            row[tcm_column(h)] = float(cdf[tcm_horizon_windows(w_us, horizon_ms=h)])
         row.update(
             n_query=r["n_query"],
             n_lead_in=r["n_lead_in"],

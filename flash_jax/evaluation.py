@@ -39,7 +39,7 @@ sequence (spacing ``step * window``); before each run of scored queries,
 (``n_lead_in`` in the row), so the first queries of a run are timed from the
 previous correct match, and the TCM CDF column is exactly the
 whole-traverse CDF restricted to the scored queries (an unbiased estimate
-of it; restarting ``t_0`` at each run would inflate low-recall methods ~3x).
+of it; restarting ``t_0`` at each run would inflate the CDF of low-recall methods).
 Evenly spaced queries far apart (spacing > 1 ms) have a TCM CDF@1ms of 0 by
 definition, so use ``blocks`` for the TCM at sub-ms windows.
 """
@@ -443,8 +443,9 @@ def evaluate(
 
     Per window size, in steps: select the query windows
     (:func:`_select_queries`), build the window's frames and database once per
-    frame kind (:func:`_window_frames`), run each method (:func:`_run_method`)
-    and build its row (:func:`_row`; the sequence-matched rows too).
+    frame kind (:func:`_window_frames`), run each method (:func:`_run_method`,
+    and :func:`_run_sequence` for its sequence-matched row) and build its row
+    (:func:`_row`, the one row builder).
 
     Args:
       reference: the reference traverse (the database).
@@ -544,34 +545,16 @@ def evaluate(
             )  # fmt: skip
             _record(result, name, w, row, idx, evaluated, chosen.positions, chosen.scored, conf)
             result.query_windows[float(w)] = np.asarray(chosen.indices[chosen.scored], np.int64)
-            if seq_len:
-                t0 = time.perf_counter()
-                known, s_idx, s_score = sequence_match(
-                    _score_rows(method, index, data.ref_frames, data.query_frames),
-                    chosen.positions,
-                    length=seq_len,
-                    higher_is_better=method.higher_is_better,
-                    velocities=velocities,
-                    step=chosen.step,
-                    k=k,
-                )
-                s_seconds = time.perf_counter() - t0
-                s_eval = match_is_correct(
-                    q_pos[known], r_pos, s_idx, tolerance=tolerance, kind=truth.kind
-                )
-                s_scored = chosen.scored[known]
-                if np.count_nonzero(s_scored) != np.count_nonzero(chosen.scored):
-                    raise ValueError("a scored query lacks its sequence (lead-in too short)")
-                s_conf = confidence(s_score[s_scored, 0], higher_is_better=method.higher_is_better)
+            if seq_len:  # the same method after sequence matching: one more row
+                seq = _run_sequence(method, index, data, chosen, q_pos, r_pos, k, truth,
+                                    length=seq_len, velocities=velocities)  # fmt: skip
+                s_idx, s_eval, s_positions, s_scored, s_conf, s_seconds = seq
                 seq_name = f"{name}+seq{seq_len}"
                 s_row = _row(
-                    seq_name, truth, s_eval, chosen.positions[known], s_scored, s_conf,
+                    seq_name, truth, s_eval, s_positions, s_scored, s_conf,
                     seconds=seconds + s_seconds, **common,
                 )  # fmt: skip
-                _record(
-                    result, seq_name, w, s_row, s_idx, s_eval, chosen.positions[known],
-                    s_scored, s_conf,
-                )  # fmt: skip
+                _record(result, seq_name, w, s_row, s_idx, s_eval, s_positions, s_scored, s_conf)
             if progress is not None:
                 progress(f"{name} @ {float(w) / 1000:g} ms")
     return result
@@ -657,6 +640,36 @@ def _run_method(method, data: _WindowFrames, k: int, scored: np.ndarray):
     idx = np.asarray(idx)
     best = np.asarray(scores)[scored, 0]
     return idx, best, index, time.perf_counter() - t0
+
+
+def _run_sequence(method, index, data, chosen, q_pos, r_pos, k, truth, *, length, velocities):
+    """Step 3 for ``"<method>+seq<L>"``: sequence matching of the method's score rows.
+
+    Returns ``(indices, correct, positions, scored, confidence, seconds)`` of
+    the windows whose whole sequence was evaluated.
+
+    Raises:
+      ValueError: a scored query lacks its sequence (lead-in too short).
+    """
+    t0 = time.perf_counter()
+    known, s_idx, s_score = sequence_match(
+        _score_rows(method, index, data.ref_frames, data.query_frames),
+        chosen.positions,
+        length=length,
+        higher_is_better=method.higher_is_better,
+        velocities=velocities,
+        step=chosen.step,
+        k=k,
+    )
+    seconds = time.perf_counter() - t0
+    s_eval = match_is_correct(
+        q_pos[known], r_pos, s_idx, tolerance=truth.tolerance, kind=truth.kind
+    )
+    s_scored = chosen.scored[known]
+    if np.count_nonzero(s_scored) != np.count_nonzero(chosen.scored):
+        raise ValueError("a scored query lacks its sequence (lead-in too short)")
+    s_conf = confidence(s_score[s_scored, 0], higher_is_better=method.higher_is_better)
+    return s_idx, s_eval, chosen.positions[known], s_scored, s_conf, seconds
 
 
 class _GroundTruth:

@@ -50,7 +50,8 @@ def test_version_comes_from_the_package_metadata():
 
 def test_every_index_has_the_one_interface():
     # FAISS's habit: every index is built by build(packed_refs, *, frame_size=...) and
-    # searched by search(queries, *, k=None, rac=True) -> (indices, scores)
+    # searched by search(queries, *, k=None, rac=True) -> (indices, scores); nothing else
+    # is an argument of search (layout options are fields fixed at build)
     indexes = [flash_jax.DenseIndex, flash_jax.TransposedIndex, flash_jax.HybridIndex]
     indexes.append(flash_jax.ShardedIndex)
     for cls in indexes:
@@ -59,21 +60,22 @@ def test_every_index_has_the_one_interface():
         assert build["frame_size"].kind is inspect.Parameter.KEYWORD_ONLY, cls
         assert build["frame_size"].default is None, cls
         search = inspect.signature(cls.search).parameters
-        assert list(search)[:2] == ["self", "queries"], cls
-        for name, default in (("k", None), ("rac", True), ("frame_size", None)):
+        assert list(search) == ["self", "queries", "k", "rac"], cls
+        for name, default in (("k", None), ("rac", True)):
             assert search[name].kind is inspect.Parameter.KEYWORD_ONLY, (cls, name)
             assert search[name].default is default, (cls, name)
 
 
 def test_old_names_stay_importable():
-    # the engine moved into flash_jax.search; the names users wrote keep working
-    from flash_jax.search import DenseIndex, PreparedRefs
-
-    assert flash_jax.PreparedRefs is PreparedRefs is DenseIndex
+    # the engine moved into flash_jax.search; the names users wrote keep working, except
+    # the aliases of one concept under several names (issue 22), which are gone
+    for old in ("PreparedRefs", "FlashDatabase", "CountDatabase", "PreparedCounts"):
+        assert not hasattr(flash_jax, old) and not hasattr(flash_jax.search, old), old
     for name in (
         "flash_match", "prepare_refs", "flash_overlaps", "flash_scores", "transposed_match",
         "build_transposed_index", "shard_refs", "sharded_match", "ShardedRefs",
         "prefer_transposed", "HybridIndex", "TransposedIndex",
     ):  # fmt: skip
         assert getattr(flash_jax, name) is getattr(flash_jax.search, name), name
-    assert callable(flash_jax.HybridIndex.match)  # the old method name, an alias of search
+    assert not hasattr(flash_jax.HybridIndex, "match")  # one name: search
+    assert not hasattr(flash_jax.ReferenceDatabase, "match")  # db.index().search

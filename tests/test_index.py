@@ -9,12 +9,12 @@ import inspect
 
 import numpy as np
 import pytest
+import test_hybrid
 from reference import reference_match, unpack
 
 import flash_jax as fj
 from flash_jax.bits import pack_frames
 from flash_jax.search import (
-    CostModel,
     CountIndex,
     DenseIndex,
     HybridIndex,
@@ -26,18 +26,7 @@ from flash_jax.search import (
 SHAPE = (9, 14)  # (H, W): 126 pixels, 4 words
 FRAME_SIZE = (14, 9)
 INDEXES = (DenseIndex, TransposedIndex, HybridIndex, ShardedIndex, CountIndex)
-# fixed coefficients: the hybrid choice below does not depend on this machine
-MODEL = CostModel(
-    dense_query=32e-9,
-    dense_batch=97e-9,
-    dense_batch_query=6e-9,
-    transposed_query=0.1e-9,
-    transposed_row=0.0107e-9,
-    transposed_wide_query=1.55e-9,
-    transposed_wide_row=0.0159e-9,
-    host_recount=0.1e-6,
-    device_pass=500e-6,
-)
+MODEL = test_hybrid.MODEL  # fixed coefficients: the choice does not depend on this machine
 
 
 @pytest.fixture(scope="module")

@@ -169,37 +169,31 @@ class HybridIndex:
           TypeError / ValueError: as the layouts raise them.
         """
         rac = check_flag("rac", rac)
-        queries = np.asarray(check_packed("queries", queries))
-        layouts = self._layouts()
-        if self.layout != "auto":
-            return layouts[self.layout].search(queries, k=k, rac=rac)
-        if queries.shape[1] != self.dense.n_words or len(queries) == 0:
-            return layouts["dense"].search(queries, k=k, rac=rac)  # its message / empty result
-        check_top_k(k, self.n_refs, name="k")
-        indices, scores = [], []
-        for start, stop, chosen in self.plan(queries, k=k):
-            idx, score = layouts[chosen].search(queries[start:stop], k=k, rac=rac)
-            indices.append(idx)
-            scores.append(score)
-        if len(indices) == 1:
-            return indices[0], scores[0]
-        return jnp.concatenate(indices), jnp.concatenate(scores)
+        parts = self._per_batch("search", queries, k, rac)
+        if len(parts) == 1:
+            return parts[0]
+        return tuple(jnp.concatenate(col) for col in zip(*parts, strict=True))
 
     def ranked(self, queries, *, k: int, rac: bool):
         """Exact winners ``(s, m, idx)``, int64 numpy ``(n_query, k)`` each, in the layouts
         of :meth:`plan` (:mod:`flash_jax.search.index`)."""
+        parts = self._per_batch("ranked", queries, k, rac)
+        return tuple(np.concatenate(col) for col in zip(*parts, strict=True))
+
+    def _per_batch(self, method: str, queries, k, rac) -> list:
+        """``method`` (``"search"`` or ``"ranked"``) of the layout :meth:`plan` gives each
+        batch, in query order: one result per batch."""
         queries = np.asarray(check_packed("queries", queries))
         layouts = self._layouts()
         if self.layout != "auto":
-            return layouts[self.layout].ranked(queries, k=k, rac=rac)
+            return [getattr(layouts[self.layout], method)(queries, k=k, rac=rac)]
         if queries.shape[1] != self.dense.n_words or len(queries) == 0:
-            return layouts["dense"].ranked(queries, k=k, rac=rac)  # its message / empty result
+            return [getattr(layouts["dense"], method)(queries, k=k, rac=rac)]  # its message
         check_top_k(k, self.n_refs, name="k")
-        parts = [
-            layouts[chosen].ranked(queries[start:stop], k=k, rac=rac)
+        return [
+            getattr(layouts[chosen], method)(queries[start:stop], k=k, rac=rac)
             for start, stop, chosen in self.plan(queries, k=k)
         ]
-        return tuple(np.concatenate(col) for col in zip(*parts, strict=True))
 
     def plan(self, queries, *, k: int | None = None):
         """The layout of each batch of packed ``queries``: the one place of the rule.
