@@ -53,16 +53,16 @@ def check_positive(name: str, value) -> int:
     return value
 
 
-def check_top_k(top_k, n_refs: int, *, name: str = "top_k") -> int:
-    """``top_k`` (None = 1) as an int, or ValueError unless ``1 <= top_k <= n_refs``."""
-    k = 1 if top_k is None else top_k
-    if not _is_int(k):
-        raise TypeError(f"{name} must be a positive integer or None, got {top_k!r}")
-    if k < 1:
-        raise ValueError(f"{name} must be a positive integer or None, got {top_k!r}")
-    if k > n_refs:
-        raise ValueError(f"{name}={k} exceeds the database size {n_refs}")
-    return int(k)
+def check_top_k(k, n_refs: int, *, name: str = "k") -> int:
+    """``k`` (None = 1) as an int, or ValueError unless ``1 <= k <= n_refs``."""
+    value = 1 if k is None else k
+    if not _is_int(value):
+        raise TypeError(f"{name} must be a positive integer or None, got {k!r}")
+    if value < 1:
+        raise ValueError(f"{name} must be a positive integer or None, got {k!r}")
+    if value > n_refs:
+        raise ValueError(f"{name}={value} exceeds the database size {n_refs}")
+    return int(value)
 
 
 def check_same_words(

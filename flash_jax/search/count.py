@@ -270,7 +270,7 @@ class CountIndex:
             raise ValueError(
                 f"query frames are {qw}x{qh} (WxH) but the index was built for {w}x{h} frames"
             )
-        kk = check_top_k(k, self.n_refs, name="k")
+        kk = check_top_k(k, self.n_refs)
         n_query = queries.shape[0]
         if n_query == 0:
             return 0, kk, []

@@ -556,7 +556,7 @@ def _checked(queries, refs, *, rac, k, query_batch, ref_chunk, frame_size):
     check_same_words(queries.shape[1], prepared.n_words, "the references have", prepared.frame_size)
     check_frame_size(frame_size, prepared.frame_size)
     check_padding("queries", queries, prepared.n_pixels, prepared.frame_size)
-    k = check_top_k(k, prepared.n_refs, name="k")
+    k = check_top_k(k, prepared.n_refs)
     query_batch = check_positive("query_batch", query_batch)
     return queries, prepared, rac, k, query_batch
 

@@ -189,7 +189,7 @@ class HybridIndex:
             return [getattr(layouts[self.layout], method)(queries, k=k, rac=rac)]
         if queries.shape[1] != self.dense.n_words or len(queries) == 0:
             return [getattr(layouts["dense"], method)(queries, k=k, rac=rac)]  # its message
-        check_top_k(k, self.n_refs, name="k")
+        check_top_k(k, self.n_refs)
         return [
             getattr(layouts[chosen], method)(queries[start:stop], k=k, rac=rac)
             for start, stop, chosen in self.plan(queries, k=k)

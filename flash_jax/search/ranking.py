@@ -99,10 +99,10 @@ def _comparison(before, wide: bool):
     return lambda a, b: better(a, b, wide=wide)
 
 
-def initial_best(n_q: int, top_k: int = 1):
+def initial_best(n_q: int, k: int = 1):
     """The running best before any reference: ``(-1, 1, INVALID_INDEX)``, ``(n_q,)`` or
-    ``(n_q, top_k)`` int32 each."""
-    shape = (n_q,) if top_k == 1 else (n_q, top_k)
+    ``(n_q, k)`` int32 each."""
+    shape = (n_q,) if k == 1 else (n_q, k)
     return (
         jnp.full(shape, -1, jnp.int32),
         jnp.ones(shape, jnp.int32),

@@ -283,7 +283,7 @@ def sharded_match(
     rac = check_flag("rac", rac)
     queries = check_packed("queries", queries)
     check_same_words(queries.shape[1], sharded.n_words, "the references have")
-    kk = check_top_k(k, sharded.n_refs, name="k")
+    kk = check_top_k(k, sharded.n_refs)
     query_batch = check_positive("query_batch", query_batch)
     n_query = int(queries.shape[0])
     out_shape = (n_query,) if k is None else (n_query, kk)
@@ -545,7 +545,7 @@ class ShardedIndex:
         rac = check_flag("rac", rac)
         queries = np.asarray(check_packed("queries", queries))
         check_same_words(queries.shape[1], self.n_words, "the index has")
-        return queries, check_top_k(k, self.n_refs, name="k"), rac
+        return queries, check_top_k(k, self.n_refs), rac
 
     def ranked(self, queries, *, k: int, rac: bool):
         """Exact winners ``(s, m, idx)`` over all shards, int64 numpy ``(n_query, k)`` each.

@@ -198,7 +198,7 @@ class TransposedIndex:
 
         Checks as :func:`transposed_match`.
         """
-        k = check_top_k(k, self.n_refs, name="k")
+        k = check_top_k(k, self.n_refs)
         top = None if k == 1 else k  # the top-1 ranking is the faster path
         prepared = _prepare_queries(
             queries, self, k=top, query_batch=self.query_batch,
@@ -694,7 +694,7 @@ def _prepare_queries(queries_packed, index, *, k, query_batch, host_ranking, fra
     queries = np.asarray(check_packed("queries_packed", queries_packed))
     check_same_words(queries.shape[1], index.frame_words, "the index has", index.frame_size)
     check_frame_size(frame_size, index.frame_size)
-    k = None if k is None else check_top_k(k, index.n_refs, name="k")
+    k = None if k is None else check_top_k(k, index.n_refs)
     query_batch = check_positive("query_batch", query_batch)
     cpu = on_cpu(index.blocks[0])
     if host_ranking is None:
