@@ -41,8 +41,10 @@ without RAC), ``idx`` the reference. For a Flash index candidate ``a`` ranks
 before ``b`` when ``s_a / m_a > s_b / m_b``, or equal and ``idx_a < idx_b``
 (:mod:`flash_jax.search.ranking`); float32 scores alone do not rank exactly,
 so merges of several indexes' results (:class:`ShardedIndex`) merge these.
-A count index ranks the other way (``higher_is_better = False``: lower
-``s / m`` first, ``s`` the distance key, see :mod:`flash_jax.search.count`).
+A count index ranks the other way and says so with the class attribute
+``higher_is_better = False`` (lower ``s / m`` first, ``s`` the distance key,
+see :mod:`flash_jax.search.count`); an index without the attribute ranks
+higher first. Merges refuse to mix the two orders.
 
 Options that tune a layout (query batch sizes, where the ranking runs, the
 cost model of a layout choice, shard concurrency) are fields fixed when the
