@@ -17,7 +17,7 @@ processes (:func:`flash_jax.search.distributed.launch_local`). Each process:
    warm-up (compile) search, then ``--repeats`` timed
    :meth:`~flash_jax.search.distributed.DistributedIndex.search` calls
    (every process, same queries), then ``--repeats`` timed searches of its
-   own part alone (:func:`flash_jax.search.sharded.ranked_winners`, no
+   own part alone (``index.ranked``, no
    collective);
 4. reads its peak resident memory (``VmHWM`` of ``/proc/self/status``).
 
@@ -80,7 +80,6 @@ def worker(config_path: str) -> None:
     from flash_jax import ReferenceDatabase
     from flash_jax.bench.workload import generate_frames
     from flash_jax.database_file import database_size
-    from flash_jax.search.sharded import ranked_winners
 
     path = cfg["database"]
     t0 = time.perf_counter()
@@ -109,10 +108,10 @@ def worker(config_path: str) -> None:
             idx, score = jax.block_until_ready(index.search(q))
             total.append(time.perf_counter() - t0)
         if index.local is not None:
-            ranked_winners(index.local, q, k=1, rac=True)
+            index.local.ranked(q, k=1, rac=True)
             for _ in range(cfg["repeats"]):
                 t0 = time.perf_counter()
-                ranked_winners(index.local, q, k=1, rac=True)
+                index.local.ranked(q, k=1, rac=True)
                 local.append(time.perf_counter() - t0)
         rows.append(
             {

@@ -412,7 +412,7 @@ def test_localizer_searches_a_distributed_index():
         t, rng.integers(0, 32, n), rng.integers(0, 24, n), np.ones(n), sensor_size=(32, 24)
     )
     index = DistributedIndex.build(refs, offset=0, frame_size=FRAME)  # one process
-    loc = fj.Localizer(index, frame_config=config, top_k=2, keep_frames=True)
+    loc = fj.Localizer(index, frame_config=config, k=2, keep_frames=True)
     ests = [e for e in loc.push(ev[:250]) + loc.push(ev[250:]) + loc.flush() if not e.empty]
     assert len(ests) > 10
     frames = np.stack([e.frame for e in ests])

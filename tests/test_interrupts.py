@@ -193,8 +193,9 @@ def test_an_external_signal_during_the_write_keeps_the_output(tmp_path, events_f
 @pytest.mark.slow
 @pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="reads /proc (Linux)")
 def test_twenty_sigints_at_random_times_are_never_lost(tmp_path, events_file):
-    # before flash_jax.import_signals, a Ctrl-C while flash_jax was imported landed in JAX's gc callback
-    # ('Exception ignored in _xla_gc_callback') and the command ran on: exit 0, output replaced.
+    # before flash_jax.import_signals, a Ctrl-C while flash_jax was imported landed in JAX's
+    # gc callback ('Exception ignored in _xla_gc_callback') and the command ran on: exit 0,
+    # output replaced.
     # Two commands at a time (each pays JAX's import): ~30 s on 2 quiet cores, minutes on a
     # loaded machine. The longer version: experiments/interrupt_fuzz.py.
     import random

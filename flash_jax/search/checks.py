@@ -42,21 +42,29 @@ def check_chunk(ref_chunk, *, minimum: int = 1, name: str = "ref_chunk") -> int:
     return value
 
 
-def check_top_k(top_k, n_refs: int, *, name: str = "top_k") -> int:
-    """``top_k`` (None = 1) as an int, or ValueError unless ``1 <= top_k <= n_refs``."""
-    k = 1 if top_k is None else top_k
-    if not is_int(k):
-        raise TypeError(f"{name} must be a positive integer or None, got {top_k!r}")
-    if k < 1:
-        raise ValueError(f"{name} must be a positive integer or None, got {top_k!r}")
-    if k > n_refs:
-        raise ValueError(f"{name}={k} exceeds the database size {n_refs}")
-    return int(k)
+def check_top_k(k, n_refs: int, *, name: str = "k") -> int:
+    """``k`` (None = 1) as an int, or ValueError unless ``1 <= k <= n_refs``."""
+    value = 1 if k is None else k
+    if not is_int(value):
+        raise TypeError(f"{name} must be a positive integer or None, got {k!r}")
+    if value < 1:
+        raise ValueError(f"{name} must be a positive integer or None, got {k!r}")
+    if value > n_refs:
+        raise ValueError(f"{name}={value} exceeds the database size {n_refs}")
+    return int(value)
 
 
-def check_same_words(query_words: int, ref_words: int, refs: str = "the references have") -> None:
-    """ValueError unless queries and references have the same words per packed frame."""
+def check_same_words(
+    query_words: int, ref_words: int, refs: str = "the references have", frame_size=None
+) -> None:
+    """ValueError unless queries and references have the same words per packed frame.
+
+    ``frame_size``: the references' ``(width, height)`` when known (named in
+    the message).
+    """
     if query_words != ref_words:
+        if frame_size is not None:
+            ref_words = f"{ref_words} ({frame_size[0]}x{frame_size[1]} frames)"
         raise ValueError(
             f"queries have {query_words} words per frame but {refs} {ref_words}: "
             "they were built with different frame sizes"

@@ -19,7 +19,7 @@ The processes run the same program in lockstep (JAX's multi-controller model):
   (collective, the same queries on every process) finds every process's
   exact ``k`` winners ``(S, M, global index)`` (``S = |Q AND R|``, ``M =
   max(|R|, |Q|, 1)`` with RAC, 1 without) with
-  :func:`flash_jax.search.sharded.ranked_winners`, gathers them
+  :meth:`~flash_jax.search.index.Index.ranked`, gathers them
   (``multihost_utils.process_allgather``) and merges the ``P`` ranked lists
   with :func:`flash_jax.search.ranking.merge_sorted` (exact integer
   comparison, ties to the lowest global index). The parts are contiguous, so
@@ -90,10 +90,7 @@ from .checks import (
     frame_pixels,
     next_pow2,
 )
-from .dense import DenseIndex
-from .hybrid import HybridIndex
-from .sharded import SHARD_LAYOUTS, ranked_winners
-from .transposed import TransposedIndex
+from .sharded import layout_builder
 
 __all__ = [
     "DEFAULT_TIMEOUT_S",
@@ -113,8 +110,6 @@ ENV_COORDINATOR = "JAX_COORDINATOR_ADDRESS"  #: ``host:port`` of process 0's coo
 ENV_NUM_PROCESSES = "JAX_NUM_PROCESSES"  #: number of processes
 ENV_PROCESS_ID = "JAX_PROCESS_ID"  #: this process's rank, ``0 .. P - 1``
 DEFAULT_TIMEOUT_S = 60  #: bound on joining the runtime and on noticing a dead process
-
-_LAYOUT_CLASSES = {"dense": DenseIndex, "transposed": TransposedIndex, "hybrid": HybridIndex}
 
 
 class DistributedError(ConnectionError):
@@ -423,7 +418,7 @@ class DistributedIndex:
           frame_size: optional ``(width, height)`` (checked as by the layout).
           layout: ``"dense"``, ``"transposed"``, ``"hybrid"`` or an index class
             with ``build(packed, *, frame_size, **index_options)`` whose indexes
-            :func:`~flash_jax.search.sharded.ranked_winners` accepts.
+            :meth:`~flash_jax.search.index.Index.ranked` accepts.
           index_options: keyword arguments for the layout's ``build``.
 
         Raises:
@@ -435,15 +430,7 @@ class DistributedIndex:
         """
         local, n, words, kind, error = None, 0, 0, "none", None
         try:  # a failure here is raised on every process, together (see _together)
-            if isinstance(layout, str):
-                if layout not in SHARD_LAYOUTS:
-                    raise ValueError(f"layout must be one of {SHARD_LAYOUTS} or an index "
-                                     f"class, got {layout!r}")  # fmt: skip
-                builder = _LAYOUT_CLASSES[layout]
-            elif isinstance(layout, type) and callable(getattr(layout, "build", None)):
-                builder = layout
-            else:
-                raise TypeError(f"layout must be a layout name or an index class, got {layout!r}")
+            builder, _ = layout_builder(layout)
             if index_options is not None and not isinstance(index_options, Mapping):
                 raise TypeError(f"index_options must be a dict, got {type(index_options).__name__}")
             refs = check_packed("packed_refs", packed_refs)
@@ -461,7 +448,7 @@ class DistributedIndex:
         """Wrap this process's built index (collective); ``local`` None for an empty part.
 
         ``local`` has ``n_refs``, ``n_words`` and is accepted by
-        :func:`~flash_jax.search.sharded.ranked_winners`; with ``local`` None
+        :meth:`~flash_jax.search.index.Index.ranked`; with ``local`` None
         the word count comes from the other processes. Raises as :meth:`build`.
         """
         n = 0 if local is None else int(local.n_refs)
@@ -559,7 +546,7 @@ class DistributedIndex:
     def ranked(self, queries, *, k: int, rac: bool = True):
         """Exact global winners ``(s, m, idx)``: int64 numpy ``(n_query, k)`` (collective).
 
-        The triples of :func:`~flash_jax.search.sharded.ranked_winners` over
+        The triples of :meth:`~flash_jax.search.index.Index.ranked` over
         the whole database (``idx`` global), the same on every process.
         Raises as :meth:`search`.
         """
@@ -576,7 +563,7 @@ class DistributedIndex:
         block[0], block[1], block[2] = -1, 1, ranking.INVALID_INDEX  # "no candidate"
         if self.local is not None:
             k_local = min(kk, self.n_local)
-            s, m, i = ranked_winners(self.local, queries, k=k_local, rac=rac)
+            s, m, i = self.local.ranked(queries, k=k_local, rac=rac)
             block[0, :n_query, :k_local] = s
             block[1, :n_query, :k_local] = m
             block[2, :n_query, :k_local] = i + self.offset
