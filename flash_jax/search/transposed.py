@@ -154,7 +154,7 @@ class TransposedIndex:
         k: int | None = None,
         rac: bool = True,
         frame_size=None,
-        query_batch: int = 1,
+        query_batch: int | None = None,
         host_ranking: bool | None = None,
         cost_model=None,
     ) -> tuple[jax.Array, jax.Array]:
@@ -383,27 +383,6 @@ def _denominators(pops: np.ndarray, segs: np.ndarray, q_pop: int) -> np.ndarray:
     return np.maximum(pops.reshape(-1, SEGMENT)[segs], max(q_pop, 1))
 
 
-def _host_best(rows, pixels: np.ndarray, segs: np.ndarray, pops: np.ndarray, q_pop: int, *, rac):
-    """Exact best ``(s, m, local index)`` over every reference of the segments ``segs``.
-
-    :func:`recount` gives ``S`` in reference order, so with ``segs``
-    ascending the first maximum is the lowest index. ``S / M`` in float64
-    ranks exactly: two different fractions with denominators below 2**26
-    differ by more than float64's resolution, and equal fractions round to
-    the same double. ``pops`` is the block's ``|R|`` in reference order. Few
-    numpy calls: their overhead, not the work, is the cost.
-    """
-    s = recount(rows, pixels, segs)  # (n, 512)
-    if rac:
-        m = _denominators(pops, segs, q_pop)
-        i = int(np.argmax(s / m))
-        m_i = int(m.flat[i])
-    else:
-        i = int(np.argmax(s))
-        m_i = 1
-    return int(s.flat[i]), m_i, int(SEGMENT * segs[i // SEGMENT] + i % SEGMENT)
-
-
 def _launch_host(ids, q_pop, index: TransposedIndex, *, rac: bool):
     """Dispatch every block's filter program for a query block (asynchronous)."""
     return [
@@ -419,8 +398,9 @@ def _rank_host(launched, ids, q_pop, index: TransposedIndex, *, rac: bool, model
     The device program counts and folds the filter's segment maxima only
     (no counts are written); the host picks each query's candidate segments
     (the filter threshold of :func:`_resolve_one`), recounts their
-    references from the bit-rows (a zero-copy view) and ranks them exactly.
-    This skips the ranking program and its per-op overhead
+    references from the bit-rows (a zero-copy view) and ranks them exactly,
+    all queries of the block together (:func:`batch_best`). This skips the
+    ranking program and its per-op overhead
     (``experiments/results/transposed_profile``). Without RAC the
     filter is exact (``S``), so only the first candidate segment is ranked.
     A block where some query has so many candidate segments that recounting
@@ -432,46 +412,112 @@ def _rank_host(launched, ids, q_pop, index: TransposedIndex, *, rac: bool, model
     wide = ranking.needs_wide(index.n_pixels)
     n_q = ids.shape[0]
     slack = np.float32(FILTER_SLACK if rac else 0.0)
-    best = [[-1, 1, ranking.INVALID_INDEX] for _ in range(n_q)]
+    best = None  # (s, m, idx) int64 (n_q,) once the first block is ranked
     blocks = zip(launched, index.blocks, index.block_popcounts, index.block_inverse, strict=True)
     for b, (seg_max, rows, pops, inv) in enumerate(blocks):
         start = b * index.chunk
         seg = np.asarray(seg_max)  # (n_q, J) float32; waits for the block
         k_max = seg.max(axis=1)
-        thr = k_max - k_max * slack
-        cand = [np.flatnonzero(seg[q] >= thr[q]) for q in range(n_q)]
+        mask = (seg >= (k_max - k_max * slack)[:, None]) & (k_max > 0)[:, None]
         if not rac:  # the filter is S itself: the first candidate segment holds the lowest
-            cand = [c[:1] for c in cand]  # index of the maximum
+            first = np.argmax(mask, axis=1)  # index of the maximum
+            mask = np.zeros_like(mask)
+            mask[np.arange(n_q), first] = k_max > 0
+        n_cand = mask.sum(axis=1)
         n_seg, rows_q = seg.shape[1], ids.shape[1]
         if any(
-            k_max[q] > 0
-            and not _host_affordable(int(q_pop[q]), len(c), rows_q, n_seg, model, index.n_words)
-            for q, c in enumerate(cand)
+            not _host_affordable(int(q_pop[q]), int(n_cand[q]), rows_q, n_seg, model, index.n_words)
+            for q in np.flatnonzero(n_cand > 1)
         ):
-            dev = tuple(jnp.asarray(np.array(col, np.int32)) for col in zip(*best, strict=True))
-            block = (rows, pops, inv)
-            merged, _ = _device_block(
-                dev, seg_max, block, ids, q_pop, np.int32(start), rac=rac, wide=wide, cpu=True
-            )
-            best = [list(v) for v in zip(*(np.asarray(x).tolist() for x in merged), strict=True)]
-            continue
-        rows_h = np.asarray(rows)
-        pops_h = index.ref_popcounts[start : start + index.chunk]
-        for q in range(n_q):
-            if k_max[q] <= 0:  # no overlap anywhere: every reference ties, the first one wins
-                s, m, r = 0, 1, 0
+            if best is None:
+                dev = initial_best(n_q)
             else:
-                pixels = ids[q, : q_pop[q]]  # the active pixels (the rest pads the bucket)
-                s, m, r = _host_best(rows_h, pixels, cand[q], pops_h, int(q_pop[q]), rac=rac)
-            if ranking.host_better((s, m, start + r), best[q]):
-                best[q] = [s, m, start + r]
-    return tuple(np.array(col, np.int64) for col in zip(*best, strict=True))
+                dev = tuple(jnp.asarray(col.astype(np.int32)) for col in best)
+            merged, _ = _device_block(
+                dev, seg_max, (rows, pops, inv), ids, q_pop, np.int32(start), rac=rac,
+                wide=wide, cpu=True,
+            )  # fmt: skip
+            best = tuple(np.asarray(x).astype(np.int64) for x in merged)
+            continue
+        qi, si = np.nonzero(mask)  # by query, then ascending segment
+        pops_h = index.ref_popcounts[start : start + index.chunk]
+        s, m, local = batch_best(np.asarray(rows), ids, q_pop, qi, si, pops_h, rac=rac)
+        best = ranking.host_merge_best(best, (s, m, local + start))
+    return best
+
+
+_RECOUNT_PIECES = 1 << 16  # (row, segment) pieces unpacked at a time: 32 MiB of bits
+
+
+def batch_best(rows, ids, q_pop, qi, si, pops, *, rac: bool):
+    """Exact best ``(s, m, local index)`` of every query of a block, int64 ``(n_q,)`` each.
+
+    Vectorised over the queries (a few numpy calls per block, not per query).
+
+    Args:
+      rows: a host view of the block's bit-rows, uint32 ``(n_pixels + 1, J, 16)``
+        (the last row all zero).
+      ids: int32 ``(n_q, bucket)``, each query's active rows first, padded
+        with the zero row.
+      q_pop: int ``(n_q,)``, ``|Q|``.
+      qi, si: int ``(n_cand,)``, the candidate (query, segment) pairs, sorted
+        by query then segment; every segment of the block that may hold a
+        query's winner must be listed. A query without a pair overlaps no
+        reference: every reference ties and its winner is local index 0
+        (``S = 0``, ``M = 1``).
+      pops: int32 ``(J * 512,)``, ``|R|`` in local reference order (0 for padding).
+      rac: RAC denominators ``M = max(|R|, |Q|, 1)``, else ``M = 1``.
+
+    The candidates' references are recounted from the rows (one gather of
+    their 64-byte pieces and one unpack per at most ``_RECOUNT_PIECES``
+    pieces) and ranked by float64 ``S / M``, which is exact (two different
+    fractions with denominators below 2**26 differ by more than float64's
+    resolution, equal ones round to the same double); the first maximum in
+    (query, segment, position) order is the lowest index. Memory: 512 bytes
+    per gathered piece, at most ``_RECOUNT_PIECES`` at a time.
+    """
+    n_q = ids.shape[0]
+    q_pop = np.asarray(q_pop, np.int64)
+    s_out = np.zeros(n_q, np.int64)
+    m_out = np.ones(n_q, np.int64)
+    i_out = np.zeros(n_q, np.int64)
+    if len(qi) == 0:
+        return s_out, m_out, i_out
+    width = max(int(q_pop[qi].max()), 1)  # past each query's pixels: the zero row
+    ids = ids[:, :width]
+    step = max(1, _RECOUNT_PIECES // width)
+    key = np.empty(len(qi), np.float64)
+    s_c, m_c, pos = (np.empty(len(qi), np.int64) for _ in range(3))
+    seg_pops = pops.reshape(-1, SEGMENT)
+    for a in range(0, len(qi), step):
+        q, g = qi[a : a + step], si[a : a + step]
+        words = rows[ids[q], g[:, None]]  # (n, width, 16)
+        bits = np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")
+        s = bits.sum(axis=1, dtype=np.uint8 if width < 256 else np.int32).astype(np.int64)
+        if rac:
+            m = np.maximum(seg_pops[g], np.maximum(q_pop[q], 1)[:, None]).astype(np.int64)
+            k = s / m
+        else:
+            m = np.ones_like(s)
+            k = s.astype(np.float64)
+        j = np.argmax(k, axis=1)  # first maximum: the lowest index of the segment
+        r = np.arange(len(q))
+        key[a : a + step], s_c[a : a + step], m_c[a : a + step] = k[r, j], s[r, j], m[r, j]
+        pos[a : a + step] = SEGMENT * g + j
+    new_query = np.r_[True, qi[1:] != qi[:-1]]
+    starts = np.flatnonzero(new_query)
+    q_max = np.maximum.reduceat(key, starts)
+    at_max = np.where(key == q_max[np.cumsum(new_query) - 1], np.arange(len(qi)), len(qi))
+    first = np.minimum.reduceat(at_max, starts)  # the first candidate at its query's maximum
+    winners = qi[starts]
+    s_out[winners], m_out[winners], i_out[winners] = s_c[first], m_c[first], pos[first]
+    return s_out, m_out, i_out
 
 
 def _host_top_k(rows, pixels, segs, pops, q_pop: int, n_valid: int, k: int, *, rac: bool):
     """Exact ``k`` best ``(s, m, local index)`` arrays over the references of ``segs``.
 
-    As :func:`_host_best` (same recount, same float64 ranking), in rank order:
+    As :func:`batch_best` (the same recount and float64 ranking), in rank order:
     higher ``S / M`` first, ties -> lower index; references at or past
     ``n_valid`` (the padding of the last block) are left out.
     """
@@ -582,7 +628,7 @@ def transposed_match(
     *,
     rac: bool = True,
     top_k: int | None = None,
-    query_batch: int = 1,
+    query_batch: int | None = None,
     host_ranking: bool | None = None,
     frame_size=None,
     cost_model=None,
@@ -600,13 +646,17 @@ def transposed_match(
       top_k: None for the single best match; an int for the ``top_k`` best
         in rank order, as :func:`flash_jax.flash_match` returns them (host
         ranking only, i.e. an index on CPU).
-      query_batch: at most this many queries per compiled call (default 1,
-        the fastest measured: ``experiments/results/transposed/query_batch_*``;
-        with the host ranking the next queries' filters are dispatched while
-        the host ranks the current one). Queries are
-        grouped by bucket (padded active-pixel count); a group's last block
-        is padded to a power of two, so calls compile once per (bucket,
-        block size).
+      query_batch: None (default): consecutive queries share one compiled
+        call, padded to the largest bucket (padded active-pixel count) among
+        them, as many as :func:`batch_size` allows for this index (one
+        program per batch on small maps, where the per-call overhead is the
+        cost; one call per query on large blocks, where XLA:CPU's batched
+        program materialised every query's counters and was ~10x slower per
+        query: ``experiments/results/online_latency``). An int: at most this
+        many queries per call, grouped by bucket (the earlier behaviour). A
+        call's query count is padded to 1, 8, 16, 32 or a larger power of two,
+        so calls compile once per (bucket, size); with the host ranking the
+        next calls are dispatched while the host ranks the current one.
       host_ranking: where the exact ranking of the filtered candidates runs
         (the counting and the filter always run on the index's device).
         None (default): on the host when the index lives on CPU, else on
@@ -671,7 +721,13 @@ def ranked(
     k = check_top_k(k, index.n_refs, name="k")
     top = None if k == 1 else k  # the top-1 ranking is the faster path
     prepared = _prepare_queries(
-        queries_packed, index, top_k=top, query_batch=1, host_ranking=None, frame_size=None, rac=rac
+        queries_packed,
+        index,
+        top_k=top,
+        query_batch=None,
+        host_ranking=None,
+        frame_size=None,
+        rac=rac,
     )
     if isinstance(prepared[0], jax.Array):
         return tuple(np.zeros((0, k), np.int64) for _ in range(3))
@@ -699,7 +755,8 @@ def _prepare_queries(queries_packed, index, *, top_k, query_batch, host_ranking,
     check_same_words(queries.shape[1], index.frame_words, "the index has")
     check_frame_size(frame_size, index.frame_size)
     k = None if top_k is None else check_top_k(top_k, index.n_refs)
-    query_batch = check_positive("query_batch", query_batch)
+    if query_batch is not None:
+        query_batch = check_positive("query_batch", query_batch)
     cpu = on_cpu(index.blocks[0])
     if host_ranking is None:
         host = cpu
@@ -725,9 +782,72 @@ def _prepare_queries(queries_packed, index, *, top_k, query_batch, host_ranking,
         ids = np.full((1, bucket(int(q_pop[0]))), index.n_pixels, np.int32)
         ids[0, : len(pixels)] = pixels
         jobs = [(np.zeros(1, np.int64), ids, q_pop)]
+    elif query_batch is None:
+        jobs = _ordered_blocks(q_pop, q_rows, pixels, index.n_pixels, batch_size(index))
     else:
         jobs = _query_blocks(q_pop, q_rows, pixels, index.n_pixels, query_batch)
     return rac, k, host, jobs, q_pop
+
+
+MAX_BATCH = 64  #: most queries per compiled call with the default ``query_batch``
+BATCH_REFS = 1 << 21  #: most (queries x block references) per compiled call, by default
+_MIN_PAD = 8  # batched calls are padded to at least this many queries (fewer shapes)
+
+
+def batch_size(index: TransposedIndex) -> int:
+    """Queries per compiled call with the default ``query_batch``: a power of two.
+
+    The largest power of two up to :data:`MAX_BATCH` whose product with the
+    block size stays within :data:`BATCH_REFS` (at least 1). The batched
+    program's scratch, about a byte per reference and query per group of 15
+    rows, then stays within a few MiB: beyond that, XLA:CPU's vmapped
+    program ran 10x slower per query than one call per query (1.3x10^6
+    references), while below it one call for 64 queries cost 1/15 of 64
+    calls (18,879 references): ``experiments/results/online_latency``.
+    """
+    fit = max(1, BATCH_REFS // index.chunk)
+    return min(MAX_BATCH, 1 << (fit.bit_length() - 1))
+
+
+def batch_shapes(index: TransposedIndex, max_queries: int | None = None) -> tuple[int, ...]:
+    """The query counts of the default batched calls for at most ``max_queries`` queries.
+
+    What a warm-up compiles (one program per count and bucket): 1, then
+    powers of two from ``min(8, top)`` up to ``top``, :func:`batch_size` (or
+    the power of two at or above ``max_queries``, when smaller).
+    """
+    top = batch_size(index)
+    if max_queries is not None:
+        top = min(top, max(1, next_pow2(int(max_queries))))
+    out = [1]
+    size = min(_MIN_PAD, top)
+    while 1 < size <= top:
+        out.append(size)
+        size *= 2
+    return tuple(out)
+
+
+def _ordered_blocks(q_pop, q_rows, pixels, n_pixels: int, size: int):
+    """Consecutive queries in blocks of at most ``size``, one call each (as
+    :func:`_query_blocks` returns them): a block's rows are padded to its
+    largest bucket and its query count to 1 or a power of two >= ``_MIN_PAD``
+    (at most ``size``, a power of two)."""
+    n_query = len(q_pop)
+    starts = np.searchsorted(q_rows, np.arange(n_query + 1))
+    rank = np.arange(len(q_rows)) - starts[q_rows]
+    jobs = []
+    for a in range(0, n_query, size):
+        b = min(a + size, n_query)
+        n = b - a
+        pad = 1 if n == 1 else min(size, max(_MIN_PAD, next_pow2(n)))
+        rows_b = bucket(int(q_pop[a:b].max()))
+        ids = np.full((pad, rows_b), n_pixels, np.int32)
+        lo, hi = starts[a], starts[b]
+        ids[q_rows[lo:hi] - a, rank[lo:hi]] = pixels[lo:hi]
+        blk_pop = np.zeros(pad, np.int32)
+        blk_pop[:n] = q_pop[a:b]
+        jobs.append((np.arange(a, b), ids, blk_pop))
+    return jobs
 
 
 def _query_blocks(q_pop, q_rows, pixels, n_pixels: int, query_batch: int):
