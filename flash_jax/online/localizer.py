@@ -247,6 +247,9 @@ class Localizer:
       max_empty_run: estimates emitted per run of consecutive empty windows
         (None = all; see the module docstring's long gaps).
       keep_frames: attach each window's packed frame to its estimate.
+      warm: compile the search programs of the likely batch shapes now
+        (:meth:`warm_up`), so that the first estimates are as fast as the
+        rest; False leaves the compilations to the first pushes.
       clock: the wall clock (seconds, monotonic); ``time.perf_counter``.
 
     Raises:
@@ -269,6 +272,7 @@ class Localizer:
         overload: str = "raise",
         max_empty_run: int | None = 10_000,
         keep_frames: bool = False,
+        warm: bool = True,
         clock=time.perf_counter,
     ):
         db = index_or_database
@@ -337,8 +341,61 @@ class Localizer:
         self._lat_max = -math.inf
         self._busy = 0.0
         self._first_call = self._last_call = None
+        if warm:
+            self.warm_up()
 
     # ------------------------------------------------------------------ public
+
+    def warm_up(self, active_pixels=None) -> int:
+        """Compile the search programs of the batch shapes this localiser will use.
+
+        Every search call compiles once per shape (windows per call, padded;
+        active pixels, padded to a bucket): without a warm-up the first
+        windows of a stream wait for those compilations (about a second
+        each on a 2-core CPU). This runs one search of synthetic frames per
+        shape through the same call as :meth:`push` (so the index compiles
+        what it will choose); the statistics are not touched.
+
+        Args:
+          active_pixels: the active-pixel counts to prepare for (ints); None:
+            the database's reference popcounts from their 1st to 99th
+            percentile (an index: 1 to 60), which the query windows of the
+            same window duration resemble.
+
+        Shapes: window counts 1 and 8, 16, ... up to the index's batch
+        (:func:`flash_jax.search.transposed.batch_shapes`, capped by
+        ``max_batch``), times the buckets of ``active_pixels``. A shape
+        that is not prepared still works; it compiles on first use.
+
+        Returns:
+          The number of search calls run.
+        """
+        from ..search.transposed import TransposedIndex, batch_shapes  # noqa: PLC0415
+        from ..search.transposed_programs import bucket  # noqa: PLC0415
+
+        if active_pixels is None:
+            if self._database is not None:
+                lo, hi = np.percentile(self._database.popcounts, [1, 99])
+            else:
+                lo, hi = 1, 60
+            active_pixels = range(max(1, int(lo)), max(1, int(math.ceil(hi))) + 1)
+        n_pixels = self.config.frame_size[0] * self.config.frame_size[1]
+        ks = sorted({min(bucket(int(k)), n_pixels) for k in active_pixels if int(k) > 0})
+        trans = getattr(self._index, "transposed", self._index)
+        if isinstance(trans, TransposedIndex):
+            sizes = batch_shapes(trans, self.max_batch)
+        else:
+            sizes = tuple(n for n in (1, 8, 16, 32, 64) if n == 1 or n <= self.max_batch)
+        fw, fh = self.config.frame_size
+        calls = 0
+        for k in ks:
+            dense = np.zeros((max(sizes), fh * fw), bool)
+            dense[:, :k] = True
+            frames = pack_frames(dense.reshape(-1, fh, fw))
+            for n in sizes:
+                self._search_batch(frames[:n])
+                calls += 1
+        return calls
 
     @property
     def t_start(self) -> int | None:

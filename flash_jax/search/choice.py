@@ -302,8 +302,14 @@ def measured_model(*, n_words: int = 175) -> CostModel:
     """
     n_words = check_positive("n_words", n_words)
     with _RATES_LOCK:
-        rates = _cached_rates(jax.default_backend())
-    return rates.model(n_words=n_words)
+        return _cached_model(jax.default_backend(), n_words)
+
+
+@functools.lru_cache(maxsize=32)
+def _cached_model(backend: str, n_words: int) -> CostModel:
+    # one model per backend and word count: building one (validated) costs ~0.1 ms,
+    # which the online path paid twice per search call
+    return _cached_rates(backend).model(n_words=n_words)
 
 
 def prefer_transposed(

@@ -616,7 +616,8 @@ def _results(best, q_pop, *, rac: bool, top_k):
     idx, score = idx.astype(np.int32), ranking.host_scores(s, m, q_pop, rac=rac)
     if len(idx) == 1 and top_k is None:  # one dispatch for both
         return _to_device(idx, score)
-    return jnp.asarray(idx), jnp.asarray(score)  # no compilation per query count
+    # device_put: jnp.asarray compiled a small program per new query count (~25 ms each)
+    return jax.device_put(idx), jax.device_put(score)
 
 
 # --------------------------------------------------------------------------- public entry
