@@ -191,6 +191,17 @@ class TransposedIndex:
         return self.ref_popcounts[: self.n_refs].copy()
 
 
+def active_pixels(queries: np.ndarray):
+    """``(q_pop, q_rows, pixels)`` of checked uint32 ``(n, n_words)`` frames.
+
+    ``q_pop`` int32 ``(n,)`` active pixels per frame; ``q_rows, pixels``
+    (int64) every active pixel, by frame then pixel (``np.nonzero`` order).
+    """
+    q_pop = np.bitwise_count(queries).sum(axis=1, dtype=np.int32)
+    q_rows, pixels = np.nonzero(_unpack(queries))
+    return q_pop, q_rows, pixels
+
+
 def _unpack(packed: np.ndarray) -> np.ndarray:
     """``uint32 (n, words)`` -> uint8 0/1 ``(n, 32 * words)``, bit order of bits.py."""
     little = np.ascontiguousarray(packed, dtype="<u4")
@@ -449,7 +460,7 @@ def _rank_host(launched, ids, q_pop, index: TransposedIndex, *, rac: bool, model
 _RECOUNT_PIECES = 1 << 16  # (row, segment) pieces unpacked at a time: 32 MiB of bits
 
 
-def batch_best(rows, ids, q_pop, qi, si, pops, *, rac: bool):
+def batch_best(rows, ids, q_pop, qi, si, pops, *, rac: bool, piece: int = 16):
     """Exact best ``(s, m, local index)`` of every query of a block, int64 ``(n_q,)`` each.
 
     Vectorised over the queries (a few numpy calls per block, not per query).
@@ -460,13 +471,16 @@ def batch_best(rows, ids, q_pop, qi, si, pops, *, rac: bool):
       ids: int32 ``(n_q, bucket)``, each query's active rows first, padded
         with the zero row.
       q_pop: int ``(n_q,)``, ``|Q|``.
-      qi, si: int ``(n_cand,)``, the candidate (query, segment) pairs, sorted
-        by query then segment; every segment of the block that may hold a
-        query's winner must be listed. A query without a pair overlaps no
+      qi, si: int ``(n_cand,)``, the candidate (query, piece) pairs, sorted
+        by query then piece; every piece of the block that may hold a
+        query's winner must be listed. Piece ``g`` is the ``32 * piece``
+        references from ``32 * piece * g`` (``piece`` words of each row; the
+        default 16 is a segment of 512). A query without a pair overlaps no
         reference: every reference ties and its winner is local index 0
         (``S = 0``, ``M = 1``).
       pops: int32 ``(J * 512,)``, ``|R|`` in local reference order (0 for padding).
       rac: RAC denominators ``M = max(|R|, |Q|, 1)``, else ``M = 1``.
+      piece: words per piece (dividing ``16 J``).
 
     The candidates' references are recounted from the rows (one gather of
     their 64-byte pieces and one unpack per at most ``_RECOUNT_PIECES``
@@ -474,7 +488,7 @@ def batch_best(rows, ids, q_pop, qi, si, pops, *, rac: bool):
     fractions with denominators below 2**26 differ by more than float64's
     resolution, equal ones round to the same double); the first maximum in
     (query, segment, position) order is the lowest index. Memory: 512 bytes
-    per gathered piece, at most ``_RECOUNT_PIECES`` at a time.
+    per gathered piece word, at most ``_RECOUNT_PIECES`` pieces at a time.
     """
     n_q = ids.shape[0]
     q_pop = np.asarray(q_pop, np.int64)
@@ -488,7 +502,9 @@ def batch_best(rows, ids, q_pop, qi, si, pops, *, rac: bool):
     step = max(1, _RECOUNT_PIECES // width)
     key = np.empty(len(qi), np.float64)
     s_c, m_c, pos = (np.empty(len(qi), np.int64) for _ in range(3))
-    seg_pops = pops.reshape(-1, SEGMENT)
+    width_refs = 32 * piece
+    rows = rows.reshape(rows.shape[0], -1, piece)  # a view: row words in reference order
+    seg_pops = pops.reshape(-1, width_refs)
     for a in range(0, len(qi), step):
         q, g = qi[a : a + step], si[a : a + step]
         words = rows[ids[q], g[:, None]]  # (n, width, 16)
@@ -500,10 +516,10 @@ def batch_best(rows, ids, q_pop, qi, si, pops, *, rac: bool):
         else:
             m = np.ones_like(s)
             k = s.astype(np.float64)
-        j = np.argmax(k, axis=1)  # first maximum: the lowest index of the segment
+        j = np.argmax(k, axis=1)  # first maximum: the lowest index of the piece
         r = np.arange(len(q))
         key[a : a + step], s_c[a : a + step], m_c[a : a + step] = k[r, j], s[r, j], m[r, j]
-        pos[a : a + step] = SEGMENT * g + j
+        pos[a : a + step] = width_refs * g + j
     new_query = np.r_[True, qi[1:] != qi[:-1]]
     starts = np.flatnonzero(new_query)
     q_max = np.maximum.reduceat(key, starts)
@@ -777,14 +793,13 @@ def _prepare_queries(queries_packed, index, *, top_k, query_batch, host_ranking,
         shape = (0,) if k is None else (0, k)
         return jnp.zeros(shape, jnp.int32), jnp.zeros(shape, jnp.float32)
     check_padding("queries", queries, index.n_pixels, index.frame_size)
-    q_pop = np.bitwise_count(queries).sum(axis=1, dtype=np.int32)
-    q_rows, pixels = np.nonzero(_unpack(queries))
+    q_pop, q_rows, pixels = active_pixels(queries)
     if n_query == 1:  # the latency path: no grouping
         ids = np.full((1, bucket(int(q_pop[0]))), index.n_pixels, np.int32)
         ids[0, : len(pixels)] = pixels
         jobs = [(np.zeros(1, np.int64), ids, q_pop)]
     elif query_batch is None:
-        jobs = _ordered_blocks(q_pop, q_rows, pixels, index.n_pixels, batch_size(index))
+        jobs = ordered_blocks(q_pop, q_rows, pixels, index.n_pixels, batch_size(index))
     else:
         jobs = _query_blocks(q_pop, q_rows, pixels, index.n_pixels, query_batch)
     return rac, k, host, jobs, q_pop
@@ -828,7 +843,7 @@ def batch_shapes(index: TransposedIndex, max_queries: int | None = None) -> tupl
     return tuple(out)
 
 
-def _ordered_blocks(q_pop, q_rows, pixels, n_pixels: int, size: int):
+def ordered_blocks(q_pop, q_rows, pixels, n_pixels: int, size: int):
     """Consecutive queries in blocks of at most ``size``, one call each (as
     :func:`_query_blocks` returns them): a block's rows are padded to its
     largest bucket and its query count to 1 or a power of two >= ``_MIN_PAD``

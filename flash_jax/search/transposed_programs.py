@@ -7,7 +7,8 @@ then passes for strictly better candidates). The layouts and the filter's
 guarantee are in the :mod:`flash_jax.search.transposed` docstring; the
 measurements behind each choice in ``experiments/results/transposed``.
 
-Public inside the package: :func:`bucket`, :func:`position_refs`, the
+Public inside the package: :func:`bucket`, :func:`position_refs`,
+:func:`overlap_slices`, the
 compiled programs ``filter_kernel``, ``count_kernel``, ``resolve_kernel``,
 ``better_kernel`` and the layout constants.
 """
@@ -141,6 +142,17 @@ def _counts(rows, ids, *, pad: bool = True):
 
     first = jnp.stack(_slices(_byte_counts(rows, ids[:block])))
     return lax.fori_loop(1, ids.shape[0] // block, body, first)
+
+
+def overlap_slices(rows, ids):
+    """``S`` of one query against every column of ``rows``: 32 int32 slices ``(J, 16)``.
+
+    ``rows`` ``(n_rows, J, 16)`` with an all-zero last row; ``ids`` the
+    query's rows padded with that zero row to a bucket (:func:`bucket`).
+    Slice ``q``, element ``[j, l]`` is column (reference) ``position_refs(J)[q,
+    j, l]``. The SWAR counting of the transposed index (:func:`_counts`).
+    """
+    return _slices(_counts(rows, ids))
 
 
 def _nibble_slices(nibbles):
