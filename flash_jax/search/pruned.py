@@ -262,6 +262,22 @@ class PrunedIndex:
         queries = self._checked(queries)
         return tuple(x.reshape(-1, 1) for x in self._best(queries, rac=rac))
 
+    def survivors(self, queries, *, rac: bool = True):
+        """How much each query's bounds prune: ``(groups kept, routed)``, numpy ``(n_query,)``.
+
+        ``groups kept`` (int64) is the number of groups whose bound reaches
+        the seed (0 for a query that overlaps nothing), out of
+        :attr:`n_groups`; ``routed`` (bool) marks the queries :meth:`search`
+        sends to the full index (their survivors would cost more to recount
+        than a full search). Runs the bound programs only (no ranking).
+        """
+        rac = check_flag("rac", rac)
+        queries = self._checked(queries)
+        kept = np.zeros(len(queries), np.int64)
+        routed = np.zeros(len(queries), bool)
+        self._best(queries, rac=rac, stats=(kept, routed))
+        return kept, routed
+
     # ------------------------------------------------------------------ internals
 
     def _checked(self, queries) -> np.ndarray:
@@ -271,8 +287,12 @@ class PrunedIndex:
             check_padding("queries", queries, self.full.n_pixels, self.frame_size)
         return queries
 
-    def _best(self, queries: np.ndarray, *, rac: bool):
-        """Exact ``(s, m, idx)`` int64 ``(n_query,)`` of checked queries."""
+    def _best(self, queries: np.ndarray, *, rac: bool, stats=None):
+        """Exact ``(s, m, idx)`` int64 ``(n_query,)`` of checked queries.
+
+        ``stats = (kept, routed)`` arrays: filled as :meth:`survivors`
+        returns them, and nothing is ranked.
+        """
         n_query = len(queries)
         out = tuple(np.zeros(n_query, np.int64) for _ in range(3))
         if n_query == 0:
@@ -286,12 +306,15 @@ class PrunedIndex:
         for members, ids, blk_pop in ordered_blocks(
             q_pop, q_rows, pixels, self.full.n_pixels, MAX_BATCH
         ):
-            best, rest = self._batch(ids, blk_pop, len(members), rac=rac)
+            best, rest, kept = self._batch(ids, blk_pop, len(members), rac=rac, rank=stats is None)
             for o, b in zip(out, best, strict=True):
                 o[members] = b
             routed.append(members[rest])
+            if stats is not None:
+                stats[0][members] = kept
+                stats[1][members[rest]] = True
         routed = np.concatenate(routed)
-        if len(routed):  # weak matches: the full index
+        if len(routed) and stats is None:  # weak matches: the full index
             from .transposed import ranked as full_ranked  # noqa: PLC0415
 
             best = full_ranked(queries[routed], self.full, k=1, rac=rac, cost_model=self.model())
@@ -321,12 +344,14 @@ class PrunedIndex:
             best = ranking.host_merge_best(best, (s, m, local + b * full.chunk))
         return best
 
-    def _batch(self, ids, q_pop, n: int, *, rac: bool):
+    def _batch(self, ids, q_pop, n: int, *, rac: bool, rank: bool = True):
         """Exact winners of one padded batch of ``n`` queries, and the queries routed away.
 
-        Returns ``((s, m, idx) int64 (n,), routed)``: ``routed`` the
+        Returns ``((s, m, idx) int64 (n,), routed, kept)``: ``routed`` the
         positions (in the batch) of the queries whose survivors cost more to
-        recount than a full search; their entries are placeholders.
+        recount than a full search (their entries are placeholders), ``kept``
+        the surviving groups per query. ``rank=False`` stops before the
+        ranking (placeholders everywhere).
         """
         summary = self.summary
         rows, inv = summary.blocks[0], summary.block_inverse[0]
@@ -336,7 +361,7 @@ class PrunedIndex:
         live = np.flatnonzero(u_max > 0)  # the rest overlap nothing: index 0, score 0
         s_out, m_out, i_out = np.zeros(n, np.int64), np.ones(n, np.int64), np.zeros(n, np.int64)
         if not len(live):
-            return (s_out, m_out, i_out), np.zeros(0, np.int64)
+            return (s_out, m_out, i_out), np.zeros(0, np.int64), np.zeros(n, np.int64)
         seed_group = self.group_of_bit.T.reshape(-1)[pos[live]]  # position -> group
         s1, m1, _ = self._recount(ids_h, q_pop_h, live, seed_group, rac=rac)
         s1 = np.where(u_max > 0, s1, 1).astype(np.int32)  # dead queries: any positive floor
@@ -355,8 +380,12 @@ class PrunedIndex:
         rows_b = ids.shape[1]
         full_cost = model.transposed_cost(rows_b) * self.n_refs
         # a survivor costs its query's pieces: host recount per pixel and 512 references
-        prune_cost = model.host_recount * np.maximum(q_pop_h, 1) * n_cand * (self.group / 512)
-        routed = np.flatnonzero((prune_cost > full_cost) & (u_max > 0))
+        pieces = np.maximum(q_pop_h, 1) * n_cand * (self.group / 512)
+        rate = model.host_recount
+        limit = full_cost / rate if rate > 0 else np.inf  # pieces a full search costs
+        routed = np.flatnonzero((pieces > limit) & (u_max > 0))
+        if not rank:
+            return (s_out, m_out, i_out), routed, n_cand
         if len(routed):
             words[routed] = 0
         qw, w = np.nonzero(words)
@@ -373,4 +402,4 @@ class PrunedIndex:
             s_out = np.where(done, s, s_out)
             m_out = np.where(done, m, m_out)
             i_out = np.where(done, idx, i_out)
-        return (s_out, m_out, i_out), routed
+        return (s_out, m_out, i_out), routed, n_cand
