@@ -597,3 +597,23 @@ def test_online_latency_script_reports_the_offline_windows(tmp_path):
     saved = json.loads((out / "online_latency.json").read_text())
     assert saved["rows"] == json.loads(json.dumps(rows))
     assert "| qcr-scale | 3,000 | 1 ms | batched |" in (out / "online_latency.md").read_text()
+
+
+def test_warm_up_compiles_the_first_pushes_shapes(db):
+    # after the build's warm-up the stream's first pushes compile nothing, and the
+    # estimates are those of a localiser built without it
+    from flash_jax.search import transposed_programs
+
+    rng = np.random.default_rng(7)
+    events = _stream(rng, 600, 20_000)
+    cold = Localizer(db, layout="transposed", warm=False)
+    warm = Localizer(db, layout="transposed")
+    assert warm.warm_up() > 0  # one search per shape, again (all compiled now)
+    before = transposed_programs._TRACE_COUNT["match"]
+    got = _run(warm, events, [4000, 8000, 12000, 16000])
+    assert transposed_programs._TRACE_COUNT["match"] == before
+    want = _run(cold, events, [4000, 8000, 12000, 16000])
+    assert [(e.window, e.index, e.score) for e in got] == [
+        (e.window, e.index, e.score) for e in want
+    ]
+    assert warm.stats().searched == cold.stats().searched > 0

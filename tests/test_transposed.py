@@ -1,5 +1,8 @@
 """flash_jax.transposed against flash_match and an independent numpy / Fraction reference."""
 
+import unittest.mock
+from fractions import Fraction
+
 import jax
 import numpy as np
 import pytest
@@ -371,3 +374,79 @@ def test_full_resolution_frames_use_the_two_limb_comparison():
     for rac in (True, False):
         check(queries, refs, index, rac=rac, dense=False)
     assert int(np.asarray(transposed_match(refs[[300]], index)[0])[0]) == 7
+
+
+def test_a_batch_is_one_program_and_exact_across_buckets():
+    # the default batching: consecutive queries of several buckets share one compiled call
+    # (padded to the largest bucket); the vectorised host ranking gives the reference
+    rng = np.random.default_rng(11)
+    n_pixels = SHAPE[0] * SHAPE[1]
+    refs = random_frames(rng, 900, 0.004)
+    refs[300:340] = refs[7]  # ties over several segments
+    index = build_transposed_index(refs, frame_size=FRAME_SIZE)
+    assert transposed.batch_size(index) == transposed.MAX_BATCH  # small block: full batches
+    ks = [3, 14, 16, 40, 1, 29, 7, 0, 5]
+    queries = pack_frames(sparse_queries(rng, ks, n_pixels).reshape(-1, *SHAPE))
+    queries[1] = refs[7]
+    calls = []
+    real = transposed.filter_kernel
+
+    def counting(*args, **kw):
+        calls.append(args[1].shape)
+        return real(*args, **kw)
+
+    with unittest.mock.patch.object(transposed, "filter_kernel", counting):
+        for rac in (True, False):
+            idx, score = transposed_match(queries, index, rac=rac)
+            want = reference_top1(queries, refs, rac=rac)
+            np.testing.assert_array_equal(np.asarray(idx), want[0])
+            np.testing.assert_array_equal(np.asarray(score), want[1])
+    assert calls == [(16, 45), (16, 45)]  # 9 queries padded to 16, rows to bucket(40)
+    # the earlier grouping by bucket is still there on request: one call per bucket group
+    calls.clear()
+    with unittest.mock.patch.object(transposed, "filter_kernel", counting):
+        transposed_match(queries, index, query_batch=64)
+    assert len(calls) == len({transposed_kernels.bucket(k) for k in ks})
+
+
+def test_batch_size_follows_the_block_size():
+    # queries x block references per call stay within BATCH_REFS (large blocks: one query)
+    class Fake:
+        def __init__(self, chunk):
+            self.chunk = chunk
+
+    assert transposed.batch_size(Fake(1 << 21)) == 1
+    assert transposed.batch_size(Fake(1 << 18)) == 8
+    assert transposed.batch_size(Fake(512)) == transposed.MAX_BATCH
+    assert transposed.batch_shapes(Fake(512)) == (1, 8, 16, 32, 64)
+    assert transposed.batch_shapes(Fake(512), 9) == (1, 8, 16)
+    assert transposed.batch_shapes(Fake(1 << 21)) == (1,)
+    assert transposed.batch_shapes(Fake(1 << 19)) == (1, 4)
+
+
+def test_batch_best_against_a_direct_count():
+    rng = np.random.default_rng(12)
+    n_pixels = 64
+    rows = rng.integers(0, 1 << 32, (n_pixels + 1, 3, 16), dtype=np.uint32)
+    rows[n_pixels] = 0
+    bits = np.unpackbits(rows.reshape(n_pixels + 1, -1).view(np.uint8), axis=1, bitorder="little")
+    pops = rng.integers(0, 80, 3 * 512).astype(np.int32)
+    ids = np.full((3, 15), n_pixels, np.int32)
+    ids[0, :5] = [1, 4, 9, 30, 63]
+    ids[1, :2] = [2, 3]
+    q_pop = np.array([5, 2, 0])
+    for piece in (16, 2):
+        n_pieces = 48 // piece
+        qi = np.array([0, 0, 1])
+        si = np.array([0, n_pieces - 1, 1])
+        for rac in (True, False):
+            s, m, i = transposed.batch_best(rows, ids, q_pop, qi, si, pops, rac=rac, piece=piece)
+            for q in (0, 1):  # the best over the listed pieces, by exact fractions
+                refs = np.concatenate([np.arange(32 * piece) + 32 * piece * g for g in si[qi == q]])
+                S = bits[ids[q, : q_pop[q]]][:, refs].sum(0)
+                M = np.maximum(pops[refs], max(q_pop[q], 1)) if rac else np.ones_like(S)
+                best = max(
+                    range(len(refs)), key=lambda r: (Fraction(int(S[r]), int(M[r])), -refs[r])
+                )
+                assert (s[q], m[q], i[q]) == (S[best], M[best], refs[best])
+            assert (s[2], m[2], i[2]) == (0, 1, 0)  # no candidate: index 0
