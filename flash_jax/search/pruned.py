@@ -156,6 +156,7 @@ class PrunedIndex:
         group: int = 64,
         ref_chunk: int = 1 << 21,
         cost_model: CostModel | None = None,
+        full: TransposedIndex | None = None,
     ) -> PrunedIndex:
         """Build the index of packed references (uint32 ``(n_ref, n_words)``).
 
@@ -166,6 +167,9 @@ class PrunedIndex:
           group: references per group, one of :data:`GROUPS` (default 64).
           ref_chunk: the full index's block size (a power of two >= 512).
           cost_model: as the attribute.
+          full: an existing :class:`~flash_jax.search.TransposedIndex` of the
+            same ``packed_refs`` to reuse (not built again; ``ref_chunk`` and
+            ``frame_size`` are then its own).
 
         Raises:
           TypeError / ValueError: as :func:`~flash_jax.search.build_transposed_index`;
@@ -177,8 +181,17 @@ class PrunedIndex:
         if cost_model is not None and not isinstance(cost_model, CostModel):
             raise TypeError(f"cost_model must be a CostModel or None, got {type(cost_model)}")
         group = int(group)
-        full = build_transposed_index(packed_refs, frame_size=frame_size, ref_chunk=ref_chunk)
-        refs = np.asarray(packed_refs)
+        if full is None:
+            full = build_transposed_index(packed_refs, frame_size=frame_size, ref_chunk=ref_chunk)
+        elif not isinstance(full, TransposedIndex):
+            raise TypeError(f"full must be a TransposedIndex or None, got {type(full).__name__}")
+        refs = np.asarray(check_packed("packed_refs", packed_refs))
+        if refs.shape != (full.n_refs, full.n_words):
+            raise ValueError(
+                f"full indexes {full.n_refs} references of {full.n_words} words, "
+                f"packed_refs is {refs.shape}"
+            )
+        frame_size = full.frame_size
         starts = np.arange(0, full.n_refs, group)
         summary_frames = np.bitwise_or.reduceat(refs, starts, axis=0)
         floors = np.minimum.reduceat(full.ref_popcounts[: full.n_refs], starts)
