@@ -25,9 +25,21 @@ checked to give identical matches before anything is reported:
 
 Writes ``results/online_latency/online_latency.{json,md}`` (``--out``).
 
+``--clip EVENTS`` (issue 24, the small-map target) instead indexes a
+recording at ``--clip-window`` and localises the same recording against it
+as ``flash-vpr localize --speed max`` does, with each search path built
+cold (``warm=False``: the first pushes compile) and warm (the default
+build-time warm-up), interleaved ``--repeats`` times in one process:
+windows/s, p50/p99, the first estimate's latency against the median, and
+the warm-up's time. Paths: ``batched`` (the default: one compiled call per
+push) and ``per-query-programs`` (the same transposed index with
+``query_batch=1``, one call per window: the earlier default). Writes
+``clip.{json,md}``.
+
     python experiments/online_latency.py                  # ~3 minutes on 2 cores
     python experiments/online_latency.py --n-refs 0       # own database only
     python experiments/online_latency.py --windows 0.125ms --stream-s 1 --packet 8ms
+    python experiments/online_latency.py --clip /work/shared/data/davis346_road.aedat4
 """
 
 from __future__ import annotations
@@ -74,7 +86,8 @@ def tiled_database(db: fj.ReferenceDatabase, n_refs: int) -> fj.ReferenceDatabas
 
 def replay_run(db, events, window, options, *, packet):
     """Push ``events`` through a fresh Localizer; estimates (with frames), pushes, stats."""
-    loc = fj.Localizer(db, window, keep_frames=True, max_empty_run=None, **options)
+    # warm=False: run() compiles every shape by replaying the stream first
+    loc = fj.Localizer(db, window, keep_frames=True, max_empty_run=None, warm=False, **options)
     per_push = []
     for p in fj.replay(events, packet_us=packet, speed=None):
         per_push.append(loc.push(p))
@@ -218,8 +231,89 @@ def markdown(meta, rows) -> str:
     return "\n".join(lines)
 
 
+class PerQueryPrograms:
+    """A transposed index searched with ``query_batch=1`` (one compiled call per window)."""
+
+    def __init__(self, index):
+        self.index, self.n_refs, self.n_words = index, index.n_refs, index.n_words
+        self.transposed = index
+
+    def search(self, queries, **kw):
+        return self.index.search(queries, query_batch=1, **kw)
+
+
+def clip_run(path, args) -> list[dict]:
+    """The small-map target: a recording localised against its own database (module docstring)."""
+    from flash_jax.online import event_chunks, paced_packets
+    from flash_jax.readers import load_events
+
+    ef = load_events(path)
+    db = fj.ReferenceDatabase.from_events(ef.events, args.clip_window, sensor_size=ef.sensor_size)
+    transposed = db.index(layout="transposed")
+    sources = {"batched": transposed, "per-query-programs": PerQueryPrograms(transposed)}
+    chunks, _ = event_chunks(path, sensor_size=db.config.sensor_size)
+    packets = list(paced_packets(chunks, packet_us=fj.as_window_us(args.packet), speed=None))
+    rows, answers = [], {}
+    for rep in range(args.repeats):
+        for warm in (False, True):
+            for label, index in sources.items():
+                t = time.perf_counter()
+                loc = fj.Localizer(index, frame_config=db.config, warm=warm)
+                build_s = time.perf_counter() - t
+                ests = [e for pk in packets for e in loc.push(pk)] + loc.flush()
+                s = loc.stats()
+                lat = [e.latency_s for e in ests if not e.empty]
+                answers[label] = [(e.window, e.index) for e in ests]
+                rows.append(
+                    dict(
+                        repeat=rep,
+                        path=label,
+                        warm=warm,
+                        windows=s.windows,
+                        n_refs=len(db),
+                        windows_per_s=s.windows_per_s,
+                        real_time_factor=s.real_time_factor,
+                        p50_ms=s.latency_p50_s * 1e3,
+                        p99_ms=s.latency_p99_s * 1e3,
+                        first_ms=lat[0] * 1e3,
+                        first_vs_p50=lat[0] / float(np.median(lat)),
+                        build_and_warm_up_s=build_s,
+                        mean_batch=s.mean_batch,
+                    )  # fmt: skip
+                )
+    assert answers["batched"] == answers["per-query-programs"]
+    return rows
+
+
+def clip_markdown(meta, rows) -> str:
+    lines = [
+        "# Online localisation on a recording against its own database (small map)",
+        "",
+        f"Machine: {meta['machine']}, {meta['cpus']} CPUs, jax {meta['jax']}; load "
+        f"{meta['load_start']} at start, {meta['load_end']} at end (shared machine: compare "
+        f"within the run). Recording `{meta['clip']}`, indexed at {meta['window']} "
+        f"({meta['n_refs']:,} references), replayed at speed=max in packets of "
+        f"{meta['packet']}; both paths gave identical matches. Repeats interleaved.",
+        "",
+        "| repeat | path | warm-up | windows/s | real-time factor | p50 | p99 | first estimate | "
+        "first / median | build + warm-up | mean batch |",
+        "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['repeat']} | {r['path']} | {'yes' if r['warm'] else 'no'} | "
+            f"{r['windows_per_s']:,.0f} | {r['real_time_factor']:.3g} | {r['p50_ms']:.3g} ms | "
+            f"{r['p99_ms']:.3g} ms | {r['first_ms']:.3g} ms | {r['first_vs_p50']:.2f} | "
+            f"{r['build_and_warm_up_s']:.2f} s | {r['mean_batch']:.3g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--clip", default=None, help="a recording: the small-map run instead")
+    p.add_argument("--clip-window", default="0.125ms", help="window of the --clip database")
+    p.add_argument("--repeats", type=int, default=2, help="--clip: interleaved repeats")
     p.add_argument("--windows", default="0.125ms,1ms", help="comma-separated windows")
     p.add_argument("--n-refs", type=int, default=1_300_000, help="QCR-scale size (0: skip)")
     p.add_argument("--stream-s", type=float, default=0.25, help="seconds of query stream")
@@ -236,6 +330,23 @@ def main(argv=None):
     p.add_argument("--bandwidth-bytes", type=int, default=1 << 29)
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
+    if args.clip is not None:
+        load_start = os.getloadavg()
+        rows = clip_run(args.clip, args)
+        meta = dict(
+            machine=environment()["processor"] or platform.machine(), cpus=os.cpu_count(),
+            jax=jax.__version__, load_start=[round(v, 2) for v in load_start],
+            load_end=[round(v, 2) for v in os.getloadavg()], clip=Path(args.clip).name,
+            window=args.clip_window, n_refs=rows[0]["n_refs"], packet=args.packet,
+        )  # fmt: skip
+        args.out.mkdir(parents=True, exist_ok=True)
+        with atomic_path(args.out / "clip.json") as tmp:
+            tmp.write_text(json.dumps(dict(meta=meta, rows=rows), indent=2))
+        text = clip_markdown(meta, rows)
+        with atomic_path(args.out / "clip.md") as tmp:
+            tmp.write_text(text)
+        print(text)
+        return rows
     args.search = [s.strip() for s in args.search.split(",") if s.strip()]
     unknown = [s for s in args.search if s not in SEARCH_PATHS]
     if unknown or not args.search:

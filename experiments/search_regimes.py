@@ -21,7 +21,11 @@ identical to the transposed index before anything is timed:
   query: the earlier default);
 * ``pruned``: :class:`flash_jax.search.pruned.PrunedIndex` sharing the same
   full index (group bounds, survivors ranked on the host; routed queries
-  searched in the full index).
+  searched in the full index);
+* ``dense``: :class:`flash_jax.DenseIndex` (``--paths``; the GPU run of
+  ``experiments/device_online.sh``).
+
+Ratios are against the first of ``--paths``.
 
 Per (regime, path, batch): queries/s over consecutive batches of ``batch``
 queries, repeated ``--repeats`` times with the paths interleaved (A, B, C,
@@ -129,8 +133,13 @@ def main(argv=None) -> dict:
     p.add_argument("--pixels", type=int, default=27)
     p.add_argument("--group", type=int, default=64)
     p.add_argument("--single-queries", type=int, default=64, help="queries timed at batch 1")
+    p.add_argument("--paths", default="transposed-qb1,transposed,pruned")
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
+    chosen = [x.strip() for x in args.paths.split(",") if x.strip()]
+    unknown = sorted(set(chosen) - {"transposed", "transposed-qb1", "pruned", "dense"})
+    if unknown or not chosen:
+        p.error(f"unknown --paths {unknown}")
     batches = [int(b) for b in args.batches.split(",")]
     env = environment()
     l3, l3_source = l3_bytes()
@@ -149,7 +158,13 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         pruned = PrunedIndex.build(refs, group=args.group, full=full)
         t_pruned = time.perf_counter() - t0
-        paths = {"transposed": full, "transposed-qb1": PerQuery(full), "pruned": pruned}
+        makers = {
+            "transposed": lambda: full,
+            "transposed-qb1": lambda: PerQuery(full),
+            "pruned": lambda: pruned,
+            "dense": lambda: fj.DenseIndex.build(refs, frame_size=FRAME),
+        }
+        paths = {label: makers[label]() for label in chosen}
         want = [np.asarray(x) for x in full.search(queries)]
         for label, index in paths.items():  # exact, and every shape compiled
             for b in batches:
@@ -167,7 +182,7 @@ def main(argv=None) -> dict:
                 sub = queries if b > 1 else queries[: args.single_queries]
                 for label, index in paths.items():
                     timings[(label, b)].append(rate(index, sub, b))
-        base = {b: max(timings[("transposed-qb1", b)]) for b in batches}
+        base = {b: max(timings[(chosen[0], b)]) for b in batches}
         for (label, b), rates in timings.items():
             rows.append(
                 dict(
@@ -177,7 +192,7 @@ def main(argv=None) -> dict:
                     batch=b,
                     queries_per_s=max(rates),
                     spread=[min(rates), max(rates)],
-                    vs_qb1=max(rates) / base[b],
+                    vs_first=max(rates) / base[b],
                     vs_floor=max(rates) * floor_s,
                 )
             )
@@ -214,13 +229,14 @@ def markdown(record) -> str:
         "(a shared machine: compare ratios within this run). Single-thread streaming read "
         f"{record['bandwidth']['numpy_1_thread_B_per_s'] / 1e9:.1f} GB/s. Best of "
         f"{record['args']['repeats']} interleaved repeats; every path gave identical results.\n",
-        "| regime | N | path | batch | queries/s | vs query_batch=1 | of the row-read floor |",
+        f"| regime | N | path | batch | queries/s | vs {record['rows'][0]['path']} | "
+        "of the row-read floor |",
         "|---|---:|---|---:|---:|---:|---:|",
     ]
     for r in record["rows"]:
         out.append(
             f"| {r['regime']} | {r['n_refs']:,} | {r['path']} | {r['batch']} | "
-            f"{r['queries_per_s']:,.0f} | {r['vs_qb1']:.2f}x | {r['vs_floor']:.2f} |"
+            f"{r['queries_per_s']:,.0f} | {r['vs_first']:.2f}x | {r['vs_floor']:.2f} |"
         )
     out += [
         "",

@@ -358,7 +358,7 @@ class Localizer:
 
         Args:
           active_pixels: the active-pixel counts to prepare for (ints); None:
-            the database's reference popcounts from their 1st to 99th
+            the database's reference popcounts from their 5th to 95th
             percentile (an index: 1 to 60), which the query windows of the
             same window duration resemble.
 
@@ -375,7 +375,7 @@ class Localizer:
 
         if active_pixels is None:
             if self._database is not None:
-                lo, hi = np.percentile(self._database.popcounts, [1, 99])
+                lo, hi = np.percentile(self._database.popcounts, [5, 95])
             else:
                 lo, hi = 1, 60
             active_pixels = range(max(1, int(lo)), max(1, int(math.ceil(hi))) + 1)
