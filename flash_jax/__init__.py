@@ -82,6 +82,7 @@ from .search import CostModel as CostModel
 from .search import DenseIndex as DenseIndex
 from .search import HybridIndex as HybridIndex
 from .search import PreparedRefs as PreparedRefs
+from .search import PrunedIndex as PrunedIndex
 from .search import ShardedIndex as ShardedIndex
 from .search import ShardedRefs as ShardedRefs
 from .search import TransposedIndex as TransposedIndex

@@ -9,22 +9,15 @@ from hypothesis import strategies as st
 from reference import reference_match, reference_top1
 
 from flash_jax.bits import pack_frames
-from flash_jax.search import CostModel, flash_match
+from flash_jax.search import Rates, flash_match
 from flash_jax.search.pruned import PrunedIndex
 
 SHAPE = (10, 20)  # (H, W): 200 px, 7 words
 FRAME_SIZE = (20, 10)
 # fixed costs, so that what is pruned does not depend on this machine's calibration
-PRUNE = CostModel(
-    dense_query=32e-9,
-    dense_batch=97e-9,
-    dense_batch_query=6e-9,
-    transposed_query=0.1e-9,
-    transposed_row=0.0107e-9,
-    transposed_wide_query=1.55e-9,
-    transposed_wide_row=0.0159e-9,
+PRUNE = dataclasses.replace(
+    Rates(3e-10, 7e-10, 8e-10, 4e-4, 8e-8, "cpu").model(n_words=7),
     host_recount=0.0,  # recounting survivors is free: every query is pruned
-    device_pass=500e-6,
 )
 ROUTE = dataclasses.replace(PRUNE, host_recount=float("inf"))  # every query to the full index
 
@@ -170,3 +163,19 @@ def test_bad_input_is_named():
         index.search(np.zeros((2, 7), np.int64))
     with pytest.raises(ValueError, match="k"):
         index.ranked(np.zeros((2, 7), np.uint32), k=11)
+
+
+def test_the_one_index_interface_and_exports():
+    import inspect
+
+    import flash_jax
+
+    assert flash_jax.PrunedIndex is flash_jax.search.PrunedIndex is PrunedIndex
+    build = inspect.signature(PrunedIndex.build).parameters
+    assert list(build)[:1] == ["packed_refs"]
+    assert build["frame_size"].kind is inspect.Parameter.KEYWORD_ONLY
+    search = inspect.signature(PrunedIndex.search).parameters
+    for name, default in (("k", None), ("rac", True), ("frame_size", None)):
+        assert (
+            search[name].kind is inspect.Parameter.KEYWORD_ONLY and search[name].default is default
+        )

@@ -20,6 +20,8 @@ Modules, top-down:
   (:class:`DenseIndex`, :func:`flash_match`);
 * :mod:`~flash_jax.search.transposed` (+ ``transposed_programs``): one
   bit-row per pixel, for sparse queries (:class:`TransposedIndex`);
+* :mod:`~flash_jax.search.pruned`: group bounds over the transposed index,
+  survivors ranked on the host, for distinctive places (:class:`PrunedIndex`);
 * :mod:`~flash_jax.search.choice`: the layout choice, a :class:`CostModel`
   measured on the machine at hand;
 * :mod:`~flash_jax.search.hybrid`: both layouts, chosen per batch
@@ -44,6 +46,7 @@ from .dense import flash_scores as flash_scores
 from .dense import prepare_refs as prepare_refs
 from .hybrid import LAYOUTS as LAYOUTS
 from .hybrid import HybridIndex as HybridIndex
+from .pruned import PrunedIndex as PrunedIndex
 from .sharded import ShardedIndex as ShardedIndex
 from .sharded import ShardedRefs as ShardedRefs
 from .sharded import shard_refs as shard_refs
@@ -59,6 +62,7 @@ __all__ = [
     "DenseIndex",
     "HybridIndex",
     "PreparedRefs",
+    "PrunedIndex",
     "ShardedIndex",
     "ShardedRefs",
     "TransposedIndex",
