@@ -358,9 +358,10 @@ class Localizer:
 
         Args:
           active_pixels: the active-pixel counts to prepare for (ints); None:
-            the database's reference popcounts from their 5th to 95th
+            the database's reference popcounts from their 1st to 99.5th
             percentile (an index: 1 to 60), which the query windows of the
-            same window duration resemble.
+            same window duration resemble (a batch is padded to its largest
+            window's bucket, so the top matters more than the median).
 
         Shapes: window counts 1 and 8, 16, ... up to the index's batch
         (:func:`flash_jax.search.transposed.batch_shapes`, capped by
@@ -375,7 +376,7 @@ class Localizer:
 
         if active_pixels is None:
             if self._database is not None:
-                lo, hi = np.percentile(self._database.popcounts, [5, 95])
+                lo, hi = np.percentile(self._database.popcounts, [1, 99.5])
             else:
                 lo, hi = 1, 60
             active_pixels = range(max(1, int(lo)), max(1, int(math.ceil(hi))) + 1)
