@@ -87,6 +87,7 @@ from .search import DenseIndex as DenseIndex
 from .search import DistributedIndex as DistributedIndex
 from .search import HybridIndex as HybridIndex
 from .search import Index as Index
+from .search import PrunedIndex as PrunedIndex
 from .search import ShardedIndex as ShardedIndex
 from .search import ShardedRefs as ShardedRefs
 from .search import TransposedIndex as TransposedIndex

@@ -329,7 +329,7 @@ def _query_part(args, dist, rank: int, n: int) -> int:
         raise CliError(f"{args.events} holds no complete query window")
     layout = "hybrid" if args.layout == "auto" else args.layout
     index = dist.DistributedIndex.from_database(part, layout=layout)
-    idx, score = index.search(packed, rac=not args.no_rac, frame_size=part.config.frame_size)
+    idx, score = index.search(packed, rac=not args.no_rac)
     idx = np.asarray(idx)
     times = index.take(part.times_us, idx)
     positions = None if part.positions is None else index.take(part.positions, idx)

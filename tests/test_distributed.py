@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from reference import reference_match
 
-from flash_jax.search import distributed
+from flash_jax.search import check_query_frame_size, distributed
 from flash_jax.search.distributed import DistributedError, DistributedIndex
 
 FRAME = (16, 12)  # 192 pixels, 6 words
@@ -313,7 +313,7 @@ def test_single_process_index_checks_its_part_and_its_queries():
     with pytest.raises(TypeError, match="uint32"):
         index.search(refs[:2].astype(np.int32))
     with pytest.raises(ValueError, match="query frames are 12x16"):
-        index.search(refs[:2], frame_size=(12, 16))
+        check_query_frame_size(index, (12, 16))
     with pytest.raises(ValueError, match="6 rows"):
         DistributedIndex.build(refs[:6], offset=0).take(np.zeros(5), [0])
     # one process: the same answer as the reference

@@ -17,15 +17,25 @@ from flash_jax.bits import pack_frames
 from flash_jax.search import (
     CountIndex,
     DenseIndex,
+    DistributedIndex,
     HybridIndex,
     Index,
+    PrunedIndex,
     ShardedIndex,
     TransposedIndex,
 )
 
 SHAPE = (9, 14)  # (H, W): 126 pixels, 4 words
 FRAME_SIZE = (14, 9)
-INDEXES = (DenseIndex, TransposedIndex, HybridIndex, ShardedIndex, CountIndex)
+INDEXES = (
+    DenseIndex,
+    TransposedIndex,
+    HybridIndex,
+    ShardedIndex,
+    CountIndex,
+    PrunedIndex,
+    DistributedIndex,
+)
 MODEL = test_hybrid.MODEL  # fixed coefficients: the choice does not depend on this machine
 
 
@@ -61,6 +71,7 @@ def _built(refs):
         "transposed": TransposedIndex.build(refs, frame_size=FRAME_SIZE),
         "hybrid": HybridIndex.build(refs, frame_size=FRAME_SIZE, cost_model=MODEL),
         "sharded": ShardedIndex.build(refs, frame_size=FRAME_SIZE, shard_sizes=None),
+        "pruned": PrunedIndex.build(refs, frame_size=FRAME_SIZE, cost_model=MODEL),
     }
 
 

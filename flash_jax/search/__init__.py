@@ -24,6 +24,8 @@ Modules, top-down:
   (:class:`DenseIndex`, :func:`flash_match`);
 * :mod:`~flash_jax.search.transposed` (+ ``transposed_programs``): one
   bit-row per pixel, for sparse queries (:class:`TransposedIndex`);
+* :mod:`~flash_jax.search.pruned`: group bounds over the transposed index,
+  survivors ranked on the host, for distinctive places (:class:`PrunedIndex`);
 * :mod:`~flash_jax.search.choice`: the layout choice, a :class:`CostModel`
   measured on the machine at hand;
 * :mod:`~flash_jax.search.hybrid`: both layouts, chosen per batch
@@ -56,6 +58,7 @@ from .hybrid import LAYOUTS as LAYOUTS
 from .hybrid import HybridIndex as HybridIndex
 from .index import Index as Index
 from .index import check_query_frame_size as check_query_frame_size
+from .pruned import PrunedIndex as PrunedIndex
 from .sharded import ShardedIndex as ShardedIndex
 from .sharded import ShardedRefs as ShardedRefs
 from .sharded import shard_refs as shard_refs
@@ -73,6 +76,7 @@ __all__ = [
     "DistributedIndex",
     "HybridIndex",
     "Index",
+    "PrunedIndex",
     "ShardedIndex",
     "ShardedRefs",
     "TransposedIndex",

@@ -81,7 +81,6 @@ import numpy as np
 from . import ranking
 from .checks import (
     check_flag,
-    check_frame_size,
     check_packed,
     check_padding,
     check_positive,
@@ -522,7 +521,7 @@ class DistributedIndex:
 
     # ------------------------------------------------------------------ searching
 
-    def _start_search(self, queries, k, rac, frame_size):
+    def _start_search(self, queries, k, rac):
         """The checked ``(queries, k, rac)`` of a search, agreed by every process."""
         names = ("query count", "query bytes (CRC-32)", "k", "rac")
         error, fields = None, dict.fromkeys(names, 0)  # the same keys on every process
@@ -530,8 +529,7 @@ class DistributedIndex:
             rac = check_flag("rac", rac)
             queries = np.asarray(check_packed("queries", queries))
             check_same_words(queries.shape[1], self.n_words, "the index has")
-            check_frame_size(frame_size, self.frame_size)
-            size = self.frame_size if frame_size is None else frame_size
+            size = self.frame_size
             if size is not None:
                 n_pixels = frame_pixels(size, queries.shape[1], name="queries")
                 check_padding("queries", queries, n_pixels, size)
@@ -575,7 +573,7 @@ class DistributedIndex:
         return tuple(np.asarray(x)[:n_query].astype(np.int64) for x in merged)
 
     def search(
-        self, queries, *, k: int | None = None, rac: bool = True, frame_size=None
+        self, queries, *, k: int | None = None, rac: bool = True
     ) -> tuple[jax.Array, jax.Array]:
         """Best reference(s) of every query over the whole database (collective).
 
@@ -587,7 +585,6 @@ class DistributedIndex:
           queries: uint32 ``(n_query, n_words)`` packed query frames.
           k: None for the best match, or the ``k`` best in rank order.
           rac: Reference Activity Compensation (default True).
-          frame_size: the queries' ``(width, height)``, checked when given.
 
         Returns:
           ``(indices, scores)``: int32 and float32 ``(n_query,)`` (or
@@ -596,12 +593,12 @@ class DistributedIndex:
 
         Raises:
           TypeError: non-uint32 queries, non-bool ``rac``, non-int ``k``.
-          ValueError: bad shapes, ``k`` above the database size, another
-            frame size, padding bits set, processes that disagree (or whose
+          ValueError: bad shapes, ``k`` above the database size, padding
+            bits set, processes that disagree (or whose
             arguments failed these checks).
           DistributedError: a peer was lost during the search.
         """
-        queries, kk, rac = self._start_search(queries, k, rac, frame_size)
+        queries, kk, rac = self._start_search(queries, k, rac)
         s, m, idx = self._ranked(queries, kk, rac)
         q_pop = np.bitwise_count(queries).sum(axis=1, dtype=np.int64)
         score = ranking.host_scores(s, m, q_pop, rac=rac)
