@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .bits import popcount
+from .checks import check_positive
 from .database_file import (
     DATABASE_FORMAT,
     DATABASE_FORMAT_VERSION,
@@ -259,8 +260,7 @@ class ReferenceDatabase:
         Indices of the result are into the subsampled database; the original
         index of result ``j`` is ``j * step``.
         """
-        if isinstance(step, bool) or not isinstance(step, int | np.integer) or step < 1:
-            raise ValueError(f"step must be a positive integer, got {step!r}")
+        step = check_positive("step", step)
         meta = dict(self.metadata)
         meta["subsample_step"] = int(meta.get("subsample_step", 1)) * int(step)
         return replace(

@@ -58,6 +58,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .atomic import atomic_path
+from .checks import check_int, check_positive
 from .database import ReferenceDatabase
 from .frames import DEFAULT_FRAME_SIZE, FrameConfig, count_frames, packed_frames
 from .ground_truth import chance_recall_at_1, match_is_correct
@@ -171,14 +172,10 @@ class QuerySubset:
     def __post_init__(self):
         if not (self.margin_s >= 0):
             raise ValueError(f"margin_s must be >= 0, got {self.margin_s!r}")
-        for name in ("step", "block_size"):
+        for name in ("step", "block_size", "max_queries", "blocks"):
             v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        for name in ("max_queries", "blocks"):
-            v = getattr(self, name)
-            if v is not None and (isinstance(v, bool) or int(v) != v or v < 1):
-                raise ValueError(f"{name} must be a positive integer or None, got {v!r}")
+            if v is not None or name in ("step", "block_size"):
+                object.__setattr__(self, name, check_positive(name, v))
         if self.blocks is not None and self.max_queries is not None:
             raise ValueError("give either blocks or max_queries, not both")
         if self.t_range_us is not None and not (self.t_range_us[0] < self.t_range_us[1]):
@@ -504,11 +501,7 @@ def evaluate(
     resolved = {name: get_method(name, **options.get(name, {})) for name in methods}
     seq_len = None
     if sequence_length is not None:
-        if isinstance(sequence_length, bool) or int(sequence_length) != sequence_length:
-            raise ValueError(f"sequence_length must be an integer >= 2, got {sequence_length!r}")
-        seq_len = int(sequence_length)
-        if seq_len < 2:
-            raise ValueError(f"sequence_length must be >= 2 (1 is the plain method), got {seq_len}")
+        seq_len = check_int("sequence_length (1 is the plain method)", sequence_length, minimum=2)
     lead = horizon_ms if lead_in_ms is None else lead_in_ms
     if lead < horizon_ms:
         raise ValueError(f"lead_in_ms={lead_in_ms} is shorter than horizon_ms={horizon_ms}")

@@ -303,9 +303,7 @@ class CountIndex:
 def _check_clip(clip):
     if clip is None:
         return None
-    if isinstance(clip, bool) or not isinstance(clip, int | np.integer) or clip < 1:
-        raise ValueError(f"clip must be a positive integer or None, got {clip!r}")
-    return int(min(clip, 65535))
+    return min(check_positive("clip", clip), 65535)
 
 
 def _check_range(n_pixels: int, max_count: int) -> None:
