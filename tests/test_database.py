@@ -754,7 +754,7 @@ other = os.path.join(elsewhere, "other.h5")
 save(small, other)
 if writer == "database":
     loaded = ReferenceDatabase.load(other)
-    idx, score = loaded.match(big.packed[:12])
+    idx, score = loaded.index().search(big.packed[:12])
     result = np.asarray(idx).tolist()
     same = bool(np.array_equal(loaded.packed, small.packed))
 else:
