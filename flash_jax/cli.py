@@ -559,7 +559,8 @@ def _merge_runs(parts):
 def _run_evaluation(
     args, runs, out: Path, *, note: str | None = None, figure_note: str | None = None
 ) -> int:
-    """Evaluate ``runs``, ``[(windows, methods, lead_in_ms), ...]``, print and write one report.
+    """Evaluate ``runs``, ``[(windows, methods, lead_in_ms, method_options), ...]``, print and
+    write one report.
 
     ``lead_in_ms`` None = the TCM column's 1 ms horizon. ``note`` is printed
     under the table, ``figure_note`` added to the recall figure's title. The TCM and
@@ -588,7 +589,7 @@ def _run_evaluation(
         )
     if args.sequence_length is not None and args.sequence_length < 2:
         raise CliError(f"--sequence-length must be >= 2, got {args.sequence_length}")
-    total = sum(len(pairs) * len(windows) * len(methods) for windows, methods, _ in runs)
+    total = sum(len(pairs) * len(windows) * len(methods) for windows, methods, *_ in runs)
     bar = tqdm(total=total, unit="run", desc="evaluating")
 
     def progress(label):
@@ -606,8 +607,9 @@ def _run_evaluation(
                 lead_in_ms=lead_in_ms,
                 sequence_length=args.sequence_length,
                 progress=progress,
+                method_options=method_options,
             )
-            for windows, methods, lead_in_ms in runs
+            for windows, methods, lead_in_ms, method_options in runs
         ]
     finally:
         bar.close()
@@ -764,14 +766,19 @@ def cmd_demo(args) -> int:
 
     methods = ["flash", "flash-norac", "zoom", "sad"] if args.quick else list(METHODS)
     subms = list(DEMO_SUBMS_METHODS)
-    runs = [(list(DEMO_SUBMS_WINDOWS), subms, None), (windows, methods, _TCM_PLOT_MS)]
+    # sub-ms frames are sparse: the transposed layout (identical results) is far cheaper there
+    transposed = {name: {"layout": "transposed"} for name in subms}
+    runs = [
+        (list(DEMO_SUBMS_WINDOWS), subms, None, transposed),
+        (windows, methods, _TCM_PLOT_MS, None),
+    ]
     note = f"sub-ms windows: {', '.join(subms)} only; the count baselines start at 1 ms"
     short = "sub-ms: Flash only; the count baselines from 1 ms"
     return _run_evaluation(args, runs, Path(args.out), note=note, figure_note=short)
 
 
 def cmd_eval(args) -> int:
-    return _run_evaluation(args, [(args.windows, args.methods, _TCM_PLOT_MS)], Path(args.out))
+    return _run_evaluation(args, [(args.windows, args.methods, _TCM_PLOT_MS, None)], Path(args.out))
 
 
 def cmd_bench(args) -> int:

@@ -70,7 +70,7 @@ from .pixel_selection import (
     random_pixels,
     variance_pixels,
 )
-from .search import CountIndex, DenseIndex, Index
+from .search import LAYOUTS, CountIndex, DenseIndex, HybridIndex, Index, TransposedIndex
 from .search.checks import check_packed
 
 __all__ = [
@@ -106,6 +106,13 @@ class FlashMethod:
         :class:`~flash_jax.ReferenceDatabase`'s kept index is reused (another
         value builds an index of its own; results are identical either way).
       query_batch: queries per compiled call of the dense index it builds.
+      layout: the index :meth:`prepare` builds: ``"dense"`` (default, one
+        packed frame per reference), ``"transposed"`` (one bit-row per
+        pixel: far cheaper for the sparse frames of sub-ms windows) or
+        ``"auto"`` (both, chosen per batch; a database's
+        :meth:`~flash_jax.ReferenceDatabase.index` layouts). Results are
+        identical for every layout; ``ref_chunk`` and ``query_batch`` tune
+        the dense layout only.
     """
 
     frames: ClassVar[Literal["binary"]] = "binary"
@@ -117,9 +124,14 @@ class FlashMethod:
     rac: bool = True
     ref_chunk: int | None = None
     query_batch: int = 256
+    layout: Literal["dense", "transposed", "auto"] = "dense"
+
+    def __post_init__(self):
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
 
     def prepare(self, ref_frames) -> Index:
-        """The dense index of a :class:`flash_jax.ReferenceDatabase` or of packed frames.
+        """The index (of ``layout``) of a :class:`flash_jax.ReferenceDatabase` or of packed frames.
 
         Args:
           ref_frames: a :class:`flash_jax.ReferenceDatabase`: its dense index
@@ -139,6 +151,13 @@ class FlashMethod:
         options = {"query_batch": self.query_batch}
         if self.ref_chunk is not None:
             options["ref_chunk"] = self.ref_chunk
+        if self.layout != "dense" and not _is_flash_index(ref_frames):
+            if not isinstance(ref_frames, ReferenceDatabase):
+                _check_packed(self.name, "reference frames", ref_frames)
+                if self.layout == "transposed":
+                    return TransposedIndex.build(ref_frames)
+                return HybridIndex.build(ref_frames)
+            return ref_frames.index(layout=self.layout)
         if isinstance(ref_frames, ReferenceDatabase):
             if self.ref_chunk is None and self.query_batch == DenseIndex.query_batch:
                 return ref_frames.index(layout="dense")

@@ -170,3 +170,31 @@ def test_flash_methods_search_a_reference_database_index():
     np.testing.assert_array_equal(
         np.asarray(idx), flash_reference(queries, refs, rac=True, k=1)[:, 0]
     )
+
+
+@pytest.mark.parametrize("layout", ["transposed", "auto"])
+@pytest.mark.parametrize("name", ["flash", "flash-norac"])
+def test_flash_layout_option_builds_that_index_with_the_same_answers(layout, name):
+    from flash_jax.search import HybridIndex, TransposedIndex
+
+    rng = np.random.default_rng(11)
+    refs = rng.random((41, H, W)) < rng.random((41, 1, 1)) * 0.3
+    refs[30] = refs[4]  # a tie: 4 wins
+    queries = rng.random((6, H, W)) < 0.1
+    queries[0] = refs[4]
+    queries[5] = False  # an empty query: reference 0
+    config = FrameConfig(sensor_size=(W, H), frame_size=(W, H), window_us=100)
+    times = np.arange(41) * 100.0
+    database = ReferenceDatabase.from_frames(pack_frames(refs), times, config=config)
+    method = get_method(name, layout=layout)
+    kind = TransposedIndex if layout == "transposed" else HybridIndex
+    for source in (database, pack_frames(refs)):
+        index = method.prepare(source)
+        assert isinstance(index, kind)
+        for k in (None, 3):
+            idx, _ = method.match(index, pack_frames(queries), k=k)
+            want = flash_reference(queries, refs, rac=method.rac, k=1 if k is None else k)
+            np.testing.assert_array_equal(np.asarray(idx), want[:, 0] if k is None else want)
+    assert method.prepare(database) is database.index(layout=layout)  # the database's own
+    with pytest.raises(ValueError, match="layout must be one of"):
+        get_method(name, layout="sideways")
