@@ -232,18 +232,6 @@ def markdown(meta, rows) -> str:
     return "\n".join(lines)
 
 
-class PerQueryPrograms:
-    """A transposed index searched with ``query_batch=1`` (one compiled call per window)."""
-
-    def __init__(self, index):
-        self.index = dataclasses.replace(index, query_batch=1)  # shares the arrays
-        self.n_refs, self.n_words = index.n_refs, index.n_words
-        self.transposed = self.index
-
-    def search(self, queries, **kw):
-        return self.index.search(queries, **kw)
-
-
 def clip_run(path, args) -> list[dict]:
     """The small-map target: a recording localised against its own database (module docstring)."""
     from flash_jax.online import event_chunks, paced_packets
@@ -252,7 +240,9 @@ def clip_run(path, args) -> list[dict]:
     ef = load_events(path)
     db = fj.ReferenceDatabase.from_events(ef.events, args.clip_window, sensor_size=ef.sensor_size)
     transposed = db.index(layout="transposed")
-    sources = {"batched": transposed, "per-query-programs": PerQueryPrograms(transposed)}
+    # one compiled call per window, the earlier default: the same arrays, query_batch=1
+    per_query = dataclasses.replace(transposed, query_batch=1)
+    sources = {"batched": transposed, "per-query-programs": per_query}
     chunks, _ = event_chunks(path, sensor_size=db.config.sensor_size)
     packets = list(paced_packets(chunks, packet_us=fj.as_window_us(args.packet), speed=None))
     rows, answers = [], {}

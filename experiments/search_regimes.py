@@ -104,16 +104,6 @@ def uniform(rng, n_refs, n_queries, *, pixels, **_):
 REGIMES = {"places": places, "random": uniform}
 
 
-class PerQuery:
-    """The transposed index searched one query per compiled call (``query_batch=1``)."""
-
-    def __init__(self, index):
-        self.index = dataclasses.replace(index, query_batch=1)  # shares the arrays
-
-    def search(self, queries):
-        return self.index.search(queries)
-
-
 def rate(index, queries, batch: int) -> float:
     """Queries per second over consecutive batches of ``batch`` queries."""
     t0 = time.perf_counter()
@@ -161,7 +151,7 @@ def main(argv=None) -> dict:
         t_pruned = time.perf_counter() - t0
         makers = {
             "transposed": lambda: full,
-            "transposed-qb1": lambda: PerQuery(full),
+            "transposed-qb1": lambda: dataclasses.replace(full, query_batch=1),
             "pruned": lambda: pruned,
             "dense": lambda: fj.DenseIndex.build(refs, frame_size=FRAME),
         }
